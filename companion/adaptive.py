@@ -1,0 +1,323 @@
+"""The Lyapunov-based adaptive law of the paper (Sec. III-A, eq. 6) and what a real vehicle needs.
+
+With the tracking error e = beta - beta_d (beta = [z, phi, theta, psi]) and its rate e_dot::
+
+    s = e_dot + K e                                     (sliding variable)
+    v = beta_dd_d - 2 K e_dot - K^2 e + g               (desired [z_dd + g, w_dot])
+    u = A_hat^-1 v            (N = 4)
+    u = A_hat^T (A_hat A_hat^T)^-1 v   (N > 4)
+    A_hat_dot = Lambda s u^T                            (eq. 6)
+
+With V = 1/2 s^T s + 1/2 trace(A_tilde^T Lambda^-1 A_tilde) this gives V_dot = -s^T K s (the
+paper's proof).  The proof assumes no saturation, no noise and an invertible A_hat; the named,
+switchable parts below (DESIGN.md; Ioannou & Sun, *Robust Adaptive Control*) cover the rest:
+
+* command limits -- each rotor's u is clipped to [c_min^2, c_max^2] and the update uses the
+  command actually applied, so the estimate does not wind up while saturated;
+* projection -- every entry of A_hat stays in a box around A_hat_0 with its sign kept
+  (ratio bounds, as Paparazzi's INDI does), near-zero nominal entries in a small band;
+* conditioning guard -- an update whose result is ill-conditioned in the unit-free input space,
+  cond(A_hat A_hat_0^+), is refused; A_hat is never inverted when near-singular;
+* dead-zone -- no adaptation while V' = 1/2 s^T s is below a threshold (noise floor);
+* leakage -- sigma-modification (-sigma (A_hat - A_hat_0)) or e-modification
+  (-sigma |s| (A_hat - A_hat_0)) against noise-driven drift;
+* tilt compensation of thrust (optional; off reproduces the paper).
+
+The update is integrated explicitly at the control rate: A_hat[k+1] = A_hat[k] + dt * A_hat_dot.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from companion.constants import G
+from companion.errors import ConfigError
+
+
+class Leakage(StrEnum):
+    NONE = "none"
+    SIGMA = "sigma"
+    E_MOD = "e"
+
+
+@dataclass(frozen=True)
+class AdaptiveGains:
+    """K and Lambda of eq. (6), per axis [z, phi, theta, psi].
+
+    DESIGN.md: Lambda above roughly K^2 drives a limit cycle through motor lag and sampling
+    delay, so the defaults keep Lambda < K^2 on every axis.
+    """
+
+    k: tuple[float, float, float, float] = (2.5, 8.0, 8.0, 4.0)
+    lam: tuple[float, float, float, float] = (4.0, 20.0, 20.0, 8.0)
+
+    def validate(self, prefix: str = "gains") -> None:
+        for name, values in (("k", self.k), ("lam", self.lam)):
+            if len(values) != 4:
+                raise ConfigError(
+                    f"{prefix}.{name}", f"needs 4 values [z, phi, theta, psi], got {len(values)}"
+                )
+            for i, v in enumerate(values):
+                if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+                    raise ConfigError(
+                        f"{prefix}.{name}[{i}]", f"must be a finite number > 0, got {v}"
+                    )
+
+
+@dataclass(frozen=True)
+class Robustness:
+    """The parts beyond the paper, each switchable. Defaults are the flight-tested ones."""
+
+    c_min: float = 0.0
+    c_max: float = 1.0
+    projection: bool = True
+    projection_ratio: tuple[float, float] = (0.25, 4.0)
+    projection_zero_band: float = 0.25
+    condition_guard: bool = True
+    max_condition: float = 50.0
+    dead_zone: float = 0.0
+    leakage: Leakage = Leakage.NONE
+    sigma: float = 0.0
+    tilt_compensation: bool = False
+    min_tilt_cos: float = 0.5
+
+    def validate(self, prefix: str = "robustness") -> None:
+        if not (0.0 <= self.c_min < self.c_max <= 1.0):
+            raise ConfigError(
+                f"{prefix}.c_min", f"need 0 <= c_min < c_max <= 1, got {self.c_min}, {self.c_max}"
+            )
+        lo, hi = self.projection_ratio
+        if not (0.0 < lo < 1.0 < hi and math.isfinite(hi)):
+            raise ConfigError(
+                f"{prefix}.projection_ratio",
+                f"need 0 < low < 1 < high, got {self.projection_ratio}",
+            )
+        if not (0.0 <= self.projection_zero_band <= 1.0):
+            raise ConfigError(f"{prefix}.projection_zero_band", "must be in [0, 1]")
+        if not (self.max_condition > 1.0 and math.isfinite(self.max_condition)):
+            raise ConfigError(
+                f"{prefix}.max_condition", f"must be a finite number > 1, got {self.max_condition}"
+            )
+        if not (self.dead_zone >= 0.0 and math.isfinite(self.dead_zone)):
+            raise ConfigError(f"{prefix}.dead_zone", f"must be >= 0, got {self.dead_zone}")
+        if not (self.sigma >= 0.0 and math.isfinite(self.sigma)):
+            raise ConfigError(f"{prefix}.sigma", f"must be >= 0, got {self.sigma}")
+        if not (0.0 < self.min_tilt_cos <= 1.0):
+            raise ConfigError(f"{prefix}.min_tilt_cos", "must be in (0, 1]")
+
+
+@dataclass
+class AdaptiveStats:
+    """Counters of everything the robustness parts did, for logs and telemetry."""
+
+    updates: int = 0
+    skipped_dead_zone: int = 0
+    projected: int = 0
+    rejected_ill_conditioned: int = 0
+    fallbacks: int = 0
+    saturated_cycles: int = 0
+
+
+@dataclass
+class ControlOutput:
+    """One cycle of the law: the applied command, and what produced it."""
+
+    u: np.ndarray  # applied (limited) normalized input u = c^2, length N
+    c: tuple[float, ...]  # per-motor command sqrt(u) in [0, 1]
+    s: tuple[float, float, float, float]
+    v: tuple[float, float, float, float]
+    v_prime: float  # V' = 1/2 s^T s (paper Fig. 8)
+    saturated: bool
+    adapted: bool
+
+
+def frobenius_condition(m: np.ndarray, m_inv: np.ndarray) -> float:
+    """||M||_F ||M^-1||_F: cond_2 <= this <= n cond_2, and it costs no SVD."""
+    return float(math.sqrt(float(np.vdot(m, m)) * float(np.vdot(m_inv, m_inv))))
+
+
+@dataclass
+class AdaptiveController:
+    """Eq. (6) with limits, projection, conditioning guard, dead-zone and leakage.
+
+    ``a0`` is the nominal matrix A_hat_0 of eq. (4) (4 x N); ``rate_hz`` the control rate the
+    update is discretized at.  Call :meth:`update` once per control period.
+    """
+
+    a0: np.ndarray
+    gains: AdaptiveGains = field(default_factory=AdaptiveGains)
+    robust: Robustness = field(default_factory=Robustness)
+    rate_hz: float = 50.0
+    adapting: bool = False
+    stats: AdaptiveStats = field(default_factory=AdaptiveStats)
+
+    def __post_init__(self) -> None:
+        self.gains.validate()
+        self.robust.validate()
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ConfigError("control.rate_hz", f"must be > 0, got {self.rate_hz}")
+        a0 = np.array(self.a0, dtype=float)
+        if a0.ndim != 2 or a0.shape[0] != 4 or a0.shape[1] < 4:
+            raise ConfigError("a0", f"must be 4 x N with N >= 4, got shape {a0.shape}")
+        if not np.all(np.isfinite(a0)):
+            raise ConfigError("a0", "contains NaN or infinity")
+        self.a0 = a0
+        self.n = a0.shape[1]
+        self.dt = 1.0 / self.rate_hz
+        self._k = tuple(float(x) for x in self.gains.k)
+        self._lam_dt = np.array(self.gains.lam, dtype=float)[:, None] * self.dt
+        sv = np.linalg.svd(a0 / np.abs(a0).max(axis=1, keepdims=True), compute_uv=False)
+        if sv[-1] < 1e-9 * sv[0]:
+            raise ConfigError(
+                "a0", "nominal matrix is singular: the rotor layout cannot control all four axes"
+            )
+        self._a0_pinv = a0.T @ np.linalg.inv(a0 @ a0.T)
+        self._lo, self._hi = self._projection_box(a0)
+        self._u_min = self.robust.c_min**2
+        self._u_max = self.robust.c_max**2
+        self.reset()
+
+    # -- estimate management -------------------------------------------------------------
+    def _projection_box(self, a0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lo_r, hi_r = self.robust.projection_ratio
+        row_scale = np.abs(a0).max(axis=1, keepdims=True)
+        band = self.robust.projection_zero_band * row_scale * np.ones_like(a0)
+        small = np.abs(a0) < 1e-6 * row_scale
+        lo = np.where(a0 > 0, lo_r * a0, hi_r * a0)
+        hi = np.where(a0 > 0, hi_r * a0, lo_r * a0)
+        lo = np.where(small, -band, lo)
+        hi = np.where(small, band, hi)
+        return lo, hi
+
+    def reset(self, a_hat: np.ndarray | None = None) -> None:
+        """Restart from A_hat_0 (or from a given estimate, e.g. one learned earlier)."""
+        start = self.a0 if a_hat is None else np.array(a_hat, dtype=float)
+        if start.shape != self.a0.shape:
+            raise ConfigError(
+                "a_hat", f"shape {start.shape} does not match the rotor count ({self.a0.shape})"
+            )
+        inverse = self._checked_inverse(start)
+        if inverse is None:
+            raise ConfigError("a_hat", "estimate is ill-conditioned relative to A_hat_0")
+        self.a_hat = start.copy()
+        self._b_hat = inverse
+
+    def set_adapting(self, on: bool) -> None:
+        """Switch the update of eq. (6) on or off (the paper switches it on mid-flight)."""
+        self.adapting = bool(on)
+
+    def condition(self, a_hat: np.ndarray | None = None) -> float:
+        """cond_2 of A_hat A_hat_0^+ -- conditioning in the unit-free input space (DESIGN.md)."""
+        a = self.a_hat if a_hat is None else a_hat
+        return float(np.linalg.cond(a @ self._a0_pinv))
+
+    def _checked_inverse(self, a_hat: np.ndarray) -> np.ndarray | None:
+        """The right inverse of ``a_hat``, or None if it is not finite or is ill-conditioned."""
+        if not np.all(np.isfinite(a_hat)):
+            return None
+        m = a_hat @ self._a0_pinv
+        try:
+            m_inv = np.linalg.inv(m)
+        except np.linalg.LinAlgError:
+            return None
+        if not np.all(np.isfinite(m_inv)):
+            return None
+        if (
+            self.robust.condition_guard
+            and frobenius_condition(m, m_inv) > self.robust.max_condition
+        ):
+            return None
+        if self.n == 4:
+            return self._a0_pinv @ m_inv  # A_hat = M A_hat_0  =>  A_hat^-1 = A_hat_0^-1 M^-1
+        try:
+            return a_hat.T @ np.linalg.inv(a_hat @ a_hat.T)
+        except np.linalg.LinAlgError:
+            return None
+
+    # -- the law ---------------------------------------------------------------------------
+    def command(self, v: np.ndarray) -> tuple[np.ndarray, bool]:
+        """u = A_hat^-1 v (or the right inverse), limited per rotor; returns (u, saturated)."""
+        u_raw = self._b_hat @ v
+        lo, hi = self._u_min, self._u_max
+        saturated = False
+        u = u_raw.copy()
+        for i in range(self.n):
+            x = u[i]
+            if x < lo:
+                u[i] = lo
+                saturated = True
+            elif x > hi:
+                u[i] = hi
+                saturated = True
+            elif x != x:  # NaN cannot happen with a checked inverse and finite v; be safe
+                u[i] = lo
+                saturated = True
+        return u, saturated
+
+    def update(
+        self,
+        e: tuple[float, float, float, float],
+        e_dot: tuple[float, float, float, float],
+        beta_dd_d: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
+        tilt_cos: float = 1.0,
+    ) -> ControlOutput:
+        """One control period of eq. (6).
+
+        ``e`` = beta - beta_d and ``e_dot`` its rate, both [z, phi, theta, psi] (yaw error
+        already wrapped); ``beta_dd_d`` the desired acceleration; ``tilt_cos`` = cos(phi)cos(theta)
+        for the optional tilt compensation.  Computes u from the current estimate, then
+        advances the estimate by one step (if adapting).
+        """
+        k = self._k
+        s = tuple(e_dot[i] + k[i] * e[i] for i in range(4))
+        vv = [beta_dd_d[i] - 2.0 * k[i] * e_dot[i] - k[i] * k[i] * e[i] for i in range(4)]
+        vv[0] += G
+        if self.robust.tilt_compensation:
+            vv[0] /= max(tilt_cos, self.robust.min_tilt_cos)
+        if not all(math.isfinite(x) for x in vv + list(s)):
+            raise ValueError(f"non-finite tracking error: e={e}, e_dot={e_dot}")
+        v = np.array(vv)
+        u, saturated = self.command(v)
+        if saturated:
+            self.stats.saturated_cycles += 1
+        v_prime = 0.5 * (s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + s[3] * s[3])
+        adapted = self.adapting and self._adapt(s, u, v_prime)
+        c = tuple(math.sqrt(x) for x in u)
+        return ControlOutput(
+            u=u, c=c, s=s, v=tuple(vv), v_prime=v_prime, saturated=saturated, adapted=adapted
+        )
+
+    def _adapt(self, s: tuple[float, ...], u: np.ndarray, v_prime: float) -> bool:
+        """A_hat += dt (Lambda s u^T - leakage), projected; refused if ill-conditioned."""
+        r = self.robust
+        if v_prime < r.dead_zone:
+            self.stats.skipped_dead_zone += 1
+            return False
+        step = self._lam_dt * np.outer(s, u)
+        if r.leakage is not Leakage.NONE and r.sigma > 0.0:
+            gain = r.sigma if r.leakage is Leakage.SIGMA else r.sigma * math.sqrt(2.0 * v_prime)
+            step -= (gain * self.dt) * (self.a_hat - self.a0)
+        candidate = self.a_hat + step
+        if r.projection:
+            clipped = np.clip(candidate, self._lo, self._hi)
+            if not np.array_equal(clipped, candidate):
+                self.stats.projected += 1
+            candidate = clipped
+        inverse = self._checked_inverse(candidate)
+        if inverse is None:
+            self.stats.rejected_ill_conditioned += 1
+            return False
+        self.a_hat = candidate
+        self._b_hat = inverse
+        self.stats.updates += 1
+        return True
+
+    def lyapunov(self, s: tuple[float, ...], a_true: np.ndarray) -> float:
+        """The full V = 1/2 s^T s + 1/2 trace(A_tilde^T Lambda^-1 A_tilde) (needs the true A)."""
+        a_tilde = self.a_hat - a_true
+        lam = np.array(self.gains.lam)[:, None]
+        return 0.5 * float(np.dot(s, s)) + 0.5 * float(np.sum(a_tilde * a_tilde / lam))

@@ -1,0 +1,134 @@
+"""Configuration of the flight core: the vehicle estimate, gains, limits, mission, failsafes.
+
+Every value has a default that flies the SITL's ``paper`` vehicle;
+:func:`flight_config_from_mapping` builds it from a TOML table and :meth:`FlightConfig.validate`
+refuses anything out of range with
+an error naming the key.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from companion.adaptive import AdaptiveGains, Robustness
+from companion.config_loader import from_mapping
+from companion.dynamic_matrix import RotorEstimate
+from companion.errors import ConfigError
+from companion.lateral import LateralConfig, check_gain_separation
+
+_R45 = 0.18 / math.sqrt(2.0)
+
+#: The paper's crude knowledge (Sec. IV-B): all arms 0.18 m from a CM assumed under the Pixhawk,
+#: X layout, M1 front-right and M2 rear-left CW, M3 front-left and M4 rear-right CCW, m = 1.07 kg,
+#: gamma = 2.  k, b and Omega_max are the propeller data sheet's (the SITL's truth differs).
+PAPER_ESTIMATE = RotorEstimate(
+    positions=((_R45, -_R45), (-_R45, _R45), (_R45, _R45), (-_R45, -_R45)),
+    spins=("cw", "cw", "ccw", "ccw"),
+    mass=1.07,
+    gamma=2.0,
+    k=1.25e-5,
+    b=2.0e-7,
+    omega_max=820.0,
+)
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    rate_hz: float = 50.0
+    gains: AdaptiveGains = field(default_factory=AdaptiveGains)
+    robustness: Robustness = field(default_factory=Robustness)
+    lateral: LateralConfig = field(default_factory=LateralConfig)
+    yaw_source: Literal["integrated", "attitude"] = "integrated"
+    adapt_from_start: bool = False
+
+    def validate(self, prefix: str = "control") -> None:
+        if not (1.0 <= self.rate_hz <= 1000.0):
+            raise ConfigError(f"{prefix}.rate_hz", f"must be in [1, 1000] Hz, got {self.rate_hz}")
+        self.gains.validate(f"{prefix}.gains")
+        self.robustness.validate(f"{prefix}.robustness")
+        self.lateral.validate(f"{prefix}.lateral")
+        check_gain_separation(self.lateral, self.gains.k[1:], f"{prefix}.lateral")
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    """Where to fly and how fast the set-points move."""
+
+    takeoff_altitude: float = 0.8
+    x: float = 0.0
+    y: float = 0.0
+    climb_rate: float = 0.5
+    descent_rate: float = 0.3
+    horizontal_speed: float = 0.5
+    reference_omega: float = 1.5
+    reference_accel: float = 1.0
+    airborne_altitude: float = 0.12
+    touchdown_altitude: float = 0.04
+    max_altitude: float = 2.0
+
+    def validate(self, prefix: str = "mission") -> None:
+        for name in (
+            "climb_rate",
+            "descent_rate",
+            "horizontal_speed",
+            "reference_omega",
+            "reference_accel",
+            "airborne_altitude",
+            "touchdown_altitude",
+            "max_altitude",
+        ):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{prefix}.{name}", f"must be > 0, got {v}")
+        if not (0 < self.takeoff_altitude <= self.max_altitude):
+            raise ConfigError(
+                f"{prefix}.takeoff_altitude",
+                f"must be in (0, max_altitude={self.max_altitude}], got {self.takeoff_altitude}",
+            )
+        if self.touchdown_altitude >= self.airborne_altitude:
+            raise ConfigError(f"{prefix}.touchdown_altitude", "must be below airborne_altitude")
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    """Stale-sensor behaviour of the core (the service adds link-level failsafes)."""
+
+    mocap_timeout: float = 0.3
+    attitude_timeout: float = 0.2
+    blind_descent_rate: float = 0.4
+    blind_descent_accel: float = 1.0
+    blind_margin: float = 1.5
+
+    def validate(self, prefix: str = "failsafe") -> None:
+        for name in (
+            "mocap_timeout",
+            "attitude_timeout",
+            "blind_descent_rate",
+            "blind_descent_accel",
+            "blind_margin",
+        ):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"{prefix}.{name}", f"must be > 0, got {v}")
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    estimate: RotorEstimate = PAPER_ESTIMATE
+    control: ControlConfig = field(default_factory=ControlConfig)
+    mission: MissionConfig = field(default_factory=MissionConfig)
+    failsafe: FailsafeConfig = field(default_factory=FailsafeConfig)
+
+    def validate(self) -> FlightConfig:
+        self.estimate.validate("estimate")
+        self.control.validate("control")
+        self.mission.validate("mission")
+        self.failsafe.validate("failsafe")
+        return self
+
+
+def flight_config_from_mapping(data: dict[str, Any]) -> FlightConfig:
+    """A validated FlightConfig from a TOML-like mapping (errors name the key)."""
+    return from_mapping(FlightConfig, data).validate()

@@ -1,0 +1,372 @@
+"""The flight core: sensors in, per-motor commands out, one call per control period.
+
+This is everything the companion decides, as pure code over plain data (no sockets, no clocks):
+the in-process simulation (:mod:`sitl.simulate`) and the MAVLink service (``companion run``)
+feed it the same :class:`~companion.measurements.AttitudeSample` and
+:class:`~companion.measurements.PositionSample` values and call :meth:`FlightCore.step` at the
+control rate with the time of the cycle.
+
+Per cycle: estimate beta = [z, phi, theta, psi] and its rate [z_dot, p, q, r] (beta_dot ~ omega
+near hover, Sec. III-A); move the references; the lateral PD (Sec. III-C) gives phi_d, theta_d;
+the adaptive law (eq. 6) gives u; c = sqrt(u).
+
+Modes and failsafes (each tested):
+
+* ``idle`` / ``landed`` -- on the ground, motors stopped (commands 0), nothing adapts.
+* ``takeoff`` -> ``hold`` -- the z reference climbs to the target at ``climb_rate``.
+* ``land`` -- the z reference descends at ``descent_rate``; touchdown -> ``landed``.
+* ``blind_descent`` -- mocap stale in flight: attitude held level on the IMU, the z channel
+  flies an open-loop descent profile through the learned A_hat (accelerate to
+  ``blind_descent_rate``, then constant rate) and stops the motors once the dead-reckoned
+  altitude is below ground plus a margin.  Adaptation is frozen.  Mocap back -> ``land``.
+* attitude stale -- :meth:`FlightCore.step` returns ``stream=False``: the caller must stop the
+  setpoint stream so that the autopilot's own offboard-loss failsafe takes over.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from companion.adaptive import AdaptiveController, ControlOutput
+from companion.config import FlightConfig
+from companion.constants import G
+from companion.dynamic_matrix import nominal_matrix
+from companion.estimator import PositionFilter, YawIntegrator
+from companion.frames import wrap_pi
+from companion.lateral import LateralTarget, attitude_setpoint
+from companion.measurements import AttitudeSample, PositionSample
+from companion.trajectory import ReferenceAxis
+
+MAX_RATE = 50.0  # rad/s: anything faster is not a real attitude sample
+
+
+class Mode(StrEnum):
+    IDLE = "idle"
+    TAKEOFF = "takeoff"
+    HOLD = "hold"
+    LAND = "land"
+    BLIND_DESCENT = "blind_descent"
+    LANDED = "landed"
+
+
+FLYING = (Mode.TAKEOFF, Mode.HOLD, Mode.LAND, Mode.BLIND_DESCENT)
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    t: float
+    kind: str
+    detail: str
+
+
+@dataclass(slots=True)
+class CycleOutput:
+    """What one control cycle decided, and the state it decided it from (for logs)."""
+
+    t: float
+    mode: Mode
+    stream: bool  # False: stop the setpoint stream (attitude stale)
+    c: tuple[float, ...]
+    u: tuple[float, ...]
+    beta: tuple[float, float, float, float]
+    beta_d: tuple[float, float, float, float]
+    e: tuple[float, float, float, float]
+    e_dot: tuple[float, float, float, float]
+    s: tuple[float, float, float, float]
+    v_prime: float
+    adapting: bool
+    saturated: bool
+    position: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    position_d: tuple[float, float, float]
+
+
+ZERO4 = (0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass
+class FlightCore:
+    config: FlightConfig = field(default_factory=FlightConfig)
+
+    def __post_init__(self) -> None:
+        cfg = self.config.validate()
+        self.a0 = nominal_matrix(cfg.estimate)
+        self.n = self.a0.shape[1]
+        self.dt = 1.0 / cfg.control.rate_hz
+        self.controller = AdaptiveController(
+            self.a0, cfg.control.gains, cfg.control.robustness, cfg.control.rate_hz
+        )
+        self.adaptation_enabled = cfg.control.adapt_from_start
+        self.positions = PositionFilter()
+        self.yaw = YawIntegrator()
+        m = cfg.mission
+        self._ref = [
+            ReferenceAxis(m.reference_omega, m.horizontal_speed, m.reference_accel),
+            ReferenceAxis(m.reference_omega, m.horizontal_speed, m.reference_accel),
+            ReferenceAxis(m.reference_omega, m.climb_rate, m.reference_accel),
+        ]
+        self.target = [m.x, m.y, m.takeoff_altitude]
+        self.psi_target = 0.0
+        self.mode = Mode.IDLE
+        self.attitude: AttitudeSample | None = None
+        self.rejected_attitude = 0
+        self.events: list[Event] = []
+        self._attitude_stale = True
+        self._blind: dict[str, float] = {}
+        self._touchdown_since: float | None = None
+        self._thrust_accel = G
+
+    # -- inputs ------------------------------------------------------------------------------
+    def on_attitude(self, sample: AttitudeSample) -> bool:
+        """Accept one attitude sample; a non-finite, absurd or out-of-order one is counted."""
+        values = (sample.t, sample.phi, sample.theta, sample.psi, sample.p, sample.q, sample.r)
+        ok = all(math.isfinite(v) for v in values)
+        ok = ok and abs(sample.phi) <= math.pi and abs(sample.theta) <= math.pi / 2
+        ok = ok and max(abs(sample.p), abs(sample.q), abs(sample.r)) <= MAX_RATE
+        ok = ok and (self.attitude is None or sample.t > self.attitude.t)
+        if not ok:
+            self.rejected_attitude += 1
+            return False
+        self.attitude = sample
+        self.yaw.update(sample)
+        return True
+
+    def on_position(self, sample: PositionSample) -> bool:
+        """Accept one mocap sample (see :class:`PositionFilter` for what is rejected)."""
+        return self.positions.update(sample)
+
+    # -- commands ----------------------------------------------------------------------------
+    def _event(self, t: float, kind: str, detail: str) -> None:
+        self.events.append(Event(t, kind, detail))
+
+    def _set_mode(self, t: float, mode: Mode, why: str) -> None:
+        if mode is not self.mode:
+            self._event(t, "mode", f"{self.mode.value} -> {mode.value}: {why}")
+            self.mode = mode
+
+    def sensors_ok(self, t: float) -> bool:
+        fs = self.config.failsafe
+        att_ok = self.attitude is not None and t - self.attitude.t <= fs.attitude_timeout
+        return att_ok and self.positions.age(t) <= fs.mocap_timeout
+
+    def takeoff(self, t: float, altitude: float | None = None) -> bool:
+        """Climb to ``altitude`` (default: the mission's); refused without fresh sensors."""
+        if self.mode not in (Mode.IDLE, Mode.LANDED) or not self.sensors_ok(t):
+            self._event(t, "refused", f"takeoff refused in mode {self.mode.value}")
+            return False
+        (x, y, z), _ = self.positions.predict(t)
+        for axis, p in zip(self._ref, (x, y, z), strict=True):
+            axis.reset(p)
+        self.target = [x, y, self.config.mission.takeoff_altitude if altitude is None else altitude]
+        self.yaw.reset(0.0)
+        self.psi_target = (
+            0.0 if self.config.control.yaw_source == "integrated" else self.attitude.psi
+        )
+        self._set_mode(t, Mode.TAKEOFF, f"to z = {self.target[2]:.2f} m")
+        return True
+
+    def land(self, t: float) -> None:
+        if self.mode in (Mode.TAKEOFF, Mode.HOLD):
+            self.target[2] = 0.0
+            self._set_mode(t, Mode.LAND, "land commanded")
+
+    def stop_motors(self, t: float, why: str = "disarm commanded") -> None:
+        """Motors to zero at once, whatever the mode (disarm / kill)."""
+        self._set_mode(t, Mode.IDLE, why)
+
+    def set_target(self, t: float, x: float, y: float, z: float) -> bool:
+        """A new hover point; refused (with an event) outside the arena's height limit."""
+        vals = (x, y, z)
+        if not all(math.isfinite(v) for v in vals) or not (
+            0.0 < z <= self.config.mission.max_altitude
+        ):
+            self._event(
+                t, "refused", f"set-point {vals} outside (0, {self.config.mission.max_altitude}] m"
+            )
+            return False
+        self.target = [float(x), float(y), float(z)]
+        self._event(t, "setpoint", f"x={x:.2f} y={y:.2f} z={z:.2f}")
+        return True
+
+    def set_adaptation(self, t: float, on: bool) -> None:
+        if on != self.adaptation_enabled:
+            self.adaptation_enabled = on
+            self._event(t, "adaptation", "enabled" if on else "disabled")
+
+    def reset_adaptation(self, t: float, a_hat: np.ndarray | None = None) -> None:
+        self.controller.reset(a_hat)
+        self._event(t, "adaptation", "reset to nominal" if a_hat is None else "loaded estimate")
+
+    # -- the cycle -----------------------------------------------------------------------------
+    def step(self, t: float) -> CycleOutput:
+        cfg = self.config
+        att = self.attitude
+        if att is None or t - att.t > cfg.failsafe.attitude_timeout:
+            if not self._attitude_stale:
+                self._event(t, "failsafe", "attitude stale: setpoint stream stopped")
+                self._attitude_stale = True
+            return self._no_output(t)
+        if self._attitude_stale:
+            self._attitude_stale = False
+            self._event(t, "health", "attitude fresh")
+        pos, vel = self.positions.predict(t)
+        mocap_ok = self.positions.age(t) <= cfg.failsafe.mocap_timeout
+        if self.mode in (Mode.TAKEOFF, Mode.HOLD, Mode.LAND) and not mocap_ok:
+            self._enter_blind_descent(t, pos, vel)
+        elif self.mode is Mode.BLIND_DESCENT and mocap_ok:
+            self.target[2] = 0.0
+            self._set_mode(t, Mode.LAND, "mocap restored")
+        psi = self.yaw.psi if cfg.control.yaw_source == "integrated" else att.psi
+        beta = (pos[2], att.phi, att.theta, psi)
+        if self.mode in (Mode.IDLE, Mode.LANDED):
+            return self._idle_output(t, beta, pos, vel)
+        if self.mode is Mode.BLIND_DESCENT:
+            return self._blind_cycle(t, beta, pos, vel, att)
+        return self._tracking_cycle(t, beta, pos, vel, att)
+
+    def _tracking_cycle(self, t, beta, pos, vel, att) -> CycleOutput:
+        cfg, m = self.config, self.config.mission
+        zref = self._ref[2]
+        zref.v_max = m.climb_rate if self.target[2] >= zref.p else m.descent_rate
+        refs = [
+            axis.step(target, self.dt) for axis, target in zip(self._ref, self.target, strict=True)
+        ]
+        (xd, vxd, axd), (yd, vyd, ayd), (zd, vzd, azd) = refs
+        airborne = pos[2] > m.airborne_altitude
+        if airborne:
+            lat_target = LateralTarget(xd, yd, vxd, vyd, axd, ayd)
+            phi_d, theta_d = attitude_setpoint(
+                cfg.control.lateral,
+                lat_target,
+                pos[0],
+                pos[1],
+                vel[0],
+                vel[1],
+                beta[3],
+                self._thrust_accel,
+            )
+        else:
+            phi_d = theta_d = 0.0
+        beta_d = (zd, phi_d, theta_d, self.psi_target)
+        e = (beta[0] - zd, beta[1] - phi_d, beta[2] - theta_d, wrap_pi(beta[3] - self.psi_target))
+        e_dot = (vel[2] - vzd, att.p, att.q, att.r)
+        adapt = self.adaptation_enabled and airborne
+        out = self._control(e, e_dot, (azd, 0.0, 0.0, 0.0), att, adapt)
+        self._advance_modes(t, pos, zd)
+        return self._output(t, beta, beta_d, e, e_dot, out, adapt, pos, vel, (xd, yd, zd))
+
+    def _advance_modes(self, t: float, pos, zd: float) -> None:
+        m = self.config.mission
+        if self.mode is Mode.TAKEOFF and abs(zd - self.target[2]) < 0.01:
+            self._set_mode(t, Mode.HOLD, f"reached z = {self.target[2]:.2f} m")
+        if self.mode is Mode.LAND:
+            if pos[2] < m.touchdown_altitude and zd < m.touchdown_altitude:
+                if self._touchdown_since is None:
+                    self._touchdown_since = t
+                elif t - self._touchdown_since > 0.5:
+                    self._set_mode(t, Mode.LANDED, "touchdown")
+            else:
+                self._touchdown_since = None
+
+    def _enter_blind_descent(self, t: float, pos, vel) -> None:
+        self._blind = {"z": pos[2], "v": min(vel[2], 0.0), "t": t}
+        self._set_mode(t, Mode.BLIND_DESCENT, "mocap stale: level attitude, controlled descent")
+        self._event(t, "failsafe", "mocap stale")
+
+    def _blind_cycle(self, t, beta, pos, vel, att) -> CycleOutput:
+        fs = self.config.failsafe
+        b = self._blind
+        v_old = b["v"]
+        v_new = max(v_old - fs.blind_descent_accel * self.dt, -fs.blind_descent_rate)
+        accel = (v_new - v_old) / self.dt
+        b["v"] = v_new
+        b["z"] += 0.5 * (v_old + v_new) * self.dt
+        if b["z"] < 0.0:
+            b.setdefault("ground_t", t)
+            if t - b["ground_t"] > fs.blind_margin:
+                self._set_mode(t, Mode.LANDED, "blind descent complete (dead-reckoned)")
+                return self._idle_output(t, beta, pos, vel)
+        beta_d = (beta[0], 0.0, 0.0, self.psi_target)
+        e = (0.0, beta[1], beta[2], wrap_pi(beta[3] - self.psi_target))
+        e_dot = (0.0, att.p, att.q, att.r)
+        out = self._control(e, e_dot, (accel, 0.0, 0.0, 0.0), att, False)
+        return self._output(
+            t, beta, beta_d, e, e_dot, out, False, pos, vel, (pos[0], pos[1], b["z"])
+        )
+
+    def _control(self, e, e_dot, beta_dd_d, att: AttitudeSample, adapt: bool) -> ControlOutput:
+        ctl = self.controller
+        ctl.adapting = adapt
+        tilt = math.cos(att.phi) * math.cos(att.theta)
+        out = ctl.update(e, e_dot, beta_dd_d, tilt)
+        self._thrust_accel = out.v[0]
+        return out
+
+    def _output(
+        self, t, beta, beta_d, e, e_dot, out: ControlOutput, adapt, pos, vel, pos_d
+    ) -> CycleOutput:
+        return CycleOutput(
+            t=t,
+            mode=self.mode,
+            stream=True,
+            c=out.c,
+            u=tuple(out.u.tolist()),
+            beta=beta,
+            beta_d=beta_d,
+            e=e,
+            e_dot=e_dot,
+            s=out.s,
+            v_prime=out.v_prime,
+            adapting=adapt,
+            saturated=out.saturated,
+            position=pos,
+            velocity=vel,
+            position_d=pos_d,
+        )
+
+    def _idle_output(self, t, beta, pos, vel) -> CycleOutput:
+        zeros = (0.0,) * self.n
+        return CycleOutput(
+            t=t,
+            mode=self.mode,
+            stream=True,
+            c=zeros,
+            u=zeros,
+            beta=beta,
+            beta_d=beta,
+            e=ZERO4,
+            e_dot=ZERO4,
+            s=ZERO4,
+            v_prime=0.0,
+            adapting=False,
+            saturated=False,
+            position=pos,
+            velocity=vel,
+            position_d=pos,
+        )
+
+    def _no_output(self, t: float) -> CycleOutput:
+        zeros = (0.0,) * self.n
+        z3 = (0.0, 0.0, 0.0)
+        return CycleOutput(
+            t=t,
+            mode=self.mode,
+            stream=False,
+            c=zeros,
+            u=zeros,
+            beta=ZERO4,
+            beta_d=ZERO4,
+            e=ZERO4,
+            e_dot=ZERO4,
+            s=ZERO4,
+            v_prime=0.0,
+            adapting=False,
+            saturated=False,
+            position=z3,
+            velocity=z3,
+            position_d=z3,
+        )

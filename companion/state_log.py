@@ -1,0 +1,137 @@
+"""The per-cycle controller state log: JSON Lines, one object per line.
+
+Line 1 is a header ``{"schema": "adaptive-flight/state-log", "version": 1, ...}`` with the
+rotor count, control rate and A_hat_0; every other line is either a cycle record (key ``"t"``
+and the fields of :class:`~companion.flight.CycleOutput`, plus ``a_hat`` row-major) or an event
+(key ``"event"``).  JSON Lines because a non-Python tool reads it line by line, and because a
+log cut off mid-write (power loss, SIGKILL) loses at most its last line: :func:`read_state_log`
+skips a truncated or corrupt line and counts it instead of failing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+SCHEMA = "adaptive-flight/state-log"
+VERSION = 1
+
+
+def _clean(x: Any) -> Any:
+    """JSON has no NaN: non-finite floats become null."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    return x
+
+
+def cycle_record(out: Any, a_hat: np.ndarray | None = None, extra: dict | None = None) -> dict:
+    """A JSON-ready dict from a :class:`~companion.flight.CycleOutput`."""
+    rec = {
+        "t": out.t,
+        "mode": str(out.mode),
+        "stream": out.stream,
+        "beta": list(out.beta),
+        "beta_d": list(out.beta_d),
+        "e": list(out.e),
+        "e_dot": list(out.e_dot),
+        "s": list(out.s),
+        "u": list(out.u),
+        "c": list(out.c),
+        "v_prime": out.v_prime,
+        "adapting": out.adapting,
+        "saturated": out.saturated,
+        "position": list(out.position),
+        "velocity": list(out.velocity),
+        "position_d": list(out.position_d),
+    }
+    if a_hat is not None:
+        rec["a_hat"] = a_hat.ravel().tolist()
+    if extra:
+        rec.update(extra)
+    return rec
+
+
+class StateLogWriter:
+    """Appends records to a JSON Lines file, flushing every ``flush_every`` lines."""
+
+    def __init__(self, path: str | Path, header: dict, flush_every: int = 50) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh: IO[str] = self.path.open("w", encoding="utf-8")
+        self._pending = 0
+        self.flush_every = flush_every
+        self._write({"schema": SCHEMA, "version": VERSION, **header})
+        self._fh.flush()
+
+    def _write(self, obj: dict) -> None:
+        self._fh.write(json.dumps(_clean_dict(obj), separators=(",", ":")) + "\n")
+        self._pending += 1
+        if self._pending >= self.flush_every:
+            self._fh.flush()
+            self._pending = 0
+
+    def record(self, rec: dict) -> None:
+        self._write(rec)
+
+    def event(self, t: float, kind: str, detail: str) -> None:
+        self._write({"event": kind, "t": t, "detail": detail})
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+            self._fh.close()
+
+
+def _clean_dict(obj: dict) -> dict:
+    return {k: _clean(v) for k, v in obj.items()}
+
+
+@dataclass
+class StateLog:
+    """A parsed state log: header, cycle records, events and how many lines were unreadable."""
+
+    header: dict
+    records: list[dict] = field(default_factory=list)
+    events: list[dict] = field(default_factory=list)
+    bad_lines: int = 0
+
+
+def parse_state_lines(lines: Iterable[str]) -> StateLog:
+    log = StateLog(header={})
+    for i, line in enumerate(lines):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError:
+            log.bad_lines += 1
+            continue
+        if not isinstance(obj, dict):
+            log.bad_lines += 1
+        elif i == 0 and obj.get("schema") == SCHEMA:
+            log.header = obj
+        elif "event" in obj:
+            log.events.append(obj)
+        elif isinstance(obj.get("t"), int | float):
+            log.records.append(obj)
+        else:
+            log.bad_lines += 1
+    return log
+
+
+def read_state_log(path: str | Path) -> StateLog:
+    """Read a state log; truncated or corrupt lines are skipped and counted in ``bad_lines``."""
+    with Path(path).open(encoding="utf-8", errors="replace") as fh:
+        log = parse_state_lines(fh)
+    if log.header.get("schema") != SCHEMA:
+        raise ValueError(f"{path}: not a state log (missing '{SCHEMA}' header)")
+    return log

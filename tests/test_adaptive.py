@@ -1,0 +1,174 @@
+"""The adaptive law (eq. 6) and each robustness part, on the pure controller."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.adaptive import AdaptiveController, AdaptiveGains, Leakage, Robustness
+from companion.config import PAPER_ESTIMATE
+from companion.constants import G
+from companion.dynamic_matrix import RotorEstimate, nominal_matrix
+from companion.errors import ConfigError
+
+A0 = nominal_matrix(PAPER_ESTIMATE)
+
+
+def hexa_estimate() -> RotorEstimate:
+    angles = [math.radians(30 + 60 * i) for i in range(6)]
+    pos = tuple((0.25 * math.cos(a), 0.25 * math.sin(a)) for a in angles)
+    spins = tuple("cw" if i % 2 else "ccw" for i in range(6))
+    return RotorEstimate(pos, spins, 2.0, 2.0, 1.25e-5, 2e-7, 820.0)
+
+
+def test_quad_command_is_the_inverse():
+    ctl = AdaptiveController(A0)
+    out = ctl.update((0.05, 0.01, -0.02, 0.03), (0.1, 0.0, 0.05, -0.1))
+    k = ctl.gains.k
+    e, ed = (0.05, 0.01, -0.02, 0.03), (0.1, 0.0, 0.05, -0.1)
+    v = np.array([-2 * k[i] * ed[i] - k[i] ** 2 * e[i] for i in range(4)]) + np.array([G, 0, 0, 0])
+    assert not out.saturated
+    assert np.allclose(out.u, np.linalg.solve(A0, v))
+    assert np.allclose(out.s, [ed[i] + k[i] * e[i] for i in range(4)])
+    assert math.isclose(out.v_prime, 0.5 * sum(x * x for x in out.s))
+    assert np.allclose(np.square(out.c), out.u)
+
+
+def test_hexa_command_is_the_minimum_norm_right_inverse():
+    a0 = nominal_matrix(hexa_estimate())
+    ctl = AdaptiveController(a0)
+    out = ctl.update((0.0, 0.02, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    assert np.allclose(a0 @ out.u, out.v)
+    assert np.allclose(out.u, np.linalg.pinv(a0) @ np.array(out.v))
+
+
+def test_update_is_lambda_s_u_transposed_dt():
+    ctl = AdaptiveController(A0, rate_hz=50.0, adapting=True)
+    before = ctl.a_hat.copy()
+    out = ctl.update((-0.1, 0.01, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    lam = np.array(ctl.gains.lam)[:, None]
+    expected = before + 0.02 * lam * np.outer(out.s, out.u)
+    assert out.adapted
+    assert np.allclose(ctl.a_hat, expected)
+    # altitude below the set-point (s_z < 0) lowers the thrust row: the law learns a weaker k
+    assert np.all(ctl.a_hat[0] < before[0])
+
+
+def test_no_update_when_adaptation_off():
+    ctl = AdaptiveController(A0)
+    ctl.update((-0.3, 0.1, 0.1, 0.1), (0.1, 0.1, 0.1, 0.1))
+    assert np.array_equal(ctl.a_hat, A0)
+    ctl.set_adapting(True)
+    ctl.update((-0.3, 0.1, 0.1, 0.1), (0.1, 0.1, 0.1, 0.1))
+    assert not np.array_equal(ctl.a_hat, A0)
+    ctl.reset()
+    assert np.array_equal(ctl.a_hat, A0)
+
+
+def test_dead_zone_skips_small_errors():
+    ctl = AdaptiveController(A0, robust=Robustness(dead_zone=1e-3), adapting=True)
+    ctl.update((0.001, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    assert np.array_equal(ctl.a_hat, A0) and ctl.stats.skipped_dead_zone == 1
+    ctl.update((0.1, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    assert not np.array_equal(ctl.a_hat, A0)
+
+
+@pytest.mark.parametrize("leak", [Leakage.SIGMA, Leakage.E_MOD])
+def test_leakage_pulls_toward_nominal(leak):
+    sigma = 0.5 if leak is Leakage.SIGMA else 50.0  # e-modification scales sigma by |s|
+    ctl = AdaptiveController(A0, robust=Robustness(leakage=leak, sigma=sigma), adapting=True)
+    ctl.reset(A0 * 1.2)
+    dist0 = np.linalg.norm(ctl.a_hat - A0)
+    for _ in range(50):
+        ctl.update((0.0, 0.0, 0.0, 0.01), (0.0, 0.0, 0.0, 0.0))
+    assert np.linalg.norm(ctl.a_hat - A0) < dist0 * 0.95
+
+
+def test_projection_keeps_signs_and_box():
+    robust = Robustness(projection_ratio=(0.5, 2.0))
+    ctl = AdaptiveController(A0, robust=robust, adapting=True)
+    rng = np.random.default_rng(3)
+    for _ in range(3000):
+        e = tuple(rng.normal(0, 0.5, 4))
+        ctl.update(e, tuple(rng.normal(0, 2.0, 4)))
+    ratio = ctl.a_hat / A0
+    assert np.all(ratio >= 0.5 - 1e-12) and np.all(ratio <= 2.0 + 1e-12)
+    assert np.all(np.sign(ctl.a_hat) == np.sign(A0))
+    assert ctl.stats.projected > 0
+
+
+def test_conditioning_guard_refuses_a_near_singular_estimate():
+    ctl = AdaptiveController(A0, robust=Robustness(projection=False, max_condition=20.0))
+    # an estimate whose roll row almost equals the pitch row: nearly singular
+    bad = A0.copy()
+    bad[1] = A0[2] * 1.0001
+    with pytest.raises(ConfigError, match="a_hat"):
+        ctl.reset(bad)
+    assert ctl.condition() == pytest.approx(1.0)
+    # drive the update hard toward singularity: every refused step leaves a usable inverse
+    ctl.set_adapting(True)
+    for _ in range(2000):
+        ctl.update((0.0, 5.0, -5.0, 0.0), (0.0, 30.0, -30.0, 0.0))
+        assert ctl.condition() <= 20.0
+    assert ctl.stats.rejected_ill_conditioned > 0
+
+
+def test_saturated_command_is_limited_and_update_uses_applied():
+    robust = Robustness(c_min=0.1, c_max=0.9)
+    ctl = AdaptiveController(A0, robust=robust, adapting=True)
+    before = ctl.a_hat.copy()
+    out = ctl.update((-5.0, 1.0, 0.0, 0.0), (-3.0, 5.0, 0.0, 0.0))
+    assert out.saturated
+    assert min(out.c) >= 0.1 - 1e-12 and max(out.c) <= 0.9 + 1e-12
+    lam = np.array(ctl.gains.lam)[:, None]
+    assert np.allclose(ctl.a_hat, np.clip(before + 0.02 * lam * np.outer(out.s, out.u), ctl._lo, ctl._hi))
+
+
+def test_tilt_compensation_scales_thrust_only_when_on():
+    plain = AdaptiveController(A0).update((0, 0, 0, 0), (0, 0, 0, 0), tilt_cos=0.9)
+    comp = AdaptiveController(A0, robust=Robustness(tilt_compensation=True)).update(
+        (0, 0, 0, 0), (0, 0, 0, 0), tilt_cos=0.9
+    )
+    assert plain.v[0] == pytest.approx(G)
+    assert comp.v[0] == pytest.approx(G / 0.9)
+
+
+def test_non_finite_error_is_refused():
+    ctl = AdaptiveController(A0)
+    with pytest.raises(ValueError, match="non-finite"):
+        ctl.update((math.nan, 0, 0, 0), (0, 0, 0, 0))
+
+
+def test_bad_gains_and_matrices_are_refused():
+    with pytest.raises(ConfigError, match=r"gains\.k\[1\]"):
+        AdaptiveController(A0, gains=AdaptiveGains(k=(1.0, -1.0, 1.0, 1.0)))
+    with pytest.raises(ConfigError, match="a0"):
+        AdaptiveController(np.ones((4, 4)))
+    with pytest.raises(ConfigError, match="a0"):
+        AdaptiveController(np.full((4, 4), np.nan))
+    with pytest.raises(ConfigError, match="c_min"):
+        AdaptiveController(A0, robust=Robustness(c_min=0.9, c_max=0.5))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(st.floats(-1e3, 1e3), min_size=4, max_size=4),
+    st.lists(st.floats(-1e3, 1e3), min_size=4, max_size=4),
+    st.floats(0.05, 20.0),
+    st.integers(0, 2**31 - 1),
+)
+def test_poor_estimate_and_extreme_errors_stay_finite_and_limited(e, e_dot, scale, seed):
+    """A deliberately poor A_hat_0 and any error: no NaN, commands within limits, cond bounded."""
+    rng = np.random.default_rng(seed)
+    poor = A0 * scale * rng.uniform(0.3, 3.0, A0.shape)
+    try:
+        ctl = AdaptiveController(poor, robust=Robustness(c_min=0.05, c_max=0.95), adapting=True)
+    except ConfigError:
+        return  # a singular nominal matrix is refused at start, which is also correct
+    for _ in range(5):
+        out = ctl.update(tuple(e), tuple(e_dot))
+        assert all(math.isfinite(c) and 0.05 - 1e-12 <= c <= 0.95 + 1e-12 for c in out.c)
+        assert np.all(np.isfinite(ctl.a_hat))
+        assert ctl.condition() < 50.0
