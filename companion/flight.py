@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Protocol
 
 import numpy as np
 
@@ -88,18 +89,43 @@ class CycleOutput:
 ZERO4 = (0.0, 0.0, 0.0, 0.0)
 
 
+class AttitudeAltitudeController(Protocol):
+    """What the core needs from the inner controller (eq. 6 here; baselines in the campaign).
+
+    ``update`` maps the tracking error of beta = [z, phi, theta, psi], its rate and the desired
+    acceleration to the applied per-motor command; ``a_hat`` is the current model estimate
+    (logged; a baseline returns its fixed model).
+    """
+
+    a_hat: np.ndarray
+    adapting: bool
+
+    def update(self, e, e_dot, beta_dd_d=..., tilt_cos: float = 1.0) -> ControlOutput: ...
+
+    def reset(self, a_hat: np.ndarray | None = None) -> None: ...
+
+
 @dataclass
 class FlightCore:
+    """The companion's decisions, one :meth:`step` per control period.
+
+    ``a0`` overrides the nominal matrix of eq. (4) (e.g. the true A for an oracle, or a learned
+    estimate); ``controller`` replaces the adaptive law altogether (baselines).
+    """
+
     config: FlightConfig = field(default_factory=FlightConfig)
+    a0: np.ndarray | None = None
+    controller: AttitudeAltitudeController | None = None
 
     def __post_init__(self) -> None:
         cfg = self.config.validate()
-        self.a0 = nominal_matrix(cfg.estimate)
+        self.a0 = nominal_matrix(cfg.estimate) if self.a0 is None else np.asarray(self.a0, float)
         self.n = self.a0.shape[1]
         self.dt = 1.0 / cfg.control.rate_hz
-        self.controller = AdaptiveController(
-            self.a0, cfg.control.gains, cfg.control.robustness, cfg.control.rate_hz
-        )
+        if self.controller is None:
+            self.controller = AdaptiveController(
+                self.a0, cfg.control.gains, cfg.control.robustness, cfg.control.rate_hz
+            )
         self.adaptation_enabled = cfg.control.adapt_from_start
         self.positions = PositionFilter()
         self.yaw = YawIntegrator()

@@ -67,12 +67,15 @@ def fly(
     physics_hz: float = 1000.0,
     record_every: int = 1,
     on_cycle: Callable[[float, FlightCore, Multirotor], None] | None = None,
+    core: FlightCore | None = None,
 ) -> SimResult:
     """Fly ``scenario`` with the flight core configured by ``config`` (default: the vehicle's
-    own crude estimate with default gains) on ``vehicle``; returns the per-cycle records."""
-    if config is None:
-        config = FlightConfig(estimate=vehicle.estimate)
-    core = FlightCore(config)
+    own crude estimate with default gains) on ``vehicle``; returns the per-cycle records.
+
+    Pass ``core`` to fly a prepared flight core instead (an oracle with the true A, a baseline
+    controller); ``config`` is then ignored."""
+    if core is None:
+        core = FlightCore(config or FlightConfig(estimate=vehicle.estimate))
     plant = Multirotor(vehicle, rate_hz=physics_hz)
     sense = Sensors(sensors or SensorConfig(), seed=seed)
     dt = core.dt

@@ -1,0 +1,500 @@
+"""The 6-DoF rigid-body multirotor plant (the truth the controller never sees).
+
+Frames are the paper's (DESIGN.md): world x north, y west, z up, gravity along -z; body x
+forward, y left, z up (FLU); the attitude quaternion (w, x, y, z) rotates body to world.  The
+state is the true CM position p and velocity v (world), q, the body rates w (FLU) and the rotor
+speeds Omega_i (rad/s).
+
+Forces and torques (eqs. 1-2 with per-rotor coefficients, about the true CM):
+
+* thrust ``k_i Omega_i^2`` along body z at ``r_i = rotor_position_i - cm_offset``, giving the
+  torque ``r_i x (0, 0, T_i) = (k_i r_iy, -k_i r_ix, 0) Omega_i^2``;
+* drag torque ``(-1)^c_i b_i Omega_i^2`` about body z (+1 for a CW rotor, ``spin_sign``);
+* gravity ``-m G`` along world z, linear drag ``-linear_drag * v`` (world), angular drag
+  ``-angular_drag * w``;
+* Euler's equation with the full inertia tensor, ``I w_dot = tau - w x I w`` (Sec. II-C).
+
+Motors follow a first-order lag toward ``omega_max * c`` (c clipped to [0, 1]).  Because c is
+piecewise constant, ``Omega_i(t) = T_i + (Omega_i(0) - T_i) e^(-t/tau)`` is integrated exactly,
+and the body wrench, being linear in Omega^2, is ``W0 + W1 e + W2 e^2`` in ``e = e^(-t/tau)``: it
+is formed once per :meth:`Multirotor.step` call and evaluated at every RK4 stage time, so the
+rotor count does not enter the inner loop.  The rigid body is integrated with fixed-step RK4 in
+plain Python floats (numpy's per-call overhead would dominate at 13 states).
+
+Ground contact at z = 0 (the CM's height when resting on the landing gear): the vehicle starts
+there, level, motors stopped; while the upward thrust does not exceed the weight it stays put
+(v = 0, w = 0, level, yaw kept); an arrival below z = 0 is a touchdown, recorded with its speed,
+and marks :attr:`Multirotor.crashed` when faster than ``crash_speed`` or tilted beyond
+``crash_tilt``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from companion.constants import G
+from companion.dynamic_matrix import spin_sign
+from sitl.vehicle import VehicleParams
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+MIN_PHYSICS_RATE_HZ = 500.0
+
+
+@dataclass(frozen=True, slots=True)
+class PlantState:
+    """A snapshot of the plant: time (s), CM position and velocity (world), attitude, rates."""
+
+    t: float
+    position: Vec3
+    velocity: Vec3
+    quaternion: Quat
+    rates: Vec3
+    motor_speeds: tuple[float, ...]
+    on_ground: bool
+
+
+def quat_from_euler(phi: float, theta: float, psi: float) -> Quat:
+    """ZYX Euler angles (R = Rz(psi) Ry(theta) Rx(phi)) to a body -> world quaternion."""
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def euler_from_quat(q: Sequence[float]) -> Vec3:
+    """A body -> world quaternion to ZYX Euler (phi, theta, psi), the paper's angles."""
+    w, x, y, z = q
+    phi = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    s = 2.0 * (w * y - z * x)
+    theta = math.asin(1.0 if s > 1.0 else -1.0 if s < -1.0 else s)
+    psi = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return (phi, theta, psi)
+
+
+def rotate(q: Sequence[float], v: Sequence[float]) -> Vec3:
+    """R(q) v: a body vector expressed in the world frame."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    return (
+        (1 - 2 * (y * y + z * z)) * vx + 2 * (x * y - w * z) * vy + 2 * (x * z + w * y) * vz,
+        2 * (x * y + w * z) * vx + (1 - 2 * (x * x + z * z)) * vy + 2 * (y * z - w * x) * vz,
+        2 * (x * z - w * y) * vx + 2 * (y * z + w * x) * vy + (1 - 2 * (x * x + y * y)) * vz,
+    )
+
+
+class Multirotor:
+    """The plant: ``step(c, duration)`` advances the true state under per-motor commands c."""
+
+    def __init__(
+        self,
+        params: VehicleParams,
+        rate_hz: float = 1000.0,
+        *,
+        crash_speed: float = 2.0,
+        crash_tilt: float = math.radians(60.0),
+    ) -> None:
+        params.validate()
+        if not math.isfinite(rate_hz) or rate_hz < MIN_PHYSICS_RATE_HZ:
+            raise ValueError(f"physics rate must be >= {MIN_PHYSICS_RATE_HZ} Hz, got {rate_hz}")
+        self.params = params
+        self.rate_hz = float(rate_hz)
+        self.dt = 1.0 / self.rate_hz
+        self.crash_speed = float(crash_speed)
+        self.crash_cos_tilt = math.cos(crash_tilt)
+        n = params.n_rotors
+        self.n_rotors = n
+
+        m = params.mass
+        self._m = m
+        self._inv_m = 1.0 / m
+        self._weight = m * G
+        self._lin = params.linear_drag / m
+        self._ang = params.angular_drag
+        inertia = params.inertia_matrix()
+        self._I = tuple(float(x) for x in inertia.ravel())
+        from numpy.linalg import inv
+
+        self._Iinv = tuple(float(x) for x in inv(inertia).ravel())
+
+        r = params.positions_from_cm()
+        self._kf = tuple(float(k) for k in params.k)
+        self._kx = tuple(float(k * ri[1]) for k, ri in zip(params.k, r, strict=True))
+        self._ky = tuple(float(-k * ri[0]) for k, ri in zip(params.k, r, strict=True))
+        self._kb = tuple(
+            spin_sign(s) * float(b) for s, b in zip(params.spins, params.b, strict=True)
+        )
+        self._omega_max = float(params.omega_max)
+        tau = float(params.motor_tau)
+        self._tau = tau
+        self._e_half = math.exp(-0.5 * self.dt / tau) if tau > 0 else 0.0
+        self._e_full = self._e_half * self._e_half
+
+        self._deriv = self._make_deriv()
+        self.reset()
+
+    # ---------------------------------------------------------------------------------------
+    # state
+
+    def reset(self, yaw: float = 0.0, x: float = 0.0, y: float = 0.0) -> None:
+        """On the ground at (x, y, 0), level with heading ``yaw``, motors stopped, t = 0."""
+        self._t0 = 0.0
+        self._steps = 0
+        self._p = [float(x), float(y), 0.0]
+        self._v = [0.0, 0.0, 0.0]
+        self._q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+        self._w = [0.0, 0.0, 0.0]
+        self._omega = [0.0] * self.n_rotors
+        self._target = [0.0] * self.n_rotors
+        self.on_ground = True
+        self.crashed = False
+        self.touchdowns = 0
+        self.max_touchdown_speed = 0.0
+
+    def set_state(
+        self,
+        *,
+        position: Sequence[float] | None = None,
+        velocity: Sequence[float] | None = None,
+        quaternion: Sequence[float] | None = None,
+        euler: Sequence[float] | None = None,
+        rates: Sequence[float] | None = None,
+        motor_speeds: Sequence[float] | None = None,
+        t: float | None = None,
+    ) -> None:
+        """Overwrite parts of the state (for tests and scenarios, e.g. start hovering in the air).
+
+        ``euler`` (ZYX phi, theta, psi) is an alternative to ``quaternion``; ``motor_speeds`` also
+        sets the motor targets so the rotors stay at that speed until the next :meth:`step`.  The
+        vehicle is airborne afterwards if its CM is above z = 0.
+        """
+        if position is not None:
+            self._p = _finite_list("position", position, 3)
+        if velocity is not None:
+            self._v = _finite_list("velocity", velocity, 3)
+        if euler is not None:
+            self._q = list(quat_from_euler(*_finite_list("euler", euler, 3)))
+        if quaternion is not None:
+            q = _finite_list("quaternion", quaternion, 4)
+            norm = math.sqrt(sum(c * c for c in q))
+            if norm < 1e-9:
+                raise ValueError("quaternion must be non-zero")
+            self._q = [c / norm for c in q]
+        if rates is not None:
+            self._w = _finite_list("rates", rates, 3)
+        if motor_speeds is not None:
+            om = _finite_list("motor_speeds", motor_speeds, self.n_rotors)
+            self._omega = [min(max(o, 0.0), self._omega_max) for o in om]
+            self._target = list(self._omega)
+        if t is not None:
+            self._t0 = float(t)
+            self._steps = 0
+        if self._p[2] < 0.0:
+            raise ValueError("position z must be >= 0 (the ground)")
+        self.on_ground = self._p[2] == 0.0 and all(v == 0.0 for v in self._v)
+
+    def hover(self, z: float = 1.0, x: float = 0.0, y: float = 0.0, yaw: float = 0.0) -> None:
+        """Start in the air at rest, level, rotors at the true hover speeds."""
+        self.set_state(
+            position=(x, y, z),
+            velocity=(0.0, 0.0, 0.0),
+            euler=(0.0, 0.0, yaw),
+            rates=(0.0, 0.0, 0.0),
+            motor_speeds=self.params.hover_omega().tolist(),
+        )
+
+    @property
+    def t(self) -> float:
+        """Simulation time, s (an integer count of physics steps, so it does not drift)."""
+        return self._t0 + self._steps * self.dt
+
+    @property
+    def state(self) -> PlantState:
+        """A frozen snapshot of the current state."""
+        return PlantState(
+            t=self.t,
+            position=(self._p[0], self._p[1], self._p[2]),
+            velocity=(self._v[0], self._v[1], self._v[2]),
+            quaternion=(self._q[0], self._q[1], self._q[2], self._q[3]),
+            rates=(self._w[0], self._w[1], self._w[2]),
+            motor_speeds=tuple(self._omega),
+            on_ground=self.on_ground,
+        )
+
+    @property
+    def position(self) -> Vec3:
+        return (self._p[0], self._p[1], self._p[2])
+
+    @property
+    def velocity(self) -> Vec3:
+        return (self._v[0], self._v[1], self._v[2])
+
+    @property
+    def quaternion(self) -> Quat:
+        return (self._q[0], self._q[1], self._q[2], self._q[3])
+
+    @property
+    def rates(self) -> Vec3:
+        """Body rates (wx, wy, wz), FLU, rad/s."""
+        return (self._w[0], self._w[1], self._w[2])
+
+    @property
+    def motor_speeds(self) -> tuple[float, ...]:
+        return tuple(self._omega)
+
+    def euler(self) -> Vec3:
+        """(phi, theta, psi), ZYX, in the paper's frames."""
+        return euler_from_quat(self._q)
+
+    def frame_position(self) -> Vec3:
+        """World position of the geometric centre (Pixhawk / mocap body origin), not the CM."""
+        ox, oy, oz = self.params.cm_offset
+        dx, dy, dz = rotate(self._q, (-ox, -oy, -oz))
+        return (self._p[0] + dx, self._p[1] + dy, self._p[2] + dz)
+
+    # ---------------------------------------------------------------------------------------
+    # physics
+
+    def _wrench(self, omega: Sequence[float]) -> tuple[float, float, float, float]:
+        f = tx = ty = tz = 0.0
+        for o, kf, kx, ky, kb in zip(omega, self._kf, self._kx, self._ky, self._kb, strict=True):
+            o2 = o * o
+            f += kf * o2
+            tx += kx * o2
+            ty += ky * o2
+            tz += kb * o2
+        return f, tx, ty, tz
+
+    def _make_deriv(self) -> Callable[..., tuple[float, ...]]:
+        """d/dt of (v, q, w) for a body thrust f along z and body torque (tx, ty, tz).
+
+        A closure over the vehicle constants (plain floats): attribute look-ups and numpy calls
+        would cost more than the arithmetic itself.
+        """
+        inv_m = self._inv_m
+        lin = self._lin
+        ang = self._ang
+        g = G
+        i00, i01, i02, i10, i11, i12, i20, i21, i22 = self._I
+        j00, j01, j02, j10, j11, j12, j20, j21, j22 = self._Iinv
+
+        def deriv(
+            vx: float,
+            vy: float,
+            vz: float,
+            qw: float,
+            qx: float,
+            qy: float,
+            qz: float,
+            wx: float,
+            wy: float,
+            wz: float,
+            f: float,
+            tx: float,
+            ty: float,
+            tz: float,
+        ) -> tuple[float, ...]:
+            a = 2.0 * f * inv_m
+            lx = i00 * wx + i01 * wy + i02 * wz
+            ly = i10 * wx + i11 * wy + i12 * wz
+            lz = i20 * wx + i21 * wy + i22 * wz
+            rx = tx - ang * wx - (wy * lz - wz * ly)
+            ry = ty - ang * wy - (wz * lx - wx * lz)
+            rz = tz - ang * wz - (wx * ly - wy * lx)
+            return (
+                a * (qx * qz + qw * qy) - lin * vx,
+                a * (qy * qz - qw * qx) - lin * vy,
+                a * (0.5 - qx * qx - qy * qy) - g - lin * vz,
+                -0.5 * (qx * wx + qy * wy + qz * wz),
+                0.5 * (qw * wx + qy * wz - qz * wy),
+                0.5 * (qw * wy - qx * wz + qz * wx),
+                0.5 * (qw * wz + qx * wy - qy * wx),
+                j00 * rx + j01 * ry + j02 * rz,
+                j10 * rx + j11 * ry + j12 * rz,
+                j20 * rx + j21 * ry + j22 * rz,
+            )
+
+        return deriv
+
+    def accelerations(self, motor_speeds: Sequence[float] | None = None) -> tuple[float, ...]:
+        """[z_dd + g, wx_dot, wy_dot, wz_dot] at the current state for the given rotor speeds.
+
+        The left side of eq. (5), from the full nonlinear model (drag, gyroscopic term and all),
+        ignoring ground contact.  ``motor_speeds`` defaults to the current ones.
+        """
+        om = self._omega if motor_speeds is None else [float(o) for o in motor_speeds]
+        if len(om) != self.n_rotors:
+            raise ValueError(f"need {self.n_rotors} motor speeds, got {len(om)}")
+        v, q, w = self._v, self._q, self._w
+        d = self._deriv(v[0], v[1], v[2], q[0], q[1], q[2], q[3], w[0], w[1], w[2],
+                        *self._wrench(om))  # fmt: skip
+        return (d[2] + G, d[7], d[8], d[9])
+
+    def step(self, c: Sequence[float], duration: float) -> None:
+        """Hold the motor commands ``c`` (each clipped to [0, 1]) for ``duration`` seconds.
+
+        ``duration`` must be a whole number of physics steps (within 1e-6 of a step; float
+        rounding such as 0.02 / 0.001 is absorbed).  Commands must be finite.
+        """
+        n = self.n_rotors
+        if len(c) != n:
+            raise ValueError(f"need {n} motor commands, got {len(c)}")
+        target = []
+        wmax = self._omega_max
+        for ci in c:
+            ci = float(ci)
+            if not math.isfinite(ci):
+                raise ValueError(f"motor commands must be finite, got {list(c)}")
+            target.append(wmax * (0.0 if ci < 0.0 else 1.0 if ci > 1.0 else ci))
+        steps_f = duration * self.rate_hz
+        steps = round(steps_f)
+        if steps < 0 or abs(steps_f - steps) > 1e-6:
+            raise ValueError(
+                f"duration {duration} s is not a whole number of {self.dt:g} s physics steps"
+            )
+        self._target = target
+        if steps == 0:
+            return
+
+        # Motor speeds: Omega_i(e) = T_i + D_i e with e = exp(-t/tau) from the call's start, so
+        # the wrench is W0 + W1 e + W2 e^2 (linear in Omega^2).
+        om0 = self._omega
+        d = [o - t for o, t in zip(om0, target, strict=True)]
+        w0 = self._wrench(target)  # M T^2
+        w1 = self._linear_wrench([2.0 * t * di for t, di in zip(target, d, strict=True)])
+        w2 = self._wrench(d)  # M D^2
+        f0, x0, y0, z0 = w0
+        f1, x1, y1, z1 = w1
+        f2, x2, y2, z2 = w2
+        eh, ef = self._e_half, self._e_full
+        e = 1.0
+
+        p, v, q, w = self._p, self._v, self._q, self._w
+        px, py, pz = p
+        vx, vy, vz = v
+        qw, qx, qy, qz = q
+        wx, wy, wz = w
+        h = self.dt
+        h2 = 0.5 * h
+        h6 = h / 6.0
+        deriv = self._deriv
+        weight = self._weight
+        on_ground = self.on_ground
+
+        for _ in range(steps):
+            # the wrench at the stage times 0, h/2 and h of this substep
+            ea = e
+            em = e * eh
+            ee = e * ef
+            e = ee
+            fc = f0 + (f1 + f2 * ee) * ee
+            lifting = on_ground
+            if on_ground:
+                # Resting on the ground (level, by construction): stay put unless thrust lifts.
+                if fc <= weight:
+                    continue
+                on_ground = False
+            fa = f0 + (f1 + f2 * ea) * ea
+            fb = f0 + (f1 + f2 * em) * em
+            txa = x0 + (x1 + x2 * ea) * ea
+            tya = y0 + (y1 + y2 * ea) * ea
+            tza = z0 + (z1 + z2 * ea) * ea
+            txb = x0 + (x1 + x2 * em) * em
+            tyb = y0 + (y1 + y2 * em) * em
+            tzb = z0 + (z1 + z2 * em) * em
+            txc = x0 + (x1 + x2 * ee) * ee
+            tyc = y0 + (y1 + y2 * ee) * ee
+            tzc = z0 + (z1 + z2 * ee) * ee
+
+            k1 = deriv(vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, fa, txa, tya, tza)
+            v2x = vx + h2 * k1[0]
+            v2y = vy + h2 * k1[1]
+            v2z = vz + h2 * k1[2]
+            k2 = deriv(v2x, v2y, v2z,
+                       qw + h2 * k1[3], qx + h2 * k1[4], qy + h2 * k1[5], qz + h2 * k1[6],
+                       wx + h2 * k1[7], wy + h2 * k1[8], wz + h2 * k1[9],
+                       fb, txb, tyb, tzb)  # fmt: skip
+            v3x = vx + h2 * k2[0]
+            v3y = vy + h2 * k2[1]
+            v3z = vz + h2 * k2[2]
+            k3 = deriv(v3x, v3y, v3z,
+                       qw + h2 * k2[3], qx + h2 * k2[4], qy + h2 * k2[5], qz + h2 * k2[6],
+                       wx + h2 * k2[7], wy + h2 * k2[8], wz + h2 * k2[9],
+                       fb, txb, tyb, tzb)  # fmt: skip
+            v4x = vx + h * k3[0]
+            v4y = vy + h * k3[1]
+            v4z = vz + h * k3[2]
+            k4 = deriv(v4x, v4y, v4z,
+                       qw + h * k3[3], qx + h * k3[4], qy + h * k3[5], qz + h * k3[6],
+                       wx + h * k3[7], wy + h * k3[8], wz + h * k3[9],
+                       fc, txc, tyc, tzc)  # fmt: skip
+            px += h6 * (vx + 2.0 * (v2x + v3x) + v4x)
+            py += h6 * (vy + 2.0 * (v2y + v3y) + v4y)
+            pz += h6 * (vz + 2.0 * (v2z + v3z) + v4z)
+            vx += h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+            vy += h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+            vz += h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+            qw += h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+            qx += h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
+            qy += h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5])
+            qz += h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6])
+            wx += h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7])
+            wy += h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8])
+            wz += h6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9])
+            inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+            qw *= inv
+            qx *= inv
+            qy *= inv
+            qz *= inv
+
+            if pz < 0.0:
+                # Touchdown: record the impact (unless the thrust just failed to lift off within
+                # this substep), then rest level on the ground keeping yaw.
+                if not lifting:
+                    speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+                    cos_tilt = 1.0 - 2.0 * (qx * qx + qy * qy)
+                    self.touchdowns += 1
+                    if speed > self.max_touchdown_speed:
+                        self.max_touchdown_speed = speed
+                    if speed > self.crash_speed or cos_tilt < self.crash_cos_tilt:
+                        self.crashed = True
+                psi = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+                qw, qx, qy, qz = math.cos(0.5 * psi), 0.0, 0.0, math.sin(0.5 * psi)
+                pz = 0.0
+                vx = vy = vz = wx = wy = wz = 0.0
+                on_ground = True
+
+        self._steps += steps
+        self._p = [px, py, pz]
+        self._v = [vx, vy, vz]
+        self._q = [qw, qx, qy, qz]
+        self._w = [wx, wy, wz]
+        self._omega = [t + di * e for t, di in zip(target, d, strict=True)]
+        self.on_ground = on_ground
+
+    def _linear_wrench(self, u: Sequence[float]) -> tuple[float, float, float, float]:
+        """The wrench for per-rotor values ``u`` standing in for Omega^2 (may be negative)."""
+        f = tx = ty = tz = 0.0
+        for ui, kf, kx, ky, kb in zip(u, self._kf, self._kx, self._ky, self._kb, strict=True):
+            f += kf * ui
+            tx += kx * ui
+            ty += ky * ui
+            tz += kb * ui
+        return f, tx, ty, tz
+
+
+def _finite_list(name: str, values: Sequence[float], n: int) -> list[float]:
+    out = [float(x) for x in values]
+    if len(out) != n:
+        raise ValueError(f"{name} needs {n} values, got {len(out)}")
+    if not all(math.isfinite(x) for x in out):
+        raise ValueError(f"{name} must be finite, got {out}")
+    return out
