@@ -135,6 +135,23 @@ class ControlOutput:
     adapted: bool
 
 
+try:  # numpy's own inverse kernel without np.linalg.inv's ~4 us of Python-level checks
+    from numpy.linalg import _umath_linalg
+
+    def fast_inv(m: np.ndarray) -> np.ndarray:
+        """Inverse of a small square matrix; NaN (not an exception) where it is singular."""
+        with np.errstate(all="ignore"):
+            return _umath_linalg.inv(m, signature="d->d")
+
+except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
+
+    def fast_inv(m: np.ndarray) -> np.ndarray:
+        try:
+            return np.linalg.inv(m)
+        except np.linalg.LinAlgError:
+            return np.full_like(m, np.nan)
+
+
 def frobenius_condition(m: np.ndarray, m_inv: np.ndarray) -> float:
     """||M||_F ||M^-1||_F: cond_2 <= this <= n cond_2, and it costs no SVD."""
     return float(math.sqrt(float(np.vdot(m, m)) * float(np.vdot(m_inv, m_inv))))
@@ -169,7 +186,7 @@ class AdaptiveController:
         self.n = a0.shape[1]
         self.dt = 1.0 / self.rate_hz
         self._k = tuple(float(x) for x in self.gains.k)
-        self._lam_dt = np.array(self.gains.lam, dtype=float)[:, None] * self.dt
+        self._lam_dt = tuple(float(x) * self.dt for x in self.gains.lam)
         sv = np.linalg.svd(a0 / np.abs(a0).max(axis=1, keepdims=True), compute_uv=False)
         if sv[-1] < 1e-9 * sv[0]:
             raise ConfigError(
@@ -216,15 +233,14 @@ class AdaptiveController:
         return float(np.linalg.cond(a @ self._a0_pinv))
 
     def _checked_inverse(self, a_hat: np.ndarray) -> np.ndarray | None:
-        """The right inverse of ``a_hat``, or None if it is not finite or is ill-conditioned."""
-        if not np.all(np.isfinite(a_hat)):
-            return None
+        """The right inverse of ``a_hat``, or None if it is not finite or is ill-conditioned.
+
+        A NaN or infinity anywhere in ``a_hat`` propagates into M^-1 and its sum, so one finite
+        check of that sum covers both.
+        """
         m = a_hat @ self._a0_pinv
-        try:
-            m_inv = np.linalg.inv(m)
-        except np.linalg.LinAlgError:
-            return None
-        if not np.all(np.isfinite(m_inv)):
+        m_inv = fast_inv(m)
+        if not math.isfinite(float(m_inv.sum())):
             return None
         if (
             self.robust.condition_guard
@@ -233,20 +249,19 @@ class AdaptiveController:
             return None
         if self.n == 4:
             return self._a0_pinv @ m_inv  # A_hat = M A_hat_0  =>  A_hat^-1 = A_hat_0^-1 M^-1
-        try:
-            return a_hat.T @ np.linalg.inv(a_hat @ a_hat.T)
-        except np.linalg.LinAlgError:
-            return None
+        inverse = a_hat.T @ fast_inv(a_hat @ a_hat.T)
+        return inverse if math.isfinite(float(inverse.sum())) else None
 
     # -- the law ---------------------------------------------------------------------------
-    def command(self, v: np.ndarray) -> tuple[np.ndarray, bool]:
-        """u = A_hat^-1 v (or the right inverse), limited per rotor; returns (u, saturated)."""
-        u_raw = self._b_hat @ v
+    def command(self, v: np.ndarray) -> tuple[list[float], bool]:
+        """u = A_hat^-1 v (or the right inverse), limited per rotor; returns (u, saturated).
+
+        Plain floats: at N <= 8 a Python loop is cheaper than numpy's clip call.
+        """
+        u = (self._b_hat @ v).tolist()
         lo, hi = self._u_min, self._u_max
         saturated = False
-        u = u_raw.copy()
-        for i in range(self.n):
-            x = u[i]
+        for i, x in enumerate(u):
             if x < lo:
                 u[i] = lo
                 saturated = True
@@ -278,15 +293,15 @@ class AdaptiveController:
         vv[0] += G
         if self.robust.tilt_compensation:
             vv[0] /= max(tilt_cos, self.robust.min_tilt_cos)
-        if not all(math.isfinite(x) for x in vv + list(s)):
+        if not math.isfinite(sum(vv) + sum(s)):  # NaN and infinity propagate into the sum
             raise ValueError(f"non-finite tracking error: e={e}, e_dot={e_dot}")
-        v = np.array(vv)
-        u, saturated = self.command(v)
+        ul, saturated = self.command(np.array(vv))
         if saturated:
             self.stats.saturated_cycles += 1
+        u = np.array(ul)
         v_prime = 0.5 * (s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + s[3] * s[3])
         adapted = self.adapting and self._adapt(s, u, v_prime)
-        c = tuple(math.sqrt(x) for x in u)
+        c = tuple([math.sqrt(x) for x in ul])
         return ControlOutput(
             u=u, c=c, s=s, v=tuple(vv), v_prime=v_prime, saturated=saturated, adapted=adapted
         )
@@ -297,14 +312,15 @@ class AdaptiveController:
         if v_prime < r.dead_zone:
             self.stats.skipped_dead_zone += 1
             return False
-        step = self._lam_dt * np.outer(s, u)
+        lam_dt = self._lam_dt
+        step = np.multiply.outer(np.array([lam_dt[i] * s[i] for i in range(4)]), u)
         if r.leakage is not Leakage.NONE and r.sigma > 0.0:
             gain = r.sigma if r.leakage is Leakage.SIGMA else r.sigma * math.sqrt(2.0 * v_prime)
             step -= (gain * self.dt) * (self.a_hat - self.a0)
         candidate = self.a_hat + step
         if r.projection:
             clipped = np.clip(candidate, self._lo, self._hi)
-            if not np.array_equal(clipped, candidate):
+            if (clipped != candidate).any():
                 self.stats.projected += 1
             candidate = clipped
         inverse = self._checked_inverse(candidate)

@@ -1,0 +1,111 @@
+"""The flight core's modes and failsafes (pure, and closed loop on the plant)."""
+
+import math
+
+import numpy as np
+
+from companion.flight import FlightCore, Mode
+from companion.measurements import AttitudeSample, PositionSample
+from sitl.simulate import Action, Scenario, fly
+from sitl.vehicle import load_vehicle
+
+
+def level(t: float) -> AttitudeSample:
+    return AttitudeSample(t, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+def fed_core(t: float = 0.0) -> FlightCore:
+    core = FlightCore()
+    core.on_attitude(level(t))
+    core.on_position(PositionSample(t, 0.0, 0.0, 0.0))
+    return core
+
+
+def test_takeoff_needs_fresh_sensors():
+    core = FlightCore()
+    assert not core.takeoff(0.0)
+    assert core.mode is Mode.IDLE and core.events[-1].kind == "refused"
+    core = fed_core()
+    assert core.takeoff(0.01)
+    assert core.mode is Mode.TAKEOFF
+
+
+def test_idle_commands_are_zero_and_streamed():
+    core = fed_core()
+    out = core.step(0.02)
+    assert out.stream and out.c == (0.0,) * 4 and out.mode is Mode.IDLE
+
+
+def test_stale_attitude_stops_the_stream():
+    core = fed_core()
+    core.takeoff(0.0)
+    assert core.step(0.02).stream
+    out = core.step(1.0)  # no attitude for 1 s > attitude_timeout
+    assert not out.stream
+    assert any(e.kind == "failsafe" and "attitude stale" in e.detail for e in core.events)
+    core.on_attitude(level(1.01))
+    core.on_position(PositionSample(1.01, 0.0, 0.0, 0.0))
+    assert core.step(1.02).stream
+
+
+def test_bad_attitude_samples_are_counted_and_dropped():
+    core = fed_core(1.0)
+    assert not core.on_attitude(AttitudeSample(1.1, math.nan, 0, 0, 0, 0, 0))
+    assert not core.on_attitude(AttitudeSample(0.5, 0, 0, 0, 0, 0, 0))  # out of order
+    assert not core.on_attitude(AttitudeSample(1.2, 0, 0, 0, 500.0, 0, 0))  # absurd rate
+    assert core.rejected_attitude == 3
+    assert core.attitude.t == 1.0
+    assert not core.on_position(PositionSample(1.1, math.inf, 0.0, 0.0))
+    assert core.positions.rejected == 1
+
+
+def test_set_target_refuses_out_of_range():
+    core = fed_core()
+    assert not core.set_target(0.0, 0.0, 0.0, 50.0)
+    assert not core.set_target(0.0, math.nan, 0.0, 1.0)
+    assert core.set_target(0.0, 0.5, -0.5, 1.0) and core.target == [0.5, -0.5, 1.0]
+
+
+def flight(actions, duration=30.0, seed=3):
+    return fly(load_vehicle("paper"), Scenario(duration, tuple(actions)), seed=seed)
+
+
+def test_land_command_touches_down_and_stops_the_motors():
+    res = flight(
+        [Action(0.5, "takeoff"), Action(3.0, "adaptation", True), Action(12.0, "land")], 25.0
+    )
+    modes = [r["mode"] for r in res.records]
+    assert "land" in modes and modes[-1] == "landed"
+    assert res.records[-1]["c"] == [0.0] * 4
+    assert not res.crashed and res.plant.max_touchdown_speed < 0.6
+    assert res.plant.position[2] == 0.0
+
+
+def test_mocap_loss_gives_a_controlled_descent_and_landing():
+    res = flight(
+        [Action(0.5, "takeoff"), Action(5.0, "adaptation", True), Action(15.0, "mocap", False)],
+        30.0,
+    )
+    modes = [r["mode"] for r in res.records]
+    t_blind = next(r["t"] for r in res.records if r["mode"] == "blind_descent")
+    assert 15.0 < t_blind < 15.0 + 0.5  # within the mocap timeout
+    assert modes[-1] == "landed"
+    assert not res.crashed
+    assert res.plant.max_touchdown_speed < 0.8
+    # attitude stayed level during the blind descent
+    blind = [r for r in res.records if r["mode"] == "blind_descent"]
+    tilt = np.array([r["true_euler"][:2] for r in blind])
+    assert np.abs(tilt).max() < math.radians(5)
+    # and adaptation was frozen while blind
+    assert not any(r["adapting"] for r in blind)
+    events = [e["detail"] for e in res.events]
+    assert any("mocap stale" in d for d in events)
+
+
+def test_disarm_stops_motors_at_once():
+    core = fed_core()
+    core.takeoff(0.0)
+    core.step(0.02)
+    core.stop_motors(0.03)
+    out = core.step(0.04)
+    assert core.mode is Mode.IDLE and out.c == (0.0,) * 4
