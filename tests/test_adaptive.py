@@ -123,7 +123,9 @@ def test_saturated_command_is_limited_and_update_uses_applied():
     assert out.saturated
     assert min(out.c) >= 0.1 - 1e-12 and max(out.c) <= 0.9 + 1e-12
     lam = np.array(ctl.gains.lam)[:, None]
-    assert np.allclose(ctl.a_hat, np.clip(before + 0.02 * lam * np.outer(out.s, out.u), ctl._lo, ctl._hi))
+    assert np.allclose(
+        ctl.a_hat, np.clip(before + 0.02 * lam * np.outer(out.s, out.u), ctl._lo, ctl._hi)
+    )
 
 
 def test_tilt_compensation_scales_thrust_only_when_on():

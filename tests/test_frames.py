@@ -73,7 +73,9 @@ def test_euler_conversion_is_the_frame_rotation(roll, pitch, yaw):
     assert np.allclose(back, (roll, pitch, yaw))
 
 
-@given(st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda v: sum(x * x for x in v) > 0.1))
+@given(
+    st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda v: sum(x * x for x in v) > 0.1)
+)
 def test_quaternion_conversion_is_the_frame_rotation(v):
     q = np.asarray(v) / np.linalg.norm(v)
     q_ctrl = frames.ned_quat_to_ctrl(tuple(q))

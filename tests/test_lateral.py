@@ -38,8 +38,14 @@ def test_yaw_rotates_the_error_into_the_heading_frame():
     assert phi_d == pytest.approx(-0.75 / G)
 
 
-@given(st.floats(-50, 50), st.floats(-50, 50), st.floats(-10, 10), st.floats(-10, 10), st.floats(-4, 4),
-       st.booleans())
+@given(
+    st.floats(-50, 50),
+    st.floats(-50, 50),
+    st.floats(-10, 10),
+    st.floats(-10, 10),
+    st.floats(-4, 4),
+    st.booleans(),
+)
 def test_tilt_is_limited(x, y, vx, vy, psi, full):
     cfg = LateralConfig(kp=1.5, kd=2.0, tilt_max=math.radians(20), full_form=full)
     phi_d, theta_d = attitude_setpoint(cfg, LateralTarget(), x, y, vx, vy, psi, thrust_accel=G)
