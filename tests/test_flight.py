@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from companion.flight import FlightCore, Mode
 from companion.measurements import AttitudeSample, PositionSample
@@ -109,3 +110,17 @@ def test_disarm_stops_motors_at_once():
     core.stop_motors(0.03)
     out = core.step(0.04)
     assert core.mode is Mode.IDLE and out.c == (0.0,) * 4
+
+
+def test_yaw_source_integrated_or_from_the_attitude_estimate():
+    from companion.config import ControlConfig, FlightConfig
+
+    for source, expected in (("integrated", 0.1 * 0.5), ("attitude", 1.0)):
+        core = FlightCore(FlightConfig(control=ControlConfig(yaw_source=source)))
+        # a heading of 1 rad reported by the autopilot while turning at 0.1 rad/s for 0.5 s
+        for k in range(51):
+            t = k * 0.01
+            core.on_attitude(AttitudeSample(t, 0.0, 0.0, 1.0, 0.0, 0.0, 0.1))
+        core.on_position(PositionSample(0.5, 0.0, 0.0, 0.0))
+        out = core.step(0.5)
+        assert out.beta[3] == pytest.approx(expected, abs=1e-6), source
