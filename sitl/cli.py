@@ -23,6 +23,109 @@ def _paper(args: argparse.Namespace) -> int:
     return 1 if any(f.result.crashed for f in flights) else 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    """``sitl serve``: a PX4 v1.13-like autopilot over MAVLink plus a mocap emitter."""
+    from dataclasses import replace
+
+    from sitl.autopilot import AutopilotConfig, scaled_sensors
+    from sitl.server import ServerConfig, parse_address, serve
+
+    try:
+        noise = {"on": 1.0, "off": 0.0}.get(args.sensor_noise)
+        noise = float(args.sensor_noise) if noise is None else noise
+        if not noise >= 0.0:
+            raise ValueError
+    except ValueError:
+        raise ConfigError(
+            "--sensor-noise", f"must be on, off or a scale >= 0, got {args.sensor_noise!r}"
+        ) from None
+    sensors = scaled_sensors(noise)
+    if args.mocap_rate is not None:
+        sensors = replace(sensors, mocap_rate=args.mocap_rate)
+    autopilot = AutopilotConfig(
+        physics_hz=args.physics_hz,
+        sensors=sensors,
+        seed=args.seed,
+        offboard_loss_action=args.offboard_loss,
+        offboard_loss_timeout=args.offboard_loss_timeout,
+        mocap_message=None if args.no_mocap else args.mocap_message,
+        position_noise=0.001 * noise,
+        velocity_noise=0.005 * noise,
+    )
+    try:
+        config = ServerConfig(
+            clock=args.clock,
+            vehicle=args.vehicle,
+            control_period=args.control_period,
+            offboard_bind=parse_address(args.offboard_bind),
+            offboard_target=parse_address(args.offboard_target),
+            gcs=not args.no_gcs,
+            gcs_bind=parse_address(args.gcs_bind),
+            gcs_target=parse_address(args.gcs_target),
+            mocap_target=None if args.no_mocap else parse_address(args.mocap_target),
+            serial=args.serial,
+            serial_path_file=args.serial_path_file,
+            baud=args.baud,
+            lockstep_timeout=args.lockstep_timeout,
+            duration=args.duration,
+            exit_after_landed=args.exit_after_landed,
+            quiet=args.quiet,
+            ready_file=args.ready_file,
+            autopilot=autopilot,
+        )
+    except ValueError as exc:
+        raise ConfigError("serve", str(exc)) from None
+    return serve(config)
+
+
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser("serve", help="a PX4 v1.13-like autopilot over MAVLink, with mocap")
+    s.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
+    s.add_argument("--vehicle", default="paper", help="preset name or TOML file (default: paper)")
+    s.add_argument("--physics-hz", type=float, default=1000.0)
+    s.add_argument(
+        "--control-period",
+        type=float,
+        default=0.02,
+        help="lockstep: simulated seconds per actuator message",
+    )
+    s.add_argument("--offboard-bind", default="127.0.0.1:14580", help="[HOST:]PORT")
+    s.add_argument("--offboard-target", default="127.0.0.1:14540", help="HOST:PORT")
+    s.add_argument("--gcs-bind", default="127.0.0.1:18570", help="[HOST:]PORT")
+    s.add_argument("--gcs-target", default="127.0.0.1:14550", help="HOST:PORT")
+    s.add_argument("--no-gcs", action="store_true", help="no ground-station link")
+    s.add_argument("--mocap-target", default="127.0.0.1:14600", help="HOST:PORT")
+    s.add_argument(
+        "--mocap-message",
+        choices=("att_pos_mocap", "vision_position_estimate"),
+        default="att_pos_mocap",
+    )
+    s.add_argument("--mocap-rate", type=float, default=None, help="Hz (default: 100)")
+    s.add_argument("--no-mocap", action="store_true")
+    s.add_argument("--serial", help="'pty' (a new pseudo-terminal) or a serial device")
+    s.add_argument("--serial-path-file", help="write the pty's slave path here")
+    s.add_argument("--baud", type=int, default=921600)
+    s.add_argument("--offboard-loss", choices=("land", "disarm"), default="land")
+    s.add_argument("--offboard-loss-timeout", type=float, default=1.0, help="COM_OF_LOSS_T, s")
+    s.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=0.5,
+        help="free-run on the wall clock after this long without actuator targets",
+    )
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--sensor-noise", default="on", help="on, off or a scale factor")
+    s.add_argument("--duration", type=float, default=None, help="exit after this many wall s")
+    s.add_argument(
+        "--exit-after-landed",
+        action="store_true",
+        help="exit once the vehicle has flown, landed and disarmed",
+    )
+    s.add_argument("--quiet", action="store_true", help="no status line on stderr")
+    s.add_argument("--ready-file", help="write JSON (ports, pty) here once the links are open")
+    s.set_defaults(func=_serve)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sitl", description="Multirotor SITL and simulations.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -35,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--json", help="write the summary as JSON to this file")
     p.set_defaults(func=_paper)
+    _add_serve(sub)
     return parser
 
 
