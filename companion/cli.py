@@ -16,6 +16,161 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+#: ``companion run`` flags that override configuration keys: flag dest -> (table, key)
+RUN_OVERRIDES = {
+    "url": ("link", "url"),
+    "baud": ("link", "baud"),
+    "clock": ("link", "clock"),
+    "mocap_listen": ("mocap", "listen"),
+    "commands_listen": ("commands", "listen"),
+    "log_dir": ("logging", "directory"),
+    "log_level": ("logging", "level"),
+    "auto_offboard": ("sequence", "auto_offboard"),
+    "auto_arm": ("sequence", "auto_arm"),
+    "auto_takeoff": ("sequence", "auto_takeoff"),
+    "adapt_after": ("sequence", "adapt_after"),
+    "land_after": ("sequence", "land_after"),
+    "exit_when_landed": ("sequence", "exit_when_landed"),
+}
+
+
+def run_config(args: argparse.Namespace):
+    """The service configuration: the file (or defaults), then the flags on top, validated."""
+    from companion.config_loader import load_toml
+    from companion.service_config import service_config_from_mapping
+
+    data = load_toml(args.config) if args.config else {}
+    for dest, (table, key) in RUN_OVERRIDES.items():
+        value = getattr(args, dest, None)
+        if value is not None:
+            data.setdefault(table, {})[key] = value
+    return service_config_from_mapping(data)
+
+
+def _run(args: argparse.Namespace) -> int:
+    import logging
+
+    cfg = run_config(args)
+    logging.basicConfig(
+        level=getattr(logging, cfg.logging.level.upper()),
+        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
+        stream=sys.stdout,
+    )
+    from companion.service import run_service
+
+    return run_service(cfg, run_id=args.run_id)
+
+
+def _command(args: argparse.Namespace) -> int:
+    import json
+
+    from companion.service import send_command
+
+    words = args.words
+    name = words[0].replace("-", "_")
+    obj: dict = {"cmd": name}
+    try:
+        if name == "adapt":
+            if len(words) != 2 or words[1] not in ("on", "off"):
+                raise ValueError("usage: companion command adapt on|off")
+            obj["on"] = words[1] == "on"
+        elif name == "setpoint":
+            if len(words) != 4:
+                raise ValueError("usage: companion command setpoint X Y Z")
+            obj.update(zip("xyz", (float(w) for w in words[1:]), strict=True))
+        elif name == "takeoff" and len(words) == 2:
+            obj["z"] = float(words[1])
+        elif len(words) != 1:
+            raise ValueError(f"'{words[0]}' takes no arguments")
+    except ValueError as exc:
+        print(f"companion command: {exc}", file=sys.stderr)
+        return 2
+    try:
+        reply = send_command(obj, args.to, args.timeout)
+    except TimeoutError:
+        print(f"companion command: no reply from {args.to} in {args.timeout} s", file=sys.stderr)
+        return 1
+    except (OSError, ValueError) as exc:
+        print(f"companion command: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(reply) if args.json else reply.get("message", reply))
+    if not args.json and name == "status":
+        print(json.dumps({k: v for k, v in reply.items() if k not in ("ok", "message")}))
+    return 0 if reply.get("ok") else 1
+
+
+def _experiment(args: argparse.Namespace) -> int:
+    from companion.experiment import run_paper_experiment
+
+    result = run_paper_experiment(
+        realtime=args.realtime,
+        duration=args.duration,
+        t_on=args.t_on,
+        vehicle=args.vehicle,
+        seed=args.seed,
+        out_dir=args.out,
+        figures=not args.no_figures,
+        compare=args.compare,
+    )
+    return result.exit_code
+
+
+def _bool_flag(p: argparse.ArgumentParser, name: str, help: str) -> None:
+    p.add_argument(f"--{name}", dest=name.replace("-", "_"), action=argparse.BooleanOptionalAction,
+                   default=None, help=help)  # fmt: skip
+
+
+def _add_run(sub) -> None:
+    p = sub.add_parser("run", help="the flight service (MAVLink to the autopilot, 50 Hz loop)")
+    p.add_argument("--config", help="service configuration (TOML); flags override its keys")
+    p.add_argument("--url", help="link.url: udpin:HOST:PORT, udpout:HOST:PORT or a serial device")
+    p.add_argument("--baud", type=int, help="link.baud (serial)")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), help="link.clock")
+    p.add_argument("--mocap-listen", help="mocap.listen HOST:PORT")
+    p.add_argument("--commands-listen", help="commands.listen HOST:PORT (loopback)")
+    p.add_argument("--log-dir", help="logging.directory")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    p.add_argument("--run-id", help="names the log files (default: date-time-pid)")
+    _bool_flag(p, "auto-offboard", "sequence.auto_offboard")
+    _bool_flag(p, "auto-arm", "sequence.auto_arm")
+    _bool_flag(p, "auto-takeoff", "sequence.auto_takeoff")
+    _bool_flag(p, "exit-when-landed", "sequence.exit_when_landed")
+    p.add_argument("--adapt-after", type=float, help="sequence.adapt_after (s after take-off)")
+    p.add_argument("--land-after", type=float, help="sequence.land_after (s after take-off)")
+    p.set_defaults(func=_run)
+
+
+def _add_command(sub) -> None:
+    p = sub.add_parser(
+        "command",
+        help="send a runtime command to a running service",
+        description="land | disarm | adapt on|off | setpoint X Y Z | takeoff [Z] | "
+        "reset-adaptation | status",
+    )
+    p.add_argument("words", nargs="+", help="the command and its arguments")
+    p.add_argument("--to", default="127.0.0.1:14700", help="the service's commands.listen")
+    p.add_argument("--timeout", type=float, default=2.0)
+    p.add_argument("--json", action="store_true", help="print the whole reply as JSON")
+    p.set_defaults(func=_command)
+
+
+def _add_experiment(sub) -> None:
+    p = sub.add_parser(
+        "experiment",
+        help="fly the paper's experiment: sitl serve + companion run over MAVLink, then report",
+    )
+    p.add_argument("--realtime", action="store_true", help="wall-clock speed (default lockstep)")
+    p.add_argument("--duration", type=float, default=75.0, help="flight length (s)")
+    p.add_argument("--t-on", type=float, default=23.0, help="adaptation switched on at (s)")
+    p.add_argument("--vehicle", default="paper")
+    p.add_argument("--seed", type=int, default=1, help="the SITL's sensor-noise seed")
+    p.add_argument("--out", default="experiment-results", help="logs, figures and summary")
+    p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--compare", action="store_true",
+                   help="also fly the in-process `sitl paper` flight and print both")  # fmt: skip
+    p.set_defaults(func=_experiment)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="companion", description="Adaptive flight companion.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -23,6 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="also write the figures as JSON")
     p.add_argument("--quick", action="store_true", help="fewer samples")
     p.set_defaults(func=_bench)
+    _add_run(sub)
+    _add_command(sub)
+    _add_experiment(sub)
     return parser
 
 

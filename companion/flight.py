@@ -15,10 +15,15 @@ Modes and failsafes (each tested):
 * ``idle`` / ``landed`` -- on the ground, motors stopped (commands 0), nothing adapts.
 * ``takeoff`` -> ``hold`` -- the z reference climbs to the target at ``climb_rate``.
 * ``land`` -- the z reference descends at ``descent_rate``; touchdown -> ``landed``.
-* ``blind_descent`` -- mocap stale in flight: attitude held level on the IMU, the z channel
-  flies an open-loop descent profile through the learned A_hat (accelerate to
-  ``blind_descent_rate``, then constant rate) and stops the motors once the dead-reckoned
-  altitude is below ground plus a margin.  Adaptation is frozen.  Mocap back -> ``land``.
+* ``blind_descent`` -- mocap stale in flight: attitude held level on the IMU (at the roll and
+  pitch set-points that last kept the vehicle still, so an unadapted bias does not drift it);
+  the z channel flies an open-loop descent profile (accelerate to ``blind_descent_rate``, then
+  constant rate) on top of the z command that last held the vehicle at constant altitude, and
+  stops the motors once the dead-reckoned altitude is below ground plus a margin.  Adaptation
+  is frozen.  Mocap back -> ``land``.
+* trajectory -- in ``hold``, :meth:`FlightCore.follow` flies a time-varying reference (e.g. a
+  figure-8) with its feed-forward velocity and acceleration instead of the filtered set-point;
+  at its end the vehicle holds the last point.
 * attitude stale -- :meth:`FlightCore.step` returns ``stream=False``: the caller must stop the
   setpoint stream so that the autopilot's own offboard-loss failsafe takes over.
 """
@@ -105,6 +110,22 @@ class AttitudeAltitudeController(Protocol):
     def reset(self, a_hat: np.ndarray | None = None) -> None: ...
 
 
+Vec3 = tuple[float, float, float]
+
+
+class Trajectory(Protocol):
+    """A time-varying position reference: offsets from where it starts, with feed-forward.
+
+    ``sample(tau)`` gives (position offset, velocity, acceleration), world (north, west, up),
+    at ``tau`` seconds after the start (0 <= tau <= ``duration``); it should start and end at
+    rest so that it joins the hover set-point smoothly.
+    """
+
+    duration: float
+
+    def sample(self, tau: float) -> tuple[Vec3, Vec3, Vec3]: ...
+
+
 @dataclass
 class FlightCore:
     """The companion's decisions, one :meth:`step` per control period.
@@ -145,6 +166,11 @@ class FlightCore:
         self._blind: dict[str, float] = {}
         self._touchdown_since: float | None = None
         self._thrust_accel = G
+        # what held the vehicle still lately: z command, roll and pitch set-points
+        self._hover_v0 = G
+        self._hover_att = [0.0, 0.0]
+        self._trajectory: Trajectory | None = None
+        self._traj_start = (0.0, [0.0, 0.0, 0.0])
 
     # -- inputs ------------------------------------------------------------------------------
     def on_attitude(self, sample: AttitudeSample) -> bool:
@@ -218,6 +244,51 @@ class FlightCore:
         self._event(t, "setpoint", f"x={x:.2f} y={y:.2f} z={z:.2f}")
         return True
 
+    def follow(self, t: float, trajectory: Trajectory | None) -> bool:
+        """Fly ``trajectory`` from the current set-point, starting now (only in ``hold``).
+
+        ``None`` stops a trajectory in progress; the vehicle then holds where its reference is.
+        """
+        if trajectory is None:
+            self._end_trajectory(t, "stopped")
+            return True
+        if self.mode is not Mode.HOLD or not math.isfinite(trajectory.duration):
+            self._event(t, "refused", f"trajectory refused in mode {self.mode.value}")
+            return False
+        self._trajectory = trajectory
+        self._traj_start = (t, list(self.target))
+        self._event(t, "trajectory", f"started, {trajectory.duration:.1f} s")
+        return True
+
+    def _end_trajectory(self, t: float, why: str) -> None:
+        if self._trajectory is not None:
+            self._trajectory = None
+            self.target[0], self.target[1] = self._ref[0].p, self._ref[1].p
+            self._event(t, "trajectory", why)
+
+    def _references(self, t: float) -> list[tuple[float, float, float]]:
+        """(position, velocity, acceleration) references for x, y, z this cycle."""
+        if self._trajectory is not None and self.mode is not Mode.HOLD:
+            self._end_trajectory(t, f"stopped: mode {self.mode.value}")
+        traj = self._trajectory
+        if traj is None:
+            m, zref = self.config.mission, self._ref[2]
+            zref.v_max = m.climb_rate if self.target[2] >= zref.p else m.descent_rate
+            return [
+                axis.step(target, self.dt)
+                for axis, target in zip(self._ref, self.target, strict=True)
+            ]
+        t0, origin = self._traj_start
+        tau = min(t - t0, traj.duration)
+        p, v, a = traj.sample(tau)
+        refs = [(o + pi, vi, ai) for o, pi, vi, ai in zip(origin, p, v, a, strict=True)]
+        for axis, (pp, vv, aa) in zip(self._ref, refs, strict=True):
+            axis.p, axis.v, axis.a = pp, vv, aa  # the filters continue from here afterwards
+        if tau >= traj.duration:
+            self.target = [r[0] for r in refs]
+            self._end_trajectory(t, "complete")
+        return refs
+
     def set_adaptation(self, t: float, on: bool) -> None:
         if on != self.adaptation_enabled:
             self.adaptation_enabled = on
@@ -256,11 +327,7 @@ class FlightCore:
 
     def _tracking_cycle(self, t, beta, pos, vel, att) -> CycleOutput:
         cfg, m = self.config, self.config.mission
-        zref = self._ref[2]
-        zref.v_max = m.climb_rate if self.target[2] >= zref.p else m.descent_rate
-        refs = [
-            axis.step(target, self.dt) for axis, target in zip(self._ref, self.target, strict=True)
-        ]
+        refs = self._references(t)
         (xd, vxd, axd), (yd, vyd, ayd), (zd, vzd, azd) = refs
         airborne = pos[2] > m.airborne_altitude
         if airborne:
@@ -282,6 +349,8 @@ class FlightCore:
         e_dot = (vel[2] - vzd, att.p, att.q, att.r)
         adapt = self.adaptation_enabled and airborne
         out = self._control(e, e_dot, (azd, 0.0, 0.0, 0.0), att, adapt)
+        if airborne and self.mode is Mode.HOLD:
+            self._remember_hover(out.v[0], phi_d, theta_d, vel)
         self._advance_modes(t, pos, zd)
         return self._output(t, beta, beta_d, e, e_dot, out, adapt, pos, vel, (xd, yd, zd))
 
@@ -297,6 +366,21 @@ class FlightCore:
                     self._set_mode(t, Mode.LANDED, "touchdown")
             else:
                 self._touchdown_since = None
+
+    def _remember_hover(self, v0: float, phi_d: float, theta_d: float, vel) -> None:
+        """Track the commands that hold the vehicle still (2 s moving average while nearly still).
+
+        With an unadapted model the vehicle holds altitude only with a steady-state error
+        (v0 = g + K^2 |z~|) and stays level only with a biased attitude set-point, so "g and
+        zero tilt through A_hat" would not hold it: a blind descent that trusted A_hat_0 would
+        fall at the model's error (12 % of g for the paper's vehicle) and drift sideways.  The
+        remembered commands are what really held it.
+        """
+        if abs(vel[2]) < 0.2 and math.hypot(vel[0], vel[1]) < 0.3:
+            a = self.dt / 2.0
+            self._hover_v0 += a * (v0 - self._hover_v0)
+            self._hover_att[0] += a * (phi_d - self._hover_att[0])
+            self._hover_att[1] += a * (theta_d - self._hover_att[1])
 
     def _enter_blind_descent(self, t: float, pos, vel) -> None:
         self._blind = {"z": pos[2], "v": min(vel[2], 0.0), "t": t}
@@ -316,10 +400,14 @@ class FlightCore:
             if t - b["ground_t"] > fs.blind_margin:
                 self._set_mode(t, Mode.LANDED, "blind descent complete (dead-reckoned)")
                 return self._idle_output(t, beta, pos, vel)
-        beta_d = (beta[0], 0.0, 0.0, self.psi_target)
-        e = (0.0, beta[1], beta[2], wrap_pi(beta[3] - self.psi_target))
+        phi_d, theta_d = self._hover_att  # the attitude that held the vehicle level and still
+        beta_d = (beta[0], phi_d, theta_d, self.psi_target)
+        e = (0.0, beta[1] - phi_d, beta[2] - theta_d, wrap_pi(beta[3] - self.psi_target))
         e_dot = (0.0, att.p, att.q, att.r)
-        out = self._control(e, e_dot, (accel, 0.0, 0.0, 0.0), att, False)
+        # fly the descent profile through the command that last held altitude
+        hover = self._hover_v0
+        z_cmd = hover - G + accel * hover / G
+        out = self._control(e, e_dot, (z_cmd, 0.0, 0.0, 0.0), att, False)
         return self._output(
             t, beta, beta_d, e, e_dot, out, False, pos, vel, (pos[0], pos[1], b["z"])
         )

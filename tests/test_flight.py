@@ -82,17 +82,19 @@ def test_land_command_touches_down_and_stops_the_motors():
     assert res.plant.position[2] == 0.0
 
 
-def test_mocap_loss_gives_a_controlled_descent_and_landing():
-    res = flight(
-        [Action(0.5, "takeoff"), Action(5.0, "adaptation", True), Action(15.0, "mocap", False)],
-        30.0,
-    )
+@pytest.mark.parametrize("adapted", [True, False])
+def test_mocap_loss_gives_a_controlled_descent_and_landing(adapted):
+    """With the learned model or with the crude nominal one (12 % thrust error), the same."""
+    actions = [Action(0.5, "takeoff"), Action(15.0, "mocap", False)]
+    if adapted:
+        actions.append(Action(5.0, "adaptation", True))
+    res = flight(actions, 30.0)
     modes = [r["mode"] for r in res.records]
     t_blind = next(r["t"] for r in res.records if r["mode"] == "blind_descent")
     assert 15.0 < t_blind < 15.0 + 0.5  # within the mocap timeout
     assert modes[-1] == "landed"
     assert not res.crashed
-    assert res.plant.max_touchdown_speed < 0.8
+    assert res.plant.max_touchdown_speed < 0.6  # the profile descends at 0.4 m/s
     # attitude stayed level during the blind descent
     blind = [r for r in res.records if r["mode"] == "blind_descent"]
     tilt = np.array([r["true_euler"][:2] for r in blind])

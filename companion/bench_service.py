@@ -1,0 +1,144 @@
+"""Benchmarks of ``companion run`` against ``sitl serve`` (figures printed, never asserted).
+
+Each function starts the two processes on free loopback ports, flies, and returns a dict:
+
+* :func:`bench_lockstep_paper` -- the paper flight in lockstep: the real-time factor of the
+  flight (simulated time / wall time between take-off and landing, from the state log's
+  per-cycle wall stamps) and the sensor-to-actuator latency (the triggering ATTITUDE received ->
+  its SET_ACTUATOR_CONTROL_TARGET sent: the companion's whole reaction time), p50 / p99;
+* :func:`bench_realtime_hover` -- a realtime hover at 50 Hz: period jitter (|send-to-send
+  period - 20 ms|) p50 / p99, the service's CPU (% of one core, from /proc over the hover), its
+  resident memory, and the age of the newest ATTITUDE when the setpoint goes out (p50 / p99; with
+  a 100 Hz stream and a timer-driven loop that is up to 10 ms by construction).
+
+Targets (issue 3): latency p99 <= 1 ms, jitter p99 <= 0.5 ms, CPU <= 3 %, RSS <= 100 MB,
+lockstep >= 30x real time.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from companion.experiment import _spawn, _stop, fly_over_mavlink, free_udp_ports, sitl_args
+from companion.state_log import read_state_log
+
+
+def _pct(values, scale: float = 1.0) -> dict[str, float]:
+    a = np.asarray([v for v in values if v is not None], dtype=float) * scale
+    if a.size == 0:
+        return {"p50": float("nan"), "p99": float("nan"), "n": 0}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": a.size}
+
+
+def _flying(records: list[dict]) -> list[dict]:
+    return [r for r in records if r.get("mode") in ("takeoff", "hold") and r.get("sent")]
+
+
+def bench_lockstep_paper(duration: float = 75.0, out_dir: str | Path | None = None) -> dict:
+    """Real-time factor and sensor-to-actuator latency of the lockstep paper flight."""
+    with tempfile.TemporaryDirectory() as tmp:
+        result = fly_over_mavlink(out_dir or tmp, duration=duration, t_on=min(23.0, duration / 2))
+        if result.state_log is None:
+            raise RuntimeError("the lockstep flight wrote no state log")
+        records = _flying(read_state_log(result.state_log).records)
+    sim = records[-1]["t"] - records[0]["t"]
+    wall = records[-1]["wall"] - records[0]["wall"]
+    return {
+        "flight_sim_s": sim,
+        "flight_wall_s": wall,
+        "realtime_factor": sim / wall,
+        "process_wall_s": result.wall_s,
+        "latency_us": _pct(r["latency_us"] for r in records),
+        "period_us": _pct(np.diff([r["wall"] for r in records]), 1e6),
+    }
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def bench_realtime_hover(hover_s: float = 10.0) -> dict:
+    """CPU, RSS, period jitter and attitude age of the realtime service in hover."""
+    names = ("offboard_bind", "offboard_target", "mocap", "commands")
+    ports = dict(zip(names, free_udp_ports(len(names)), strict=True))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        cfg = out / "companion.toml"
+        cfg.write_text(
+            f'[link]\nurl = "udpin:127.0.0.1:{ports["offboard_target"]}"\n'
+            f'[mocap]\nlisten = "127.0.0.1:{ports["mocap"]}"\n'
+            f'[commands]\nlisten = "127.0.0.1:{ports["commands"]}"\n'
+            f'[logging]\ndirectory = "{out / "logs"}"\nlevel = "warning"\n'
+        )
+        args = sitl_args(ports, lockstep=False, vehicle="paper", seed=1)
+        companion, cfh = _spawn(["-m", "companion", "run", "--config", str(cfg)], out / "c.out")
+        sitl, sfh = _spawn(args, out / "s.out")
+        try:
+            time.sleep(8.0)  # link up, OFFBOARD, arm, climb to the set-point
+            cpu0, w0 = _cpu_seconds(companion.pid), time.monotonic()
+            time.sleep(hover_s)
+            cpu = (_cpu_seconds(companion.pid) - cpu0) / (time.monotonic() - w0)
+            rss = _rss_mb(companion.pid)
+        finally:
+            _stop(companion)
+            _stop(sitl)
+            cfh.close()
+            sfh.close()
+        records = [r for r in read_state_log(out / "logs" / "latest.state.jsonl").records
+                   if r.get("mode") == "hold" and r.get("sent")]  # fmt: skip
+    periods = np.diff([r["wall"] for r in records])
+    return {
+        "hover_s": hover_s,
+        "cpu_percent": 100.0 * cpu,
+        "rss_mb": rss,
+        "period_mean_us": float(np.mean(periods) * 1e6),
+        "jitter_us": _pct(np.abs(periods - 0.02), 1e6),
+        "attitude_age_us": _pct(r["latency_us"] for r in records),
+    }
+
+
+def format_service_bench(lockstep: dict, realtime: dict) -> str:
+    ls, rt = lockstep, realtime
+    return "\n".join(
+        [
+            f"{'figure':<44} {'p50':>10} {'p99':>10}  target",
+            "-" * 80,
+            f"{'sensor-to-actuator latency, lockstep (us)':<44} {ls['latency_us']['p50']:>10.0f} "
+            f"{ls['latency_us']['p99']:>10.0f}  p99 <= 1000 us",
+            f"{'50 Hz period jitter, realtime (us)':<44} {rt['jitter_us']['p50']:>10.0f} "
+            f"{rt['jitter_us']['p99']:>10.0f}  p99 <= 500 us",
+            f"{'newest ATTITUDE age at send, realtime (us)':<44} "
+            f"{rt['attitude_age_us']['p50']:>10.0f} {rt['attitude_age_us']['p99']:>10.0f}"
+            "  (<= 10 ms at 100 Hz)",
+            f"{'service CPU at 50 Hz, realtime':<44} {rt['cpu_percent']:>9.2f}% {'':>10}"
+            "  <= 3 % of one core",
+            f"{'service RSS':<44} {rt['rss_mb']:>8.1f}MB {'':>10}  <= 100 MB",
+            f"{'lockstep paper flight, real-time factor':<44} {ls['realtime_factor']:>9.1f}x "
+            f"{'':>10}  >= 30x ({ls['flight_sim_s']:.0f} s in {ls['flight_wall_s']:.1f} s)",
+        ]
+    )
+
+
+def run_service_bench(quick: bool = False) -> dict:
+    """Both benchmarks, printed; returns {"lockstep": ..., "realtime": ...}."""
+    lockstep = bench_lockstep_paper(30.0 if quick else 75.0)
+    realtime = bench_realtime_hover(5.0 if quick else 10.0)
+    print(format_service_bench(lockstep, realtime))
+    return {"lockstep": lockstep, "realtime": realtime}
+
+
+if __name__ == "__main__":
+    run_service_bench()

@@ -1,0 +1,489 @@
+"""The MAVLink link to the autopilot (PX4 v1.13 or ``sitl serve``), over UDP or serial.
+
+The exchange is docs/mavlink.md's: MAVLink 2, the companion is (1, 191), the autopilot (1, 1).
+:class:`AutopilotLink` wraps a pymavlink ``mavutil.mavlink_connection`` but reads and parses the
+bytes itself, so that a receive never blocks, every message of a datagram is seen, and bad input
+is counted instead of raised:
+
+* BAD_DATA (random bytes, CRC errors) -> ``counters.bad_data``; a frame of an id pymavlink
+  cannot decode (``UNKNOWN_<id>``, which random bytes produce now and then) -> ``unknown_id``;
+* on UDP a datagram that ends inside a frame -> ``counters.truncated`` (the parser is reset at
+  every datagram boundary, so a truncated frame cannot swallow the next datagram);
+* a valid frame from another system / component -> ``counters.other_system`` /
+  ``counters.other_component``, otherwise ignored.
+
+It tracks the autopilot's HEARTBEAT (armed, mode), COMMAND_ACKs and link health: no HEARTBEAT
+for ``link.heartbeat_timeout`` (on the service clock, or no byte at all for that long on the wall
+clock) is a loss; the next HEARTBEAT is a reconnect, after which the message intervals are
+requested again.  A serial port that fails is closed and reopened every
+``link.reconnect_interval``.  Both directions are written to a ``.tlog`` (8-byte big-endian
+microseconds since the epoch + the raw frame, as pymavlink and MAVProxy write it).
+
+ATTITUDE becomes an :class:`~companion.measurements.AttitudeSample` through
+:mod:`companion.frames`, stamped by the injected clock.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import struct
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from companion.clock import Clock
+from companion.frames import frd_to_flu, ned_euler_to_ctrl
+from companion.mavlink_env import mavlink, mavutil  # sets MAVLINK20 before pymavlink
+from companion.measurements import AttitudeSample
+from companion.service_config import LinkConfig
+
+log = logging.getLogger("companion.link")
+
+OFFBOARD_MAIN_MODE = 6
+ARM_FORCE = 21196.0
+ACK_TIMEOUT = 0.5  # s of wall time before an unacknowledged command is sent again
+MAX_READS_PER_POLL = 512  # bound the work of one poll under a flood
+#: Streams requested after every (re)connect: message id -> rate (Hz); ATTITUDE's rate is
+#: ``link.attitude_rate_hz``.
+EXTRA_STREAMS = {
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 2.0,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+}
+
+
+@dataclass
+class LinkCounters:
+    """What the link saw; every rejected input is counted here."""
+
+    received: int = 0
+    sent: int = 0
+    bad_data: int = 0
+    truncated: int = 0
+    unknown_id: int = 0
+    other_system: int = 0
+    other_component: int = 0
+    bad_attitude: int = 0
+    io_errors: int = 0
+    heartbeat_losses: int = 0
+    reconnects: int = 0
+
+    def rejected(self) -> dict[str, int]:
+        return {
+            "bad_data": self.bad_data,
+            "truncated": self.truncated,
+            "unknown_id": self.unknown_id,
+            "other_system": self.other_system,
+            "other_component": self.other_component,
+            "bad_attitude": self.bad_attitude,
+        }
+
+
+@dataclass
+class AutopilotStatus:
+    """The autopilot as its HEARTBEATs (and EXTENDED_SYS_STATE) describe it."""
+
+    connected: bool = False
+    heartbeats: int = 0
+    armed: bool = False
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    landed_state: int = 0
+    last_heartbeat_t: float = -math.inf  # service clock
+    last_heartbeat_wall: float = -math.inf  # time.monotonic()
+    last_rx_wall: float = -math.inf
+
+    @property
+    def main_mode(self) -> int:
+        return (self.custom_mode >> 16) & 0xFF
+
+    @property
+    def offboard(self) -> bool:
+        return self.main_mode == OFFBOARD_MAIN_MODE
+
+    def describe(self) -> str:
+        arm = "armed" if self.armed else "disarmed"
+        sub = (self.custom_mode >> 24) & 0xFF
+        return f"{arm}, main mode {self.main_mode} sub {sub}, system_status {self.system_status}"
+
+
+@dataclass
+class PendingCommand:
+    msg: Any
+    sent_wall: float
+    retries_left: int
+
+
+@dataclass
+class LinkEvent:
+    kind: str  # "connected", "lost", "ack", "statustext", "mode"
+    detail: str
+
+
+def attitude_sample(msg: Any, t: float) -> AttitudeSample:
+    """An ATTITUDE message (NED / FRD) as the controller's sample at time ``t``."""
+    phi, theta, psi = ned_euler_to_ctrl(msg.roll, msg.pitch, msg.yaw)
+    p, q, r = frd_to_flu((msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+    return AttitudeSample(t, phi, theta, psi, p, q, r)
+
+
+class TlogWriter:
+    """A MAVLink telemetry log: per frame an 8-byte big-endian epoch-microsecond stamp + bytes."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh: IO[bytes] = self.path.open("wb")
+        self.frames = 0
+
+    def write(self, frame: bytes) -> None:
+        if self._fh.closed:
+            return
+        usec = int(time.time() * 1.0e6) & ~3
+        self._fh.write(struct.pack(">Q", usec) + bytes(frame))
+        self.frames += 1
+
+    def flush(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+
+class AutopilotLink:
+    """Non-blocking MAVLink 2 link to one autopilot; see the module docstring."""
+
+    def __init__(self, cfg: LinkConfig, clock: Clock, tlog_path: str | Path | None = None) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.counters = LinkCounters()
+        self.status = AutopilotStatus()
+        self.events: list[LinkEvent] = []
+        self.acks: dict[int, tuple[int, float]] = {}  # command -> (MAV_RESULT, service time)
+        self.autopilot_version: Any = None
+        self.last_attitude_ns: int = 0  # perf_counter_ns() when the newest ATTITUDE arrived
+        self._pending: dict[int, PendingCommand] = {}
+        self._requested: dict[int, list[float]] = {}  # command -> its params, for the ACK
+        self._conn: Any = None
+        self._udp = cfg.url.startswith(("udp:", "udpin:", "udpout:", "udpbcast:"))
+        self._next_open_wall = 0.0
+        self._next_heartbeat_wall = 0.0
+        self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
+        self._next_flush_wall = 0.0
+
+    # -- connection ----------------------------------------------------------------------------
+    @property
+    def is_open(self) -> bool:
+        return self._conn is not None
+
+    def open(self) -> bool:
+        """Open the port (UDP socket or serial device); False (and retried later) on failure."""
+        self._next_open_wall = time.monotonic() + self.cfg.reconnect_interval
+        try:
+            self._conn = mavutil.mavlink_connection(
+                self.cfg.url,
+                baud=self.cfg.baud,
+                source_system=self.cfg.system_id,
+                source_component=self.cfg.component_id,
+                autoreconnect=False,
+            )
+        except Exception as exc:  # serial.SerialException, OSError, ValueError
+            self.counters.io_errors += 1
+            log.warning("cannot open %s: %s (retrying)", self.cfg.url, exc)
+            self._conn = None
+            return False
+        self._conn.mav.robust_parsing = True
+        log.info("link open: %s", self.cfg.url)
+        return True
+
+    def fileno(self) -> int | None:
+        if self._conn is None:
+            return None
+        fd = getattr(self._conn, "fd", None)
+        if fd is None and hasattr(self._conn, "port"):
+            fd = self._conn.port.fileno()
+        return fd
+
+    def close(self) -> None:
+        if self._conn is not None:
+            with contextlib.suppress(Exception):
+                self._conn.close()
+            self._conn = None
+        if self._tlog is not None:
+            self._tlog.close()
+
+    def _drop_port(self, why: str) -> None:
+        self.counters.io_errors += 1
+        log.warning("link I/O error: %s; reopening every %.1f s", why, self.cfg.reconnect_interval)
+        with contextlib.suppress(Exception):
+            self._conn.close()
+        self._conn = None
+        self._next_open_wall = time.monotonic() + self.cfg.reconnect_interval
+        self._lose("port closed after an I/O error")
+
+    # -- receive -------------------------------------------------------------------------------
+    def poll(self) -> list[AttitudeSample]:
+        """Read and handle everything waiting (never blocks); returns the new attitude samples."""
+        out: list[AttitudeSample] = []
+        if self._conn is None:
+            return out
+        for _ in range(MAX_READS_PER_POLL):
+            try:
+                data = self._conn.recv(4096)
+            except Exception as exc:
+                self._drop_port(str(exc))
+                return out
+            if not data:
+                break
+            self.status.last_rx_wall = time.monotonic()
+            self._parse(data, out)
+        return out
+
+    def _parse(self, data: bytes, out: list[AttitudeSample]) -> None:
+        mav = self._conn.mav
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except Exception:  # a decoder bug must not take the loop down
+            msgs = []
+            self.counters.bad_data += 1
+            self._reset_parser()
+        for msg in msgs:
+            self._handle(msg, out)
+        if self._udp and mav.buf_len() > 0:
+            self.counters.truncated += 1
+            self._reset_parser()
+
+    def _reset_parser(self) -> None:
+        mav = self._conn.mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+    def _handle(self, msg: Any, out: list[AttitudeSample]) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.counters.bad_data += 1
+            return
+        if kind.startswith("UNKNOWN_"):  # pymavlink's MAVLink_unknown: an id it cannot decode
+            self.counters.unknown_id += 1
+            return
+        if self._tlog is not None:
+            self._tlog.write(msg.get_msgbuf())
+        self.counters.received += 1
+        if msg.get_srcSystem() != self.cfg.target_system:
+            self.counters.other_system += 1
+            return
+        if msg.get_srcComponent() != self.cfg.target_component:
+            self.counters.other_component += 1
+            return
+        handler = _HANDLERS.get(kind)
+        if handler is not None:
+            handler(self, msg, out)
+
+    def _on_heartbeat(self, msg: Any, out: list[AttitudeSample]) -> None:
+        st = self.status
+        armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        if st.heartbeats and (armed != st.armed or msg.custom_mode != st.custom_mode):
+            self.events.append(LinkEvent("mode", f"autopilot now {_describe(msg)}"))
+        st.heartbeats += 1
+        st.armed = armed
+        st.base_mode = msg.base_mode
+        st.custom_mode = msg.custom_mode
+        st.system_status = msg.system_status
+        st.last_heartbeat_t = self.clock.now()
+        st.last_heartbeat_wall = time.monotonic()
+        if not st.connected:
+            st.connected = True
+            if st.heartbeats > 1 or self.counters.heartbeat_losses:
+                self.counters.reconnects += 1
+            self.events.append(LinkEvent("connected", f"autopilot heartbeat: {st.describe()}"))
+            self.request_streams()
+
+    def _on_attitude(self, msg: Any, out: list[AttitudeSample]) -> None:
+        values = (msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        if not all(math.isfinite(v) for v in values):
+            self.counters.bad_attitude += 1
+            return
+        t_msg = msg.time_boot_ms * 1e-3
+        self.clock.observe(t_msg)
+        self.last_attitude_ns = time.perf_counter_ns()
+        out.append(attitude_sample(msg, self.clock.stamp(t_msg)))
+
+    def _on_ack(self, msg: Any, out: list[AttitudeSample]) -> None:
+        self.acks[msg.command] = (msg.result, self.clock.now())
+        self._pending.pop(msg.command, None)
+        params = self._requested.get(msg.command)
+        if msg.result == mavlink.MAV_RESULT_ACCEPTED and params is not None:
+            # the next HEARTBEAT confirms; until then the ACK is the newest word
+            if msg.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.status.armed = params[0] > 0.5
+            elif msg.command == mavlink.MAV_CMD_DO_SET_MODE:
+                self.status.custom_mode = int(params[1]) << 16
+        self.events.append(LinkEvent("ack", f"command {msg.command}: result {msg.result}"))
+
+    def _on_ext_state(self, msg: Any, out: list[AttitudeSample]) -> None:
+        self.status.landed_state = msg.landed_state
+
+    def _on_statustext(self, msg: Any, out: list[AttitudeSample]) -> None:
+        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
+        self.events.append(LinkEvent("statustext", text.rstrip("\x00")))
+
+    def _on_version(self, msg: Any, out: list[AttitudeSample]) -> None:
+        self.autopilot_version = msg
+
+    # -- health --------------------------------------------------------------------------------
+    def housekeeping(self) -> None:
+        """Heartbeat out (1 Hz), command retries, loss detection, reopening, tlog flush."""
+        wall = time.monotonic()
+        if self._conn is None:
+            if wall >= self._next_open_wall:
+                self.open()
+            return
+        if wall >= self._next_heartbeat_wall:
+            self._next_heartbeat_wall = wall + 1.0
+            self._send(
+                self._conn.mav.heartbeat_encode(
+                    mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                    mavlink.MAV_STATE_ACTIVE,
+                )
+            )  # fmt: skip
+        self._retry_commands(wall)
+        st, timeout = self.status, self.cfg.heartbeat_timeout
+        if st.connected and (
+            self.clock.now() - st.last_heartbeat_t > timeout or wall - st.last_rx_wall > timeout
+        ):
+            self._lose(f"no autopilot heartbeat for {timeout:.1f} s")
+        if self._tlog is not None and wall >= self._next_flush_wall:
+            self._tlog.flush()
+            self._next_flush_wall = wall + 1.0
+
+    def _lose(self, why: str) -> None:
+        if self.status.connected:
+            self.status.connected = False
+            self.counters.heartbeat_losses += 1
+            self._pending.clear()
+            self.events.append(LinkEvent("lost", why))
+
+    def _retry_commands(self, wall: float) -> None:
+        for cmd, p in list(self._pending.items()):
+            if wall - p.sent_wall < ACK_TIMEOUT:
+                continue
+            if p.retries_left <= 0:
+                del self._pending[cmd]
+                continue
+            p.retries_left -= 1
+            p.sent_wall = wall
+            self._send(p.msg)
+
+    # -- send ----------------------------------------------------------------------------------
+    def _send(self, msg: Any) -> None:
+        if self._conn is None:
+            return
+        try:
+            self._conn.mav.send(msg)
+        except Exception as exc:
+            self._drop_port(str(exc))
+            return
+        if getattr(self._conn, "portdead", False):  # pymavlink's serial write swallows errors
+            self._drop_port("serial write failed")
+            return
+        self.counters.sent += 1
+        if self._tlog is not None:
+            self._tlog.write(msg.get_msgbuf())
+
+    def command_long(self, command: int, *params: float, retries: int = 3) -> None:
+        """Send a COMMAND_LONG; resent every ACK_TIMEOUT until acknowledged (``retries`` times)."""
+        if self._conn is None:
+            return
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        msg = self._conn.mav.command_long_encode(
+            self.cfg.target_system, self.cfg.target_component, command, 0, *p
+        )
+        self.acks.pop(command, None)
+        self._requested[command] = p
+        self._pending[command] = PendingCommand(msg, time.monotonic(), retries)
+        self._send(msg)
+
+    def request_streams(self) -> None:
+        """SET_MESSAGE_INTERVAL for ATTITUDE and the extras; AUTOPILOT_VERSION once."""
+        rates = {mavlink.MAVLINK_MSG_ID_ATTITUDE: self.cfg.attitude_rate_hz, **EXTRA_STREAMS}
+        for name in self.cfg.unused_streams:
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+            if msg_id is None:
+                log.warning("link.unused_streams: no MAVLink message %s", name)
+            else:
+                rates[msg_id] = 0.0
+        for msg_id, hz in rates.items():
+            self._send_interval(msg_id, hz)
+        self.command_long(
+            mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION, retries=1
+        )
+
+    def _send_interval(self, msg_id: int, hz: float) -> None:
+        """One SET_MESSAGE_INTERVAL (``hz`` = 0: stream off); they share a command id, so their
+        ACKs are not matched one by one."""
+        if self._conn is None:
+            return
+        interval = 1e6 / hz if hz > 0 else -1.0
+        msg = self._conn.mav.command_long_encode(
+            self.cfg.target_system, self.cfg.target_component,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval, 0, 0, 0, 0, 0,
+        )  # fmt: skip
+        self._send(msg)
+
+    def set_offboard(self) -> None:
+        self.command_long(
+            mavlink.MAV_CMD_DO_SET_MODE,
+            mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+            OFFBOARD_MAIN_MODE,
+            retries=0,
+        )
+
+    def arm(self, on: bool = True, force: bool = False) -> None:
+        self.command_long(
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+            1.0 if on else 0.0,
+            ARM_FORCE if force else 0.0,
+            retries=0,
+        )
+
+    def last_ack(self, command: int) -> tuple[int, float] | None:
+        return self.acks.get(command)
+
+    def send_actuators(self, t: float, c: tuple[float, ...] | list[float]) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET, group 0, controls[i] = c_i (pass-through mixer)."""
+        if self._conn is None:
+            return
+        controls = [float(x) for x in c[:8]] + [0.0] * (8 - min(len(c), 8))
+        msg = self._conn.mav.set_actuator_control_target_encode(
+            max(0, int(t * 1e6)), 0, self.cfg.target_system, self.cfg.target_component, controls
+        )
+        self._send(msg)
+
+    def drain_events(self) -> list[LinkEvent]:
+        ev, self.events = self.events, []
+        return ev
+
+
+def _describe(msg: Any) -> str:
+    st = AutopilotStatus(
+        armed=bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+        custom_mode=msg.custom_mode,
+        system_status=msg.system_status,
+    )
+    return st.describe()
+
+
+_HANDLERS = {
+    "HEARTBEAT": AutopilotLink._on_heartbeat,
+    "ATTITUDE": AutopilotLink._on_attitude,
+    "COMMAND_ACK": AutopilotLink._on_ack,
+    "EXTENDED_SYS_STATE": AutopilotLink._on_ext_state,
+    "STATUSTEXT": AutopilotLink._on_statustext,
+    "AUTOPILOT_VERSION": AutopilotLink._on_version,
+}

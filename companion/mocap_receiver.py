@@ -1,0 +1,164 @@
+"""Motion-capture input: ATT_POS_MOCAP / VISION_POSITION_ESTIMATE datagrams on their own socket.
+
+The ground computer (or ``sitl serve``'s emitter) sends one MAVLink 2 frame per UDP datagram to
+``mocap.listen``.  :meth:`MocapReceiver.poll` drains the socket without blocking and returns the
+accepted positions, converted NED -> the controller's (north, west, up) by
+:mod:`companion.frames`, with ``t`` = arrival time on the service clock minus ``mocap.latency``.
+
+Every rejected datagram is counted per reason (:class:`MocapCounters`): a source address not in
+``mocap.allowed_sources``, oversized (> ``mocap.max_datagram``), undecodable (no valid frame, a CRC
+error, or bytes left over), a message type that is not a position, NaN/inf, absurd values
+(|coordinate| > ``mocap.max_position``), and out-of-order (the sender's ``time_usec`` not
+increasing; after 50 in a row the sender is taken to have restarted and its clock is followed).
+Datagrams that arrive in the same drain get the same arrival time on the lockstep clock; of
+those only the newest position is returned (``superseded`` counts the others).
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import math
+import socket
+from dataclasses import dataclass, fields
+from typing import Any
+
+from companion.frames import ned_to_ctrl
+from companion.mavlink_env import mavlink  # sets MAVLINK20 before pymavlink
+from companion.measurements import PositionSample
+from companion.service_config import MocapConfig, _host_port
+
+log = logging.getLogger("companion.mocap")
+
+POSITION_TYPES = ("ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE")
+MAX_DATAGRAMS_PER_POLL = 512
+RECV_BUFFER = 65536
+#: this many consecutive out-of-order frames means the sender restarted its clock: resync
+SENDER_RESTART = 50
+
+
+@dataclass
+class MocapCounters:
+    accepted: int = 0
+    superseded: int = 0
+    wrong_source: int = 0
+    oversized: int = 0
+    undecodable: int = 0
+    wrong_type: int = 0
+    non_finite: int = 0
+    absurd: int = 0
+    out_of_order: int = 0
+
+    def rejected(self) -> dict[str, int]:
+        return {
+            f.name: getattr(self, f.name)
+            for f in fields(self)
+            if f.name not in ("accepted", "superseded")
+        }
+
+
+def _decode(data: bytes) -> list[Any] | None:
+    """The frames of one datagram, or None if it is not entirely valid MAVLink."""
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    try:
+        msgs = parser.parse_buffer(data) or []
+    except Exception:
+        return None
+    bad = any(m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN_") for m in msgs)
+    if not msgs or parser.buf_len() > 0 or bad:
+        return None
+    return msgs
+
+
+def _ned_position(msg: Any) -> tuple[int, tuple[float, float, float]]:
+    """(sender time in us, NED position) of a position message."""
+    stamp = msg.time_usec if msg.get_type() == "ATT_POS_MOCAP" else msg.usec
+    return int(stamp), (float(msg.x), float(msg.y), float(msg.z))
+
+
+class MocapReceiver:
+    """A non-blocking UDP receiver of mocap positions; see the module docstring."""
+
+    def __init__(self, cfg: MocapConfig) -> None:
+        self.cfg = cfg
+        self.counters = MocapCounters()
+        self._allowed = {socket.gethostbyname(h) for h in cfg.allowed_sources}
+        self._last_usec: int | None = None
+        self._backwards = 0
+        host, port = _host_port("mocap.listen", cfg.listen)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind((host, port))
+        self.sock.setblocking(False)
+        self.address = self.sock.getsockname()
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def poll(self, now: float) -> list[PositionSample]:
+        """Drain the socket; ``now`` is the arrival time on the service clock."""
+        out: list[PositionSample] = []
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            try:
+                data, addr = self.sock.recvfrom(RECV_BUFFER)
+            except OSError as exc:
+                if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    break
+                if exc.errno == errno.ECONNREFUSED:
+                    continue
+                raise
+            sample = self.accept(data, addr[0], now)
+            if sample is None:
+                continue
+            if out and out[-1].t == sample.t:
+                out[-1] = sample
+                self.counters.superseded += 1
+            else:
+                out.append(sample)
+        return out
+
+    def accept(self, data: bytes, source: str, now: float) -> PositionSample | None:
+        """Check one datagram; a position sample, or None with the reason counted."""
+        c = self.counters
+        if source not in self._allowed:
+            c.wrong_source += 1
+            return None
+        if len(data) > self.cfg.max_datagram:
+            c.oversized += 1
+            return None
+        msgs = _decode(data)
+        if msgs is None:
+            c.undecodable += 1
+            return None
+        sample = None
+        for msg in msgs:
+            sample = self._position(msg, now) or sample
+        return sample
+
+    def _position(self, msg: Any, now: float) -> PositionSample | None:
+        c = self.counters
+        if msg.get_type() not in POSITION_TYPES:
+            c.wrong_type += 1
+            return None
+        usec, ned = _ned_position(msg)
+        if not all(math.isfinite(v) for v in ned):
+            c.non_finite += 1
+            return None
+        if max(abs(v) for v in ned) > self.cfg.max_position:
+            c.absurd += 1
+            return None
+        if self._last_usec is not None and usec <= self._last_usec:
+            c.out_of_order += 1
+            self._backwards += 1
+            if self._backwards < SENDER_RESTART:
+                return None
+            log.warning("mocap sender clock went back for %d frames: accepting it", SENDER_RESTART)
+        self._backwards = 0
+        self._last_usec = usec
+        c.accepted += 1
+        x, y, z = ned_to_ctrl(ned)
+        return PositionSample(now - self.cfg.latency, x, y, z)

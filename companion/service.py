@@ -1,0 +1,682 @@
+"""``companion run``: the 50 Hz flight service around :class:`~companion.flight.FlightCore`.
+
+The thin I/O shell (DESIGN.md): the MAVLink link (:mod:`companion.link`), the mocap receiver
+(:mod:`companion.mocap_receiver`), the local command interface, logs, and hooks for telemetry and
+the systemd watchdog.  All of it runs in one thread; the core is called between I/O, never raced.
+
+**Loop.**  ``clock.wait_until(next cycle, poll)`` blocks on the sockets (attitude samples go to
+the core as they arrive; in realtime mocap too), then one control cycle: commands, the sequence,
+``core.step(t)``, one SET_ACTUATOR_CONTROL_TARGET, the state-log record.  Realtime: the cycle
+times are deadlines on ``time.monotonic`` (``t_k+1 = t_k + dt``, no drift; an overrun of more
+than a period re-anchors the schedule).  Lockstep (docs/mavlink.md): the clock is the newest
+ATTITUDE's ``time_boot_ms``; a cycle runs on the ATTITUDE that reaches the next cycle time, after
+draining the mocap socket, and its setpoint is what advances the SITL by one period.
+
+**Sequence** (:class:`SequenceConfig`).  Wait for the autopilot's HEARTBEAT -> request message
+intervals -> stream idle setpoints (c = 0) -> after ``OFFBOARD_WARMUP`` s, DO_SET_MODE OFFBOARD,
+retried until ACCEPTED (``auto_offboard``; else the pilot switches) -> arm (``auto_arm``; else
+wait for the pilot, watching HEARTBEAT base_mode) -> ``core.takeoff`` (``auto_takeoff``; else a
+``takeoff`` command) -> hover.  ``adapt_after`` / ``land_after`` count from take-off; after the
+touchdown the service disarms, and with ``exit_when_landed`` ends.
+
+**Failsafes.**  Mocap stale: the core's blind descent.  Attitude stale: the core returns
+``stream=False`` and nothing is sent.  Autopilot heartbeat lost: the stream stops too; in both
+cases PX4's offboard-loss failsafe takes over.  When the link returns the intervals are requested
+again and the service streams idle setpoints on the ground; it never takes off again by itself
+(a ``takeoff`` command can).  If the autopilot leaves OFFBOARD or disarms while the core is
+flying, its failsafe is in charge and the core stops.  SIGINT / SIGTERM: land (if airborne) and
+disarm, at most ``sequence.shutdown_timeout`` s, then exit 0; a second signal stops at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import select
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+from companion.clock import Clock, make_clock
+from companion.commands import Command, CommandError, apply_command, parse_command
+from companion.flight import FLYING, CycleOutput, Event, FlightCore, Mode
+from companion.link import AutopilotLink, LinkEvent
+from companion.mocap_receiver import MocapReceiver
+from companion.service_config import ServiceConfig, _host_port
+from companion.state_log import StateLogWriter, cycle_record
+
+log = logging.getLogger("companion.service")
+
+OFFBOARD_WARMUP = 1.2  # s of idle setpoints before asking for OFFBOARD (PX4 wants ~1 s > 2 Hz)
+RETRY = 0.5  # s (service clock) between mode / arm attempts
+LOCKSTEP_EPS = 1e-6  # time_boot_ms is whole milliseconds; cycle times are sums of floats
+COUNTER_LOG_PERIOD = 1.0  # s of wall time between "rejected input" log lines
+DISARM_WAIT = 5.0  # s (wall) to wait for a disarm to be confirmed before exiting anyway
+
+#: reply to a command: a JSON-ready dict with at least "ok" (bool) and "message" (str)
+Reply = Callable[[dict], None]
+
+
+# -- hook points -------------------------------------------------------------------------------
+class TelemetryPublisher(Protocol):
+    """Zenoh telemetry (companion.telemetry).  Must never block the loop."""
+
+    def publish_cycle(self, out: CycleOutput, core: FlightCore) -> None: ...
+
+    def publish_event(self, event: Event) -> None: ...
+
+    def poll_commands(self) -> list[tuple[Command, Reply]]: ...
+
+
+class Watchdog(Protocol):
+    """sd_notify (companion.sdnotify): READY, STATUS, WATCHDOG after every good cycle, STOPPING."""
+
+    def ready(self) -> None: ...
+
+    def status(self, text: str) -> None: ...
+
+    def watchdog(self) -> None: ...
+
+    def stopping(self) -> None: ...
+
+
+class NullTelemetry:
+    def publish_cycle(self, out: CycleOutput, core: FlightCore) -> None:
+        pass
+
+    def publish_event(self, event: Event) -> None:
+        pass
+
+    def poll_commands(self) -> list[tuple[Command, Reply]]:
+        return []
+
+
+class NullWatchdog:
+    def ready(self) -> None:
+        pass
+
+    def status(self, text: str) -> None:
+        pass
+
+    def watchdog(self) -> None:
+        pass
+
+    def stopping(self) -> None:
+        pass
+
+
+# -- the local command interface ---------------------------------------------------------------
+class LocalCommands:
+    """JSON commands in UDP datagrams on loopback; each gets a JSON reply to its sender.
+
+    A datagram that is not a valid command is answered at once with ``{"ok": false, "message":
+    <what was wrong>}`` and counted in ``rejected``; valid ones are returned by :meth:`poll` with
+    a reply callback, to be applied between cycles.
+    """
+
+    def __init__(self, listen: str) -> None:
+        host, port = _host_port("commands.listen", listen)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.sock.setblocking(False)
+        self.address = self.sock.getsockname()
+        self.received = 0
+        self.rejected = 0
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def _reply_to(self, addr: Any) -> Reply:
+        def reply(obj: dict) -> None:
+            with contextlib.suppress(OSError):
+                self.sock.sendto(json.dumps(obj).encode(), addr)
+
+        return reply
+
+    def poll(self) -> list[tuple[Command, Reply]]:
+        out: list[tuple[Command, Reply]] = []
+        for _ in range(64):
+            try:
+                data, addr = self.sock.recvfrom(4096)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                continue
+            self.received += 1
+            reply = self._reply_to(addr)
+            try:
+                out.append((parse_command(data), reply))
+            except CommandError as exc:
+                self.rejected += 1
+                reply({"ok": False, "message": str(exc)})
+        return out
+
+
+def send_command(
+    obj: dict, to: str = "127.0.0.1:14700", timeout: float = 2.0
+) -> dict:  # pragma: no cover - exercised through the CLI in tests
+    """Send one command to a running service and return its reply (``companion command``)."""
+    host, port = _host_port("--to", to)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(timeout)
+        sock.sendto(json.dumps(obj).encode(), (host, port))
+        data, _ = sock.recvfrom(65536)
+    return json.loads(data)
+
+
+# -- state ------------------------------------------------------------------------------------
+@dataclass
+class SequenceState:
+    """Where the service is in its sequence (see the module docstring)."""
+
+    want_flight: bool = True  # get OFFBOARD + armed
+    takeoff_pending: bool = False
+    takeoff_z: float | None = None
+    commanded: bool = False  # an operator asked: switch / arm even without auto_*
+    stream_since: float | None = None
+    next_mode_try: float = 0.0
+    next_arm_try: float = 0.0
+    disarm_wanted: bool = False
+    takeoff_t: float | None = None
+    adapt_done: bool = False
+    land_done: bool = False
+    flown: bool = False
+    stop_requested: int = 0  # signals received
+    stop_deadline: float | None = None  # wall
+    landed_wall: float | None = None
+    phase: str = "waiting for the autopilot"
+
+
+@dataclass
+class ServiceStats:
+    cycles: int = 0
+    sent: int = 0
+    overruns: int = 0
+    commands: int = 0
+
+
+@dataclass
+class LogPaths:
+    run_id: str
+    directory: Path
+    tlog: Path | None
+    state_log: Path | None
+
+
+def make_run_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S") + f"-{os.getpid()}"
+
+
+def _link_latest(path: Path, name: str) -> None:
+    link = path.parent / name
+    tmp = path.parent / f".{name}.{os.getpid()}"
+    with contextlib.suppress(OSError):
+        if tmp.is_symlink() or tmp.exists():
+            tmp.unlink()
+        tmp.symlink_to(path.name)
+        os.replace(tmp, link)
+
+
+def log_paths(cfg: ServiceConfig, run_id: str | None = None) -> LogPaths:
+    run_id = run_id or make_run_id()
+    d = Path(cfg.logging.directory)
+    return LogPaths(
+        run_id,
+        d,
+        d / f"{run_id}.tlog" if cfg.logging.tlog else None,
+        d / f"{run_id}.state.jsonl" if cfg.logging.state_log else None,
+    )
+
+
+# -- the service ------------------------------------------------------------------------------
+class Service:
+    """One companion: link, mocap, commands, sequence and the flight core; :meth:`run` it."""
+
+    def __init__(
+        self,
+        cfg: ServiceConfig,
+        clock: Clock | None = None,
+        telemetry: TelemetryPublisher | None = None,
+        watchdog: Watchdog | None = None,
+        run_id: str | None = None,
+    ) -> None:
+        self.cfg = cfg.validate()
+        self.clock = clock or make_clock(cfg.link.clock)
+        self.telemetry = telemetry or NullTelemetry()
+        self.watchdog = watchdog or NullWatchdog()
+        self.core = FlightCore(cfg.flight())
+        self.dt = self.core.dt
+        self.paths = log_paths(cfg, run_id)
+        self.link = AutopilotLink(cfg.link, self.clock, self.paths.tlog)
+        self.mocap = MocapReceiver(cfg.mocap)
+        self.commands = LocalCommands(cfg.commands.listen) if cfg.commands.enabled else None
+        self.seq = SequenceState(takeoff_pending=cfg.sequence.auto_takeoff)
+        self.stats = ServiceStats()
+        self.exit_code: int | None = None
+        self.state_log = self._open_state_log()
+        self._next_t: float | None = None
+        self._started = False
+        self._next_counter_log = 0.0
+        self._last_rejected: dict[str, int] = {}
+        self._stop_event = threading.Event()
+
+    # -- setup / teardown ------------------------------------------------------------------
+    def _open_state_log(self) -> StateLogWriter | None:
+        p = self.paths.state_log
+        if p is None:
+            return None
+        header = {
+            "source": "companion run",
+            "run_id": self.paths.run_id,
+            "n_rotors": self.core.n,
+            "rate_hz": self.cfg.control.rate_hz,
+            "a_hat_0": self.core.a0.tolist(),
+            "clock": "lockstep" if self.clock.lockstep else "realtime",
+            "config": json.loads(json.dumps(asdict(self.cfg), default=str)),
+        }
+        writer = StateLogWriter(p, header)
+        _link_latest(p, "latest.state.jsonl")
+        if self.paths.tlog is not None:
+            _link_latest(self.paths.tlog, "latest.tlog")
+        return writer
+
+    def close(self) -> None:
+        self._log_counters(force=True)
+        self.link.close()
+        self.mocap.close()
+        if self.commands is not None:
+            self.commands.close()
+        self._flush_events()
+        if self.state_log is not None:
+            self.state_log.event(self.clock.now(), "summary", json.dumps(self.summary()))
+            self.state_log.close()
+
+    def install_signal_handlers(self) -> None:
+        """SIGINT / SIGTERM request a landing and a clean exit (main thread only)."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.request_stop())
+
+    def request_stop(self) -> None:
+        """Land and disarm, then exit 0 (thread- and signal-safe); twice: stop at once."""
+        self.seq.stop_requested += 1
+        self._stop_event.set()
+
+    # -- main loop ---------------------------------------------------------------------------
+    def run(self) -> int:
+        log.info(
+            "companion run %s: link %s (%s clock), mocap %s, commands %s",
+            self.paths.run_id,
+            self.cfg.link.url,
+            "lockstep" if self.clock.lockstep else "realtime",
+            _addr(self.mocap.address),
+            _addr(self.commands.address) if self.commands else "off",
+        )
+        for what, p in (("tlog", self.paths.tlog), ("state log", self.paths.state_log)):
+            if p is not None:
+                log.info("%s: %s", what, p)
+        self.link.open()
+        try:
+            while self.exit_code is None:
+                self.iterate()
+        finally:
+            self.watchdog.stopping()
+            self.close()
+        log.info("companion stopped (exit %d): %s", self.exit_code, self.summary())
+        return self.exit_code
+
+    def iterate(self) -> None:
+        """One pass: wait for the next cycle (polling I/O), maybe a cycle, housekeeping."""
+        if self._next_t is None:
+            self._poll(0.05)
+            reached = False
+        else:
+            eps = LOCKSTEP_EPS if self.clock.lockstep else 0.0
+            reached = self.clock.wait_until(self._next_t - eps, self._poll, 0.05)
+        if reached:  # the cycle first: housekeeping would add to the sensor-to-actuator latency
+            self._cycle()
+        self._housekeeping()
+
+    def _poll(self, timeout: float) -> None:
+        fds = [self.commands] if self.commands else []
+        link_fd = self.link.fileno()
+        if not self.clock.lockstep:
+            fds.append(self.mocap)
+        try:
+            if link_fd is not None:
+                fds.append(link_fd)
+            ready, _, _ = select.select(fds, [], [], timeout)
+        except (OSError, ValueError):
+            ready = []
+        if link_fd is not None and link_fd in ready:
+            for sample in self.link.poll():
+                self.core.on_attitude(sample)
+        if self.mocap in ready:
+            self._drain_mocap()
+
+    def _drain_mocap(self) -> None:
+        for sample in self.mocap.poll(self.clock.now()):
+            self.core.on_position(sample)
+
+    # -- housekeeping (between cycles) -------------------------------------------------------
+    def _housekeeping(self) -> None:
+        self.link.housekeeping()
+        t = self.clock.now()
+        for ev in self.link.drain_events():
+            self._on_link_event(t, ev)
+        self._handle_commands(t)
+        if self._stop_event.is_set():
+            self._stopping(t)
+        self._log_counters()
+        self._flush_events()
+        if self.seq.flown and self.exit_code is None:
+            self._maybe_exit_landed()
+
+    def _on_link_event(self, t: float, ev: LinkEvent) -> None:
+        if ev.kind == "connected":
+            log.info("autopilot link up: %s", ev.detail)
+            self._event(t, "link", f"connected: {ev.detail}")
+            reconnect = self._started
+            self.seq.stream_since = None
+            if not self._started:
+                self._started = True
+                self._next_t = self.clock.now()
+                self.watchdog.ready()
+            if reconnect:
+                self.seq.want_flight = self.seq.takeoff_pending = False
+                self._set_phase("reconnected: on the ground, streaming idle (take-off on command)")
+            else:
+                self._set_phase("link up: streaming idle setpoints")
+        elif ev.kind == "lost":
+            self._event(
+                t, "failsafe", f"autopilot link lost ({ev.detail}): setpoint stream stopped, "
+                "the autopilot's offboard-loss failsafe is in charge",
+            )  # fmt: skip
+            if self.core.mode in FLYING:
+                self.core.stop_motors(t, "autopilot link lost")
+            self.seq.want_flight = self.seq.takeoff_pending = False
+            self._set_phase("autopilot link lost: waiting for it to return")
+        elif ev.kind == "statustext":
+            log.warning("autopilot: %s", ev.detail)
+            self._event(t, "statustext", ev.detail)
+        elif ev.kind == "mode":
+            log.info("%s", ev.detail)
+            self._event(t, "autopilot", ev.detail)
+        else:
+            log.debug("%s: %s", ev.kind, ev.detail)
+
+    def _set_phase(self, text: str) -> None:
+        if text != self.seq.phase:
+            self.seq.phase = text
+            log.info("%s", text)
+            self.watchdog.status(text)
+
+    def _event(self, t: float, kind: str, detail: str) -> None:
+        self.core.events.append(Event(t, kind, detail))
+
+    def rejected_counts(self) -> dict[str, int]:
+        counts = {f"link.{k}": v for k, v in self.link.counters.rejected().items()}
+        counts.update({f"mocap.{k}": v for k, v in self.mocap.counters.rejected().items()})
+        counts["core.attitude"] = self.core.rejected_attitude
+        counts["core.position"] = self.core.positions.rejected
+        if self.commands is not None:
+            counts["commands.rejected"] = self.commands.rejected
+        return counts
+
+    def _log_counters(self, force: bool = False) -> None:
+        wall = time.monotonic()
+        if not force and wall < self._next_counter_log:
+            return
+        self._next_counter_log = wall + COUNTER_LOG_PERIOD
+        counts = self.rejected_counts()
+        changed = {k: v for k, v in counts.items() if v != self._last_rejected.get(k, 0)}
+        if changed:
+            self._last_rejected = counts
+            nonzero = {k: v for k, v in counts.items() if v}
+            log.warning("rejected input so far: %s", nonzero)
+            if self.state_log is not None:
+                self.state_log.event(self.clock.now(), "rejected", json.dumps(nonzero))
+
+    def summary(self) -> dict:
+        return {
+            "cycles": self.stats.cycles,
+            "sent": self.stats.sent,
+            "overruns": self.stats.overruns,
+            "commands": self.stats.commands,
+            "mode": self.core.mode.value,
+            "link": asdict(self.link.counters),
+            "mocap_accepted": self.mocap.counters.accepted,
+            "rejected": {k: v for k, v in self.rejected_counts().items() if v},
+        }
+
+    # -- commands --------------------------------------------------------------------------
+    def _handle_commands(self, t: float) -> None:
+        pending = self.commands.poll() if self.commands else []
+        pending += self.telemetry.poll_commands()
+        for cmd, reply in pending:
+            self.stats.commands += 1
+            try:
+                ok, message, extra = self.apply(t, cmd)
+            except Exception as exc:  # a command must never take the loop down
+                log.exception("command %s failed", cmd)
+                ok, message, extra = False, f"internal error: {exc}", {}
+            log.info("command %s %s -> %s: %s", cmd.name, cmd.args, ok, message)
+            reply({"ok": ok, "message": message, **extra})
+
+    def apply(self, t: float, cmd: Command) -> tuple[bool, str, dict]:
+        """Apply one runtime command; the service's own part around apply_command."""
+        seq, ap = self.seq, self.link.status
+        if cmd.name == "status":
+            return True, f"mode {self.core.mode.value}", self.status()
+        if cmd.name == "takeoff":
+            if self.core.mode in FLYING:
+                return False, f"already flying (mode {self.core.mode.value})", {}
+            if not ap.connected:
+                return False, "no autopilot link", {}
+            seq.want_flight = seq.takeoff_pending = seq.commanded = True
+            seq.disarm_wanted = False
+            seq.takeoff_z = cmd.args.get("z")
+            if ap.offboard and ap.armed:
+                return self._try_takeoff(t) + ({},)
+            return True, "switching to OFFBOARD and arming; take-off follows", {}
+        if cmd.name == "disarm":
+            seq.want_flight = seq.takeoff_pending = False
+            seq.disarm_wanted = True
+            seq.next_arm_try = t
+        ok, message = apply_command(self.core, t, cmd)
+        return ok, message, {}
+
+    def status(self) -> dict:
+        ap = self.link.status
+        return {
+            "t": self.clock.now(),
+            "mode": self.core.mode.value,
+            "phase": self.seq.phase,
+            "connected": ap.connected,
+            "armed": ap.armed,
+            "offboard": ap.offboard,
+            "adaptation": self.core.adaptation_enabled,
+            "cycles": self.stats.cycles,
+            "rejected": {k: v for k, v in self.rejected_counts().items() if v},
+        }
+
+    # -- the sequence ------------------------------------------------------------------------
+    def _sequence(self, t: float) -> None:
+        seq, ap, core, sc = self.seq, self.link.status, self.core, self.cfg.sequence
+        if not ap.connected:
+            return
+        if seq.stream_since is None:
+            seq.stream_since = t
+        flying = core.mode in FLYING
+        fresh = seq.takeoff_t is not None and ap.last_heartbeat_t > seq.takeoff_t
+        if flying and fresh and not (ap.offboard and ap.armed):
+            self._autopilot_took_over(t)
+            return
+        if seq.flown and core.mode is Mode.LANDED and seq.landed_wall is None:
+            seq.landed_wall = time.monotonic()
+            seq.disarm_wanted = True
+            seq.want_flight = False
+            self._set_phase("landed: disarming")
+        if seq.want_flight and not flying:
+            self._get_ready(t)
+        if flying and seq.takeoff_t is not None:
+            since = t - seq.takeoff_t
+            if 0 <= sc.adapt_after <= since and not seq.adapt_done:
+                seq.adapt_done = True
+                core.set_adaptation(t, True)
+            if 0 <= sc.land_after <= since and not seq.land_done:
+                seq.land_done = True
+                core.land(t)
+                self._set_phase("landing (sequence.land_after)")
+        if seq.disarm_wanted and t >= seq.next_arm_try:
+            if ap.armed:
+                self.link.arm(False)
+                seq.next_arm_try = t + RETRY
+            else:
+                seq.disarm_wanted = False
+
+    def _get_ready(self, t: float) -> None:
+        seq, ap, sc = self.seq, self.link.status, self.cfg.sequence
+        if not ap.offboard:
+            if not (sc.auto_offboard or seq.commanded):
+                self._set_phase("streaming idle: waiting for the pilot to select OFFBOARD")
+            elif t - seq.stream_since >= OFFBOARD_WARMUP and t >= seq.next_mode_try:
+                self._set_phase("requesting OFFBOARD")
+                self.link.set_offboard()
+                seq.next_mode_try = t + RETRY
+        elif not ap.armed:
+            if not (sc.auto_arm or seq.commanded):
+                self._set_phase("OFFBOARD: waiting for the pilot to arm")
+            elif t >= seq.next_arm_try:
+                self._set_phase("OFFBOARD: arming")
+                self.link.arm(True)
+                seq.next_arm_try = t + RETRY
+        elif seq.takeoff_pending:
+            self._try_takeoff(t)
+        else:
+            self._set_phase("armed in OFFBOARD: on the ground, take-off on command")
+
+    def _try_takeoff(self, t: float) -> tuple[bool, str]:
+        seq = self.seq
+        if not self.core.takeoff(t, seq.takeoff_z):
+            return False, f"take-off refused (mode {self.core.mode.value}, sensors not fresh?)"
+        seq.takeoff_pending = False
+        seq.takeoff_t = t
+        seq.adapt_done = seq.land_done = False
+        seq.flown = True
+        seq.landed_wall = None
+        self._set_phase("flying")
+        return True, "taking off"
+
+    def _autopilot_took_over(self, t: float) -> None:
+        ap = self.link.status
+        why = f"autopilot left offboard control ({ap.describe()}): its failsafe is in charge"
+        log.warning("%s", why)
+        self.core.stop_motors(t, why)
+        self.seq.want_flight = self.seq.takeoff_pending = False
+        self._set_phase("autopilot in charge: on the ground, streaming idle")
+
+    def _maybe_exit_landed(self) -> None:
+        seq = self.seq
+        if not self.cfg.sequence.exit_when_landed or seq.landed_wall is None:
+            return
+        disarmed = not self.link.status.armed or not self.link.status.connected
+        if disarmed or time.monotonic() - seq.landed_wall > DISARM_WAIT:
+            if not disarmed:
+                log.warning("disarm not confirmed after %.0f s; exiting anyway", DISARM_WAIT)
+            self._set_phase("landed and disarmed: exiting (sequence.exit_when_landed)")
+            self.exit_code = 0
+
+    def _stopping(self, t: float) -> None:
+        seq, core = self.seq, self.core
+        if seq.stop_deadline is None:
+            seq.stop_deadline = time.monotonic() + self.cfg.sequence.shutdown_timeout
+            seq.want_flight = seq.takeoff_pending = False
+            log.info("stop requested: landing and disarming (at most %.0f s)",
+                     self.cfg.sequence.shutdown_timeout)  # fmt: skip
+            self._event(t, "shutdown", "stop requested")
+            if core.mode in (Mode.TAKEOFF, Mode.HOLD):
+                core.land(t)
+        flying = core.mode in FLYING
+        armed = self.link.status.connected and self.link.status.armed
+        if not flying and armed and not seq.disarm_wanted:
+            seq.disarm_wanted = True
+        if not flying and not armed:
+            self.exit_code = 0
+        elif seq.stop_requested > 1 or time.monotonic() > seq.stop_deadline:
+            log.warning("stopping now: motors stopped, disarm sent")
+            core.stop_motors(t, "shutdown")
+            self.link.arm(False)
+            self.exit_code = 0
+
+    # -- one control cycle -------------------------------------------------------------------
+    def _cycle(self) -> None:
+        t = self.clock.now()
+        late_us = (t - self._next_t) * 1e6  # realtime: how late the cycle started
+        if self.clock.lockstep:
+            self._drain_mocap()  # the datagrams sent before this ATTITUDE are queued already
+            self._next_t = t + self.dt
+        else:
+            self._next_t += self.dt
+            if t - self._next_t > self.dt:
+                self.stats.overruns += 1
+                self._next_t = t + self.dt
+        self._sequence(t)
+        out = self.core.step(t)
+        send = out.stream and self.link.status.connected
+        latency_us = None
+        if send:
+            self.link.send_actuators(t, out.c)
+            self.stats.sent += 1
+            latency_us = (time.perf_counter_ns() - self.link.last_attitude_ns) / 1000.0
+        self.stats.cycles += 1
+        self._record(out, send, latency_us, late_us)
+        self.telemetry.publish_cycle(out, self.core)
+        if send:
+            self.watchdog.watchdog()
+
+    def _flush_events(self) -> None:
+        """The core's and the service's events to the log, the state log and telemetry."""
+        events, self.core.events = self.core.events, []
+        for ev in events:
+            self.telemetry.publish_event(ev)
+            if ev.kind not in ("link", "failsafe", "statustext", "autopilot"):
+                log.info("t=%.2f %s: %s", ev.t, ev.kind, ev.detail)
+            elif ev.kind == "failsafe":
+                log.warning("t=%.2f failsafe: %s", ev.t, ev.detail)
+            if self.state_log is not None:
+                self.state_log.event(ev.t, ev.kind, ev.detail)
+
+    def _record(
+        self, out: CycleOutput, sent: bool, latency_us: float | None, late_us: float
+    ) -> None:
+        self._flush_events()
+        if self.state_log is None:
+            return
+        extra = {
+            "sent": sent,
+            "wall": time.monotonic(),
+            "latency_us": latency_us,
+            "late_us": round(late_us, 1),
+        }
+        self.state_log.record(cycle_record(out, self.core.controller.a_hat, extra))
+
+
+def _addr(address: tuple) -> str:
+    return f"{address[0]}:{address[1]}"
+
+
+def run_service(cfg: ServiceConfig, **kwargs: Any) -> int:
+    """Build and run a :class:`Service` with signal handlers (``companion run``)."""
+    service = Service(cfg, **kwargs)
+    service.install_signal_handlers()
+    return service.run()

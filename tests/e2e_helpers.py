@@ -1,0 +1,395 @@
+"""Helpers for the companion's service, interop and end-to-end tests.
+
+* :func:`free_udp_port` / :func:`free_udp_ports` -- loopback ports nobody uses right now.
+* :class:`FakeAutopilot` -- a minimal, physics-free MAVLink autopilot in a thread (HEARTBEAT,
+  COMMAND_ACK, OFFBOARD / arming, ATTITUDE of a level vehicle, the lockstep stepping of
+  docs/mavlink.md) for tests of the service's sequencing and bad-input handling.
+* :class:`UdpRelay` -- a thread forwarding datagrams both ways between two peers, which a test
+  can pause (cut the link) and resume.
+* :class:`Proc` -- a subprocess (``sitl serve`` / ``companion run``) with its output captured to
+  a file, always stopped by :meth:`Proc.stop`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from companion.mavlink_env import mavlink
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports free on 127.0.0.1 (bound briefly, then released)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def free_udp_port() -> int:
+    return free_udp_ports(1)[0]
+
+
+def encoder(system: int, component: int) -> mavlink.MAVLink:
+    """A pymavlink encoder (MAVLink 2) whose ``pack`` output the tests send by hand."""
+    mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
+    mav.robust_parsing = True
+    return mav
+
+
+def pack(mav: mavlink.MAVLink, msg) -> bytes:
+    return bytes(msg.pack(mav))
+
+
+@dataclass
+class FakeAutopilot:
+    """A level, motionless 'autopilot' speaking just enough PX4 (docs/mavlink.md).
+
+    Sends to ``peer_port`` (the companion's link.url udpin port) from its own socket; in lockstep
+    each SET_ACTUATOR_CONTROL_TARGET advances time by ``period`` and is answered with (HEARTBEAT
+    every simulated second,) ATTITUDE; without actuator targets for ``lockstep_timeout`` wall
+    seconds it free-runs (ATTITUDE at 50 Hz of wall time).  ``paused`` drops all traffic.
+    """
+
+    peer_port: int
+    lockstep: bool = True
+    period: float = 0.02
+    lockstep_timeout: float = 0.3
+    mocap_port: int | None = None
+    armed: bool = False
+    offboard: bool = False
+    paused: bool = False
+    actuators: list[tuple[float, tuple[float, ...]]] = field(default_factory=list)
+    commands: list[int] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.mav = encoder(1, 1)
+        self.mocap_mav = encoder(255, 197)
+        self.parser = encoder(0, 0)
+        self.t = 0.0
+        self._next_hb = 0.0
+        self._last_actuator_wall = -1e9
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> FakeAutopilot:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+        self.sock.close()
+
+    def send(self, msg) -> None:
+        if not self.paused:
+            with contextlib.suppress(OSError):
+                self.sock.sendto(pack(self.mav, msg), ("127.0.0.1", self.peer_port))
+
+    def heartbeat(self):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        mode = (6 << 16) if self.offboard else (4 << 16 | 3 << 24)
+        return self.mav.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, mode,
+            mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY,
+        )  # fmt: skip
+
+    def _emit(self) -> None:
+        if self.t >= self._next_hb:
+            self._next_hb = self.t + 1.0
+            self.send(self.heartbeat())
+        if self.mocap_port is not None and not self.paused:
+            msg = self.mocap_mav.att_pos_mocap_encode(int(self.t * 1e6), (1, 0, 0, 0), 0, 0, 0)
+            with contextlib.suppress(OSError):
+                self.sock.sendto(pack(self.mocap_mav, msg), ("127.0.0.1", self.mocap_port))
+        ms = int(round(self.t * 1000))
+        self.send(self.mav.attitude_encode(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+    def _handle(self, msg) -> None:
+        kind = msg.get_type()
+        if kind == "SET_ACTUATOR_CONTROL_TARGET":
+            self.actuators.append((self.t, tuple(msg.controls)))
+            self._last_actuator_wall = time.monotonic()
+            if self.lockstep:
+                self.t = round(self.t + self.period, 6)
+                self._emit()
+        elif kind == "COMMAND_LONG":
+            self.commands.append(msg.command)
+            if msg.command == mavlink.MAV_CMD_DO_SET_MODE:
+                self.offboard = int(msg.param2) == 6
+            elif msg.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.armed = msg.param1 > 0.5
+            self.send(
+                self.mav.command_ack_encode(msg.command, mavlink.MAV_RESULT_ACCEPTED, 0, 0, 0, 0)
+            )
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        next_free = t0
+        while not self._stop.is_set():
+            r, _, _ = select.select([self.sock], [], [], 0.005)
+            if r:
+                try:
+                    data, _ = self.sock.recvfrom(65536)
+                except OSError:
+                    continue
+                if self.paused:
+                    continue
+                for msg in self.parser.parse_buffer(data) or []:
+                    if msg.get_type() != "BAD_DATA":
+                        self._handle(msg)
+            wall = time.monotonic()
+            free = not self.lockstep or wall - self._last_actuator_wall > self.lockstep_timeout
+            if free and wall >= next_free:
+                next_free = wall + self.period
+                self.t = round(self.t + self.period, 6)
+                self._emit()
+
+
+class UdpRelay:
+    """Forwards datagrams between ``a`` (learned from the first datagram received on
+    ``port_a``) and ``b`` (a fixed address), both ways; :attr:`paused` drops everything."""
+
+    def __init__(self, b_port: int) -> None:
+        self.sock_a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock_a.bind(("127.0.0.1", 0))
+        self.port_a = self.sock_a.getsockname()[1]
+        self.sock_b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock_b.bind(("127.0.0.1", 0))
+        self.b = ("127.0.0.1", b_port)
+        self.a: tuple[str, int] | None = None
+        self.paused = False
+        self.forwarded = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            r, _, _ = select.select([self.sock_a, self.sock_b], [], [], 0.05)
+            for s in r:
+                try:
+                    data, addr = s.recvfrom(65536)
+                except OSError:
+                    continue
+                if s is self.sock_a:
+                    self.a = addr
+                if self.paused:
+                    continue
+                with contextlib.suppress(OSError):
+                    if s is self.sock_a:
+                        self.sock_b.sendto(data, self.b)
+                    elif self.a is not None:
+                        self.sock_a.sendto(data, self.a)
+                    self.forwarded += 1
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.sock_a.close()
+        self.sock_b.close()
+
+
+class Proc:
+    """A child process of the test, output to ``log_path``; :meth:`stop` always ends it."""
+
+    def __init__(self, args: list[str], log_path: Path, env: dict | None = None) -> None:
+        self.args = args
+        self.log_path = log_path
+        self._fh = log_path.open("wb")
+        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(REPO), **(env or {})}
+        self.popen = subprocess.Popen(
+            [sys.executable, *args], cwd=REPO, stdout=self._fh, stderr=subprocess.STDOUT,
+            env=full_env,
+        )  # fmt: skip
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def output(self) -> str:
+        self._fh.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def wait(self, timeout: float) -> int:
+        return self.popen.wait(timeout=timeout)
+
+    def signal(self, sig: int) -> None:
+        if self.popen.poll() is None:
+            self.popen.send_signal(sig)
+
+    def stop(self, timeout: float = 5.0) -> int | None:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+            try:
+                self.popen.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait(timeout=5.0)
+        self._fh.close()
+        return self.popen.returncode
+
+
+def wait_for(predicate, timeout: float, interval: float = 0.02) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` wall seconds passed."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(interval)
+    return bool(predicate())
+
+
+# -- separate processes: sitl serve + companion run ---------------------------------------------
+def toml_text(tables: dict[str, dict]) -> str:
+    """A TOML document of flat tables (strings, numbers, booleans)."""
+
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return f'"{v}"'
+        return repr(v)
+
+    lines = []
+    for name, table in tables.items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {value(v)}" for k, v in table.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+@dataclass
+class Flight:
+    """A running ``sitl serve`` + ``companion run`` pair on free loopback ports."""
+
+    tmp: Path
+    ports: dict[str, int]
+    sitl: Proc | None = None
+    companion: Proc | None = None
+    relays: dict[str, UdpRelay] = field(default_factory=dict)
+
+    @property
+    def log_dir(self) -> Path:
+        return self.tmp / "logs"
+
+    def command(self, obj: dict, timeout: float = 2.0) -> dict:
+        from companion.service import send_command
+
+        return send_command(obj, f"127.0.0.1:{self.ports['commands']}", timeout)
+
+    def status(self) -> dict:
+        return self.command({"cmd": "status"})
+
+    def wait_status(self, predicate, timeout: float) -> dict:
+        deadline = time.monotonic() + timeout
+        last: dict = {}
+        while time.monotonic() < deadline:
+            with contextlib.suppress(OSError, ValueError):
+                last = self.status()
+                if predicate(last):
+                    return last
+            time.sleep(0.05)
+        out = self.companion.output()[-3000:] if self.companion else ""
+        raise AssertionError(f"status never matched within {timeout} s; last: {last}\n{out}")
+
+    def state_log(self):
+        from companion.state_log import read_state_log
+
+        return read_state_log(self.log_dir / "latest.state.jsonl")
+
+    def stop(self) -> None:
+        for proc in (self.companion, self.sitl):
+            if proc is not None:
+                proc.stop()
+        for relay in self.relays.values():
+            relay.close()
+
+
+def start_flight(
+    tmp: Path,
+    *,
+    lockstep: bool = True,
+    sequence: dict | None = None,
+    sitl_flags: tuple[str, ...] = (),
+    link_relay: bool = False,
+    mocap_relay: bool = False,
+    serial: bool = False,
+    gcs_port: int | None = None,
+    companion_tables: dict | None = None,
+) -> Flight:
+    """Start the pair (SITL first when its pty path is needed); the caller must ``stop()``."""
+    names = ("offboard_bind", "offboard_target", "mocap", "commands", "gcs_bind")
+    ports = dict(zip(names, free_udp_ports(len(names)), strict=True))
+    flight = Flight(tmp, ports)
+    try:
+        sitl_link_target, sitl_mocap_target = ports["offboard_target"], ports["mocap"]
+        if link_relay:
+            flight.relays["link"] = UdpRelay(ports["offboard_target"])
+            sitl_link_target = flight.relays["link"].port_a
+        if mocap_relay:
+            flight.relays["mocap"] = UdpRelay(ports["mocap"])
+            sitl_mocap_target = flight.relays["mocap"].port_a
+        args = [
+            "-m", "sitl", "serve", "--clock", "lockstep" if lockstep else "realtime",
+            "--seed", "1", "--quiet",
+            "--offboard-bind", f"127.0.0.1:{ports['offboard_bind']}",
+            "--offboard-target", f"127.0.0.1:{sitl_link_target}",
+            "--mocap-target", f"127.0.0.1:{sitl_mocap_target}",
+        ]  # fmt: skip
+        if gcs_port is None:
+            args.append("--no-gcs")
+        else:
+            args += ["--gcs-bind", f"127.0.0.1:{ports['gcs_bind']}",
+                     "--gcs-target", f"127.0.0.1:{gcs_port}"]  # fmt: skip
+        url = f"udpin:127.0.0.1:{ports['offboard_target']}"
+        if serial:
+            path_file = tmp / "pty.path"
+            args += ["--serial", "pty", "--serial-path-file", str(path_file)]
+        flight.sitl = Proc([*args, *sitl_flags], tmp / "sitl.out")
+        if serial:
+            assert wait_for(path_file.exists, 20.0), flight.sitl.output()
+            url = path_file.read_text().strip()
+        tables = {
+            "link": {"url": url, "clock": "lockstep" if lockstep else "realtime"},
+            "mocap": {"listen": f"127.0.0.1:{ports['mocap']}"},
+            "commands": {"listen": f"127.0.0.1:{ports['commands']}"},
+            "sequence": sequence or {},
+            "logging": {"directory": str(tmp / "logs")},
+        }
+        for k, v in (companion_tables or {}).items():
+            tables.setdefault(k, {}).update(v)
+        cfg = tmp / "companion.toml"
+        cfg.write_text(toml_text(tables))
+        flight.companion = Proc(["-m", "companion", "run", "--config", str(cfg)],
+                                tmp / "companion.out")  # fmt: skip
+    except BaseException:
+        flight.stop()
+        raise
+    return flight

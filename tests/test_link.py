@@ -1,0 +1,223 @@
+"""The MAVLink link: ATTITUDE conversion, bad input, heartbeat loss / reconnect, tlog, serial."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+
+import pytest
+
+from companion.clock import LockstepClock, RealtimeClock
+from companion.link import AutopilotLink, attitude_sample
+from companion.mavlink_env import mavlink, mavutil
+from companion.service_config import LinkConfig
+from tests.e2e_helpers import encoder, free_udp_port, pack, wait_for
+
+
+def test_attitude_sample_converts_frd_ned_to_controller_frames():
+    mav = encoder(1, 1)
+    msg = mav.attitude_encode(1234, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+    s = attitude_sample(msg, 7.0)
+    assert s.t == 7.0
+    assert (s.phi, s.theta, s.psi) == pytest.approx((0.1, -0.2, -0.3))
+    assert (s.p, s.q, s.r) == pytest.approx((0.4, -0.5, -0.6))
+
+
+class Peer:
+    """The autopilot side of a UDP link under test: sends from its own socket."""
+
+    def __init__(self, port: int, system: int = 1, component: int = 1) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.5)
+        self.dest = ("127.0.0.1", port)
+        self.mav = encoder(system, component)
+        self.parser = encoder(0, 0)
+
+    def send(self, msg) -> None:
+        self.sock.sendto(pack(self.mav, msg), self.dest)
+
+    def raw(self, data: bytes) -> None:
+        self.sock.sendto(data, self.dest)
+
+    def heartbeat(self, armed: bool = False, mode: int = 4 << 16):
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
+        return self.mav.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, mode, 3
+        )
+
+    def received(self, duration: float = 0.3) -> list:
+        out, end = [], time.monotonic() + duration
+        while time.monotonic() < end:
+            try:
+                data, _ = self.sock.recvfrom(65536)
+            except TimeoutError:
+                break
+            out += [m for m in self.parser.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def udp_link(tmp_path):
+    port = free_udp_port()
+    cfg = LinkConfig(url=f"udpin:127.0.0.1:{port}", heartbeat_timeout=1.05)
+    link = AutopilotLink(cfg, RealtimeClock(), tmp_path / "t.tlog")
+    assert link.open()
+    peer = Peer(port)
+    try:
+        yield link, peer
+    finally:
+        link.close()
+        peer.close()
+
+
+def pump(link: AutopilotLink, duration: float = 0.1) -> list:
+    samples, end = [], time.monotonic() + duration
+    while time.monotonic() < end:
+        samples += link.poll()
+        link.housekeeping()
+        time.sleep(0.005)
+    return samples
+
+
+def test_heartbeat_connects_and_requests_streams(udp_link):
+    link, peer = udp_link
+    peer.send(peer.heartbeat())
+    pump(link)
+    assert link.status.connected and link.drain_events()[0].kind == "connected"
+    cmds = [m for m in peer.received() if m.get_type() == "COMMAND_LONG"]
+    intervals = {
+        int(m.param1): m.param2 for m in cmds if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    }
+    assert intervals[mavlink.MAVLINK_MSG_ID_ATTITUDE] == pytest.approx(10000.0)
+    assert intervals[mavlink.MAVLINK_MSG_ID_HIGHRES_IMU] == -1.0  # unused stream switched off
+    assert all(m.get_srcSystem() == 1 and m.get_srcComponent() == 191 for m in cmds)
+
+
+def test_attitude_received_and_stamped_on_the_service_clock(udp_link):
+    link, peer = udp_link
+    peer.send(peer.mav.attitude_encode(5000, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0))
+    samples = pump(link)
+    assert len(samples) == 1 and samples[0].phi == pytest.approx(0.1)
+    assert 0.0 <= link.clock.now() - samples[0].t < 0.2  # arrival time, not time_boot_ms
+
+
+def test_bad_input_is_counted_and_never_raises(udp_link):
+    link, peer = udp_link
+    good = pack(peer.mav, peer.heartbeat())
+    peer.raw(os.urandom(300))
+    peer.raw(good[:7])  # truncated
+    corrupt = bytearray(good)
+    corrupt[-1] ^= 0xFF  # CRC
+    peer.raw(bytes(corrupt))
+    peer.raw(b"\xfd" + os.urandom(40))
+    Peer(peer.dest[1], system=42).send(peer.heartbeat())  # another system
+    Peer(peer.dest[1], component=99).send(peer.heartbeat())  # another component
+    nan = peer.mav.attitude_encode(1, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)
+    peer.send(nan)
+    peer.send(peer.heartbeat())
+    pump(link, 0.2)
+    c = link.counters
+    assert c.bad_data + c.unknown_id >= 2 and c.truncated >= 1
+    assert c.other_system == 1 and c.other_component == 1 and c.bad_attitude == 1
+    assert link.status.connected and link.status.heartbeats == 1
+
+
+def test_heartbeat_loss_then_reconnect_requests_streams_again(udp_link):
+    link, peer = udp_link
+    peer.send(peer.heartbeat())
+    pump(link, 0.05)
+    peer.received()
+    link.drain_events()
+    pump(link, 1.2)  # silence > heartbeat_timeout
+    assert not link.status.connected and link.counters.heartbeat_losses == 1
+    assert [e.kind for e in link.drain_events()] == ["lost"]
+    peer.send(peer.heartbeat())
+    pump(link, 0.05)
+    assert link.status.connected and link.counters.reconnects == 1
+    cmds = [m for m in peer.received() if m.get_type() == "COMMAND_LONG"]
+    assert any(m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL for m in cmds)
+
+
+def test_acks_update_arming_and_mode(udp_link):
+    link, peer = udp_link
+    peer.send(peer.heartbeat())
+    pump(link, 0.05)
+    link.set_offboard()
+    link.arm(True)
+    cmds = [m for m in peer.received() if m.get_type() == "COMMAND_LONG"]
+    mode = next(m for m in cmds if m.command == mavlink.MAV_CMD_DO_SET_MODE)
+    assert (mode.param1, mode.param2) == (1.0, 6.0)
+    for cmd in (mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_COMPONENT_ARM_DISARM):
+        peer.send(peer.mav.command_ack_encode(cmd, mavlink.MAV_RESULT_ACCEPTED, 0, 0, 0, 0))
+    pump(link, 0.05)
+    assert link.status.armed and link.status.offboard
+    assert link.last_ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM)[0] == mavlink.MAV_RESULT_ACCEPTED
+
+
+def test_actuator_targets_group0_controls(udp_link):
+    link, peer = udp_link
+    peer.send(peer.heartbeat())
+    pump(link, 0.05)
+    peer.received()
+    link.send_actuators(1.5, (0.1, 0.2, 0.3, 0.4))
+    msg = next(m for m in peer.received() if m.get_type() == "SET_ACTUATOR_CONTROL_TARGET")
+    assert msg.group_mlx == 0 and msg.time_usec == 1_500_000
+    assert list(msg.controls) == pytest.approx([0.1, 0.2, 0.3, 0.4, 0, 0, 0, 0])
+    assert (msg.target_system, msg.target_component) == (1, 1)
+
+
+def test_tlog_has_both_directions_and_pymavlink_reads_it(udp_link):
+    link, peer = udp_link
+    peer.send(peer.heartbeat())
+    peer.send(peer.mav.attitude_encode(20, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    pump(link, 0.05)
+    link.send_actuators(0.02, (0.0,) * 4)
+    path = link._tlog.path
+    link.close()
+    log = mavutil.mavlink_connection(str(path))
+    seen = set()
+    while (m := log.recv_match()) is not None:
+        seen.add((m.get_srcComponent(), m.get_type()))
+    assert {(1, "HEARTBEAT"), (1, "ATTITUDE")} <= seen
+    assert {(191, "SET_ACTUATOR_CONTROL_TARGET"), (191, "COMMAND_LONG")} <= seen
+
+
+def test_lockstep_clock_follows_attitude_time(tmp_path):
+    port = free_udp_port()
+    clock = LockstepClock()
+    link = AutopilotLink(LinkConfig(url=f"udpin:127.0.0.1:{port}"), clock, None)
+    link.open()
+    peer = Peer(port)
+    try:
+        peer.send(peer.mav.attitude_encode(2340, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        samples = pump(link, 0.05)
+        assert clock.now() == pytest.approx(2.34) and samples[0].t == pytest.approx(2.34)
+    finally:
+        link.close()
+        peer.close()
+
+
+def test_serial_link_through_a_pty():
+    master, slave = os.openpty()
+    link = AutopilotLink(LinkConfig(url=os.ttyname(slave)), RealtimeClock(), None)
+    try:
+        assert link.open()
+        mav = encoder(1, 1)
+        hb = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 3)
+        os.write(master, os.urandom(50) + pack(mav, hb))
+        assert wait_for(lambda: bool(link.poll() is not None and link.status.connected), 2.0)
+        assert link.counters.bad_data >= 1
+        data = os.read(master, 4096)  # the stream requests went out on the serial line
+        msgs = encoder(0, 0).parse_buffer(data) or []
+        assert any(m.get_type() == "COMMAND_LONG" for m in msgs)
+    finally:
+        link.close()
+        os.close(master)
+        os.close(slave)

@@ -1,0 +1,241 @@
+"""The service shell: clocks, the local command interface, the sequence and link failsafes
+(against the physics-free FakeAutopilot, in a thread), the CLI's configuration errors."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+
+import pytest
+
+from companion.cli import main
+from companion.clock import LockstepClock, RealtimeClock, make_clock
+from companion.service import LocalCommands, Service, send_command
+from companion.service_config import service_config_from_mapping
+from companion.state_log import read_state_log
+from tests.e2e_helpers import FakeAutopilot, free_udp_ports, wait_for
+
+
+# -- clocks -------------------------------------------------------------------------------------
+def test_realtime_wait_until_is_precise_and_polls():
+    clock = RealtimeClock()
+    polls = []
+    deadline = clock.now() + 0.03
+    assert clock.wait_until(deadline, polls.append)
+    late = clock.now() - deadline
+    assert 0.0 <= late < 0.005  # generous: shared CI cores; the benchmark measures jitter
+    assert polls and max(polls) <= 0.03
+
+
+def test_realtime_wait_returns_false_after_max_block():
+    clock = RealtimeClock()
+    assert not clock.wait_until(clock.now() + 1.0, lambda t: time.sleep(t), max_block=0.02)
+
+
+def test_lockstep_clock_advances_only_by_observation():
+    clock = LockstepClock()
+    assert clock.now() == 0.0 and clock.stamp(1.5) == 1.5 and clock.stamp(None) == 0.0
+    clock.observe(0.04)
+    clock.observe(0.02)  # older: ignored
+    assert clock.now() == 0.04
+    assert not clock.wait_until(0.06, lambda t: time.sleep(min(t, 0.01)), max_block=0.03)
+    assert clock.wait_until(0.06, lambda t: clock.observe(0.06))
+    with pytest.raises(ValueError):
+        make_clock("sundial")
+
+
+# -- the local command interface -----------------------------------------------------------------
+@pytest.fixture
+def commands():
+    (port,) = free_udp_ports(1)
+    lc = LocalCommands(f"127.0.0.1:{port}")
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.settimeout(1.0)
+    try:
+        yield lc, client
+    finally:
+        lc.close()
+        client.close()
+
+
+@pytest.mark.parametrize(
+    ("payload", "words"),
+    [
+        (b"{not json", "not JSON"),
+        (b'{"cmd": "fly-to-the-moon"}', "'cmd' must be one of"),
+        (b'{"cmd": "setpoint", "x": 0, "y": 0, "z": NaN}', "'z' must be a finite number"),
+        (b"\xff\xfe", "not UTF-8"),
+        (b"[1, 2]", "JSON object"),
+        (b"x" * 5000, "too long"),
+    ],
+)
+def test_bad_commands_get_a_clear_error_reply(commands, payload, words):
+    lc, client = commands
+    client.sendto(payload, lc.address)
+    assert wait_for(lambda: lc.poll() == [] and lc.rejected == 1, 1.0)
+    reply = json.loads(client.recvfrom(4096)[0])
+    assert reply["ok"] is False and words in reply["message"]
+
+
+def test_valid_command_is_returned_with_a_reply_callback(commands):
+    lc, client = commands
+    client.sendto(b'{"cmd": "adapt", "on": true}', lc.address)
+    got = []
+    assert wait_for(lambda: bool(got.extend(lc.poll()) or got), 1.0)
+    cmd, reply = got[0]
+    assert cmd.name == "adapt" and cmd.args == {"on": True}
+    reply({"ok": True, "message": "fine"})
+    assert json.loads(client.recvfrom(4096)[0]) == {"ok": True, "message": "fine"}
+
+
+# -- the service against the fake autopilot ------------------------------------------------------
+def service_config(tmp_path, ports, **sequence):
+    link, mocap, cmd = ports
+    return service_config_from_mapping(
+        {
+            "link": {
+                "url": f"udpin:127.0.0.1:{link}",
+                "clock": "lockstep",
+                "heartbeat_timeout": 1.2,
+            },  # fmt: skip
+            "mocap": {"listen": f"127.0.0.1:{mocap}"},
+            "commands": {"listen": f"127.0.0.1:{cmd}"},
+            "sequence": sequence,
+            "logging": {"directory": str(tmp_path)},
+        }
+    )
+
+
+class Running:
+    """A Service in a thread, always stopped."""
+
+    def __init__(self, cfg, **kwargs) -> None:
+        self.service = Service(cfg, **kwargs)
+        self.thread = threading.Thread(target=self.service.run, daemon=True)
+        self.thread.start()
+
+    def stop(self) -> int | None:
+        self.service.request_stop()
+        self.thread.join(timeout=10.0)
+        if self.thread.is_alive():
+            self.service.request_stop()
+            self.thread.join(timeout=5.0)
+        return self.service.exit_code
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.calls: list[str] = []
+        self.cycles = 0
+        self.events: list = []
+
+    def ready(self) -> None:
+        self.calls.append("ready")
+
+    def status(self, text: str) -> None:
+        self.calls.append(f"status:{text}")
+
+    def watchdog(self) -> None:
+        self.cycles += 1
+
+    def stopping(self) -> None:
+        self.calls.append("stopping")
+
+    def publish_cycle(self, out, core) -> None:
+        pass
+
+    def publish_event(self, event) -> None:
+        self.events.append(event)
+
+    def poll_commands(self):
+        return []
+
+
+def test_sequence_offboard_arm_takeoff_and_hooks(tmp_path):
+    ports = free_udp_ports(3)
+    hooks = Recorder()
+    with FakeAutopilot(ports[0], mocap_port=ports[1]) as ap:
+        run = Running(service_config(tmp_path, ports), watchdog=hooks, telemetry=hooks)
+        try:
+            assert wait_for(lambda: run.service.core.mode.value in ("takeoff", "hold"), 10.0)
+            assert ap.offboard and ap.armed
+            t_first = ap.actuators[0][0]
+            reply = send_command({"cmd": "status"}, f"127.0.0.1:{ports[2]}")
+            assert reply["ok"] and reply["armed"] and reply["offboard"]
+        finally:
+            assert run.stop() == 0
+    assert hooks.calls[0] == "ready" and hooks.calls[-1] == "stopping"
+    assert hooks.cycles > 50 and any(e.kind == "mode" for e in hooks.events)
+    log = read_state_log(tmp_path / "latest.state.jsonl")
+    assert log.header["clock"] == "lockstep" and log.records[0]["t"] >= t_first
+    assert any(e["event"] == "shutdown" for e in log.events)
+    assert all(r["c"] == [0.0] * 4 for r in log.records if r["mode"] == "idle")
+
+
+def test_link_loss_stops_the_stream_and_reconnect_does_not_take_off(tmp_path):
+    ports = free_udp_ports(3)
+    with FakeAutopilot(ports[0], mocap_port=ports[1]) as ap:
+        run = Running(service_config(tmp_path, ports))
+        svc = run.service
+        try:
+            assert wait_for(lambda: svc.core.mode.value == "hold", 10.0)
+            ap.paused = True
+            assert wait_for(lambda: not svc.link.status.connected, 3.0)
+            n = len(ap.actuators)
+            time.sleep(0.3)
+            assert len(ap.actuators) == n  # the stream stopped
+            assert svc.core.mode.value == "idle"
+            ap.paused = False
+            assert wait_for(lambda: svc.link.status.connected, 3.0)
+            assert wait_for(lambda: len(ap.actuators) > n + 20, 3.0)  # streams again
+            assert svc.core.mode.value == "idle" and svc.link.counters.reconnects == 1
+            assert all(c == (0.0,) * 8 for _, c in ap.actuators[-10:])
+            reply = send_command({"cmd": "takeoff"}, f"127.0.0.1:{ports[2]}")
+            assert reply["ok"]
+            assert wait_for(lambda: svc.core.mode.value in ("takeoff", "hold"), 5.0)
+        finally:
+            run.stop()
+    kinds = [e["event"] for e in read_state_log(tmp_path / "latest.state.jsonl").events]
+    assert "failsafe" in kinds and kinds.count("link") == 2
+
+
+def test_commands_applied_between_cycles(tmp_path):
+    ports = free_udp_ports(3)
+    to = f"127.0.0.1:{ports[2]}"
+    with FakeAutopilot(ports[0], mocap_port=ports[1]) as _ap:
+        run = Running(service_config(tmp_path, ports, auto_takeoff=False))
+        svc = run.service
+        try:
+            assert wait_for(lambda: svc.link.status.armed, 10.0)
+            assert svc.core.mode.value == "idle"
+            assert send_command({"cmd": "land"}, to)["ok"] is False  # not flying
+            assert send_command({"cmd": "takeoff", "z": 0.5}, to)["ok"]
+            assert wait_for(lambda: svc.core.mode.value in ("takeoff", "hold"), 5.0)
+            assert send_command({"cmd": "adapt", "on": True}, to)["message"] == "adaptation on"
+            assert svc.core.adaptation_enabled
+            assert send_command({"cmd": "setpoint", "x": 0, "y": 0, "z": 9.0}, to)["ok"] is False
+            assert send_command({"cmd": "disarm"}, to)["ok"]
+            assert wait_for(lambda: not svc.link.status.armed, 3.0)
+        finally:
+            run.stop()
+
+
+# -- the CLI -------------------------------------------------------------------------------------
+def test_run_config_error_exits_2_naming_the_key(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[link]\nbaud = 12\n")
+    assert main(["run", "--config", str(bad)]) == 2
+    assert "link.baud" in capsys.readouterr().err
+    assert main(["run", "--mocap-listen", "nowhere"]) == 2
+    assert "mocap.listen" in capsys.readouterr().err
+    (tmp_path / "typo.toml").write_text("[sequence]\nland_afterr = 3\n")
+    assert main(["run", "--config", str(tmp_path / "typo.toml")]) == 2
+    assert "sequence.land_afterr" in capsys.readouterr().err
+
+
+def test_command_cli_without_a_service_fails_cleanly(capsys):
+    (port,) = free_udp_ports(1)
+    assert main(["command", "status", "--to", f"127.0.0.1:{port}", "--timeout", "0.2"]) == 1
+    assert main(["command", "adapt", "maybe"]) == 2
