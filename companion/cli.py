@@ -48,17 +48,22 @@ def run_config(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
-    import logging
+    from companion.log_files import configure_logging
+    from companion.sdnotify import SdNotifier
 
     cfg = run_config(args)
-    logging.basicConfig(
-        level=getattr(logging, cfg.logging.level.upper()),
-        format="%(asctime)s %(levelname)-7s %(name)s: %(message)s",
-        stream=sys.stdout,
-    )
+    configure_logging(cfg.logging.level, sys.stdout)  # journald-aware: levels, no timestamps
     from companion.service import run_service
 
-    return run_service(cfg, run_id=args.run_id)
+    return run_service(cfg, run_id=args.run_id, watchdog=SdNotifier.from_environment())
+
+
+def _check_config(args: argparse.Namespace) -> int:
+    from companion.config_check import check_config
+
+    status, lines = check_config(args.file)
+    print("\n".join(lines), file=sys.stdout if status == 0 else sys.stderr)
+    return status
 
 
 def _command(args: argparse.Namespace) -> int:
@@ -179,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="fewer samples")
     p.set_defaults(func=_bench)
     _add_run(sub)
+    p = sub.add_parser("check-config", help="validate a configuration file (exit 0 or 2)")
+    p.add_argument("file", help="the service configuration (TOML)")
+    p.set_defaults(func=_check_config)
     _add_command(sub)
     _add_experiment(sub)
     return parser

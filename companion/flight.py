@@ -169,6 +169,7 @@ class FlightCore:
         # what held the vehicle still lately: z command, roll and pitch set-points
         self._hover_v0 = G
         self._hover_att = [0.0, 0.0]
+        self._hover_seen = False
         self._trajectory: Trajectory | None = None
         self._traj_start = (0.0, [0.0, 0.0, 0.0])
 
@@ -377,7 +378,8 @@ class FlightCore:
         remembered commands are what really held it.
         """
         if abs(vel[2]) < 0.2 and math.hypot(vel[0], vel[1]) < 0.3:
-            a = self.dt / 2.0
+            a = self.dt / 2.0 if self._hover_seen else 1.0  # the first still cycle seeds it
+            self._hover_seen = True
             self._hover_v0 += a * (v0 - self._hover_v0)
             self._hover_att[0] += a * (phi_d - self._hover_att[0])
             self._hover_att[1] += a * (theta_d - self._hover_att[1])

@@ -28,11 +28,9 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import struct
 import time
 from dataclasses import dataclass
-from pathlib import Path
-from typing import IO, Any
+from typing import Any, Protocol
 
 from companion.clock import Clock
 from companion.frames import frd_to_flu, ned_euler_to_ctrl
@@ -130,35 +128,21 @@ def attitude_sample(msg: Any, t: float) -> AttitudeSample:
     return AttitudeSample(t, phi, theta, psi, p, q, r)
 
 
-class TlogWriter:
-    """A MAVLink telemetry log: per frame an 8-byte big-endian epoch-microsecond stamp + bytes."""
+class TlogSink(Protocol):
+    """Where the link writes its tlog: one raw MAVLink frame per :meth:`write` (both
+    directions), stamped by the sink (:class:`companion.log_files.RotatingTlog`)."""
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: IO[bytes] = self.path.open("wb")
-        self.frames = 0
+    def write(self, frame: bytes | bytearray) -> None: ...
 
-    def write(self, frame: bytes) -> None:
-        if self._fh.closed:
-            return
-        usec = int(time.time() * 1.0e6) & ~3
-        self._fh.write(struct.pack(">Q", usec) + bytes(frame))
-        self.frames += 1
+    def flush(self) -> None: ...
 
-    def flush(self) -> None:
-        if not self._fh.closed:
-            self._fh.flush()
-
-    def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.close()
+    def close(self) -> None: ...
 
 
 class AutopilotLink:
     """Non-blocking MAVLink 2 link to one autopilot; see the module docstring."""
 
-    def __init__(self, cfg: LinkConfig, clock: Clock, tlog_path: str | Path | None = None) -> None:
+    def __init__(self, cfg: LinkConfig, clock: Clock, tlog: TlogSink | None = None) -> None:
         self.cfg = cfg
         self.clock = clock
         self.counters = LinkCounters()
@@ -173,7 +157,7 @@ class AutopilotLink:
         self._udp = cfg.url.startswith(("udp:", "udpin:", "udpout:", "udpbcast:"))
         self._next_open_wall = 0.0
         self._next_heartbeat_wall = 0.0
-        self._tlog = TlogWriter(tlog_path) if tlog_path is not None else None
+        self._tlog = tlog
         self._next_flush_wall = 0.0
 
     # -- connection ----------------------------------------------------------------------------

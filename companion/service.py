@@ -46,11 +46,21 @@ from typing import Any, Protocol
 
 from companion.clock import Clock, make_clock
 from companion.commands import Command, CommandError, apply_command, parse_command
+from companion.fault_injection import FaultInjector
 from companion.flight import FLYING, CycleOutput, Event, FlightCore, Mode
 from companion.link import AutopilotLink, LinkEvent
+from companion.log_files import (
+    LogDirectory,
+    RetentionPolicy,
+    RotatingStateLog,
+    RotatingTlog,
+    state_path,
+)
 from companion.mocap_receiver import MocapReceiver
+from companion.model_store import ModelSaver, start_estimate
 from companion.service_config import ServiceConfig, _host_port
-from companion.state_log import StateLogWriter, cycle_record
+from companion.signing import SignedAutopilotLink, load_key
+from companion.state_log import cycle_record
 
 log = logging.getLogger("companion.service")
 
@@ -229,7 +239,7 @@ def _link_latest(path: Path, name: str) -> None:
 
 def log_paths(cfg: ServiceConfig, run_id: str | None = None) -> LogPaths:
     run_id = run_id or make_run_id()
-    d = Path(cfg.logging.directory)
+    d = state_path(cfg.logging.directory)  # relative: under $STATE_DIRECTORY (systemd)
     return LogPaths(
         run_id,
         d,
@@ -257,7 +267,11 @@ class Service:
         self.core = FlightCore(cfg.flight())
         self.dt = self.core.dt
         self.paths = log_paths(cfg, run_id)
-        self.link = AutopilotLink(cfg.link, self.clock, self.paths.tlog)
+        self.logs = LogDirectory(self.paths.directory, RetentionPolicy.from_config(cfg.logging))
+        self.link = self._make_link()
+        self.faults = FaultInjector.from_config(cfg.debug)
+        self.model_saver = self._start_model()
+        self._was_flying = False
         self.mocap = MocapReceiver(cfg.mocap)
         self.commands = LocalCommands(cfg.commands.listen) if cfg.commands.enabled else None
         self.seq = SequenceState(takeoff_pending=cfg.sequence.auto_takeoff)
@@ -271,7 +285,54 @@ class Service:
         self._stop_event = threading.Event()
 
     # -- setup / teardown ------------------------------------------------------------------
-    def _open_state_log(self) -> StateLogWriter | None:
+    def _make_link(self) -> AutopilotLink:
+        """The autopilot link (signed if configured), its tlog rotating under the log budget."""
+        cfg = self.cfg
+        tlog = None
+        if self.paths.tlog is not None:
+            tlog = RotatingTlog(
+                self.logs, self.paths.run_id, on_open=lambda p: _link_latest(p, "latest.tlog")
+            )
+        if not cfg.signing.enabled:
+            return AutopilotLink(cfg.link, self.clock, tlog)
+        log.info("MAVLink 2 signing on (link id %d)", cfg.signing.link_id)
+        return SignedAutopilotLink(
+            cfg.link, self.clock, tlog, key=load_key(cfg.signing),
+            link_id=cfg.signing.link_id, allow_unsigned=cfg.signing.allow_unsigned_in,
+        )  # fmt: skip
+
+    def _start_model(self) -> ModelSaver | None:
+        """Start from the saved A_hat if opted in (refused: A_hat_0); the saver if saving."""
+        m = self.cfg.model
+        path = state_path(m.path)
+        if m.load_on_start:
+            start = start_estimate(path, self.cfg.estimate, self.core.controller)
+            (log.info if start.loaded else log.warning)("%s", start.message)
+            self._event(0.0, "model", start.message)
+        if not m.save:
+            return None
+        return ModelSaver(
+            path, self.cfg.estimate, self.core.a0, m.save_interval_s,
+            on_error=lambda e: log.warning("cannot save the learned model: %s", e),
+        )  # fmt: skip
+
+    def _save_model(self, t: float, final: bool = False) -> None:
+        """Periodic (background), at touchdown (background) and at exit (synchronous)."""
+        saver, ctl = self.model_saver, self.core.controller
+        stats = getattr(ctl, "stats", None)
+        if saver is None or stats is None or stats.updates == 0:
+            return  # nothing learned: keep what is saved
+        flying = self.core.mode in FLYING
+        if final:
+            saver.save_now(ctl.a_hat)
+            saver.close()
+        elif self._was_flying and not flying:
+            saver.save_soon(ctl.a_hat)
+        elif self.core.adaptation_enabled:
+            saver.maybe_save(t, ctl.a_hat)
+        self._was_flying = flying
+
+    def _open_state_log(self) -> RotatingStateLog | None:
         p = self.paths.state_log
         if p is None:
             return None
@@ -284,14 +345,14 @@ class Service:
             "clock": "lockstep" if self.clock.lockstep else "realtime",
             "config": json.loads(json.dumps(asdict(self.cfg), default=str)),
         }
-        writer = StateLogWriter(p, header)
-        _link_latest(p, "latest.state.jsonl")
-        if self.paths.tlog is not None:
-            _link_latest(self.paths.tlog, "latest.tlog")
-        return writer
+        return RotatingStateLog(
+            self.logs, header, stem=p.name.removesuffix(".jsonl"),
+            on_open=lambda path: _link_latest(path, "latest.state.jsonl"),
+        )  # fmt: skip
 
     def close(self) -> None:
         self._log_counters(force=True)
+        self._save_model(self.clock.now(), final=True)
         self.link.close()
         self.mocap.close()
         if self.commands is not None:
@@ -305,6 +366,8 @@ class Service:
         """SIGINT / SIGTERM request a landing and a clean exit (main thread only)."""
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: self.request_stop())
+        if self.faults.install():  # debug.allow_fault_injection only: SIGUSR1 hangs the loop
+            log.warning("fault injection armed: SIGUSR1 hangs the control loop (tests only)")
 
     def request_stop(self) -> None:
         """Land and disarm, then exit 0 (thread- and signal-safe); twice: stop at once."""
@@ -620,6 +683,7 @@ class Service:
 
     # -- one control cycle -------------------------------------------------------------------
     def _cycle(self) -> None:
+        self.faults.check()  # a no-op unless debug.allow_fault_injection and SIGUSR1
         t = self.clock.now()
         late_us = (t - self._next_t) * 1e6  # realtime: how late the cycle started
         if self.clock.lockstep:
@@ -639,6 +703,7 @@ class Service:
             self.stats.sent += 1
             latency_us = (time.perf_counter_ns() - self.link.last_attitude_ns) / 1000.0
         self.stats.cycles += 1
+        self._save_model(t)
         self._record(out, send, latency_us, late_us)
         self.telemetry.publish_cycle(out, self.core)
         if send:

@@ -91,6 +91,7 @@ class ServerConfig:
     exit_after_landed: bool = False
     quiet: bool = False
     ready_file: str | None = None
+    signing_key: bytes | None = None  # MAVLink 2 signing: 32-byte secret (companion.signing)
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
 
 
@@ -308,6 +309,7 @@ class SitlServer:
                                           ap.physics_hz) > 1e-6:  # fmt: skip
             raise ValueError("control period must be a whole number of physics steps")
         self.ticks = 0
+        self.signing: dict = {}  # link name -> companion.signing.SigningCounters
         self._open()
 
     # ---------------------------------------------------------------------------------------
@@ -332,6 +334,11 @@ class SitlServer:
             raise
 
     def _add(self, link: _Link) -> None:
+        if self.config.signing_key is not None:
+            from companion.signing import autopilot_policy
+
+            # unsigned / wrongly signed actuator targets and commands are rejected and counted
+            self.signing[link.name] = autopilot_policy(link.mav, self.config.signing_key)
         self.links.append(link)
         self.autopilot.add_link(link.name, link.profile)
         self._selector.register(link.fileno(), selectors.EVENT_READ, link)
@@ -413,8 +420,16 @@ class SitlServer:
                     next_status += 1.0
                     self._status(time.monotonic() - start)
         finally:
+            self._signing_summary()
             self.close()
         return 0
+
+    def _signing_summary(self) -> None:
+        """One line per signed link at exit: what was rejected (tests and operators read it)."""
+        for name, s in self.signing.items():
+            print(f"sitl: signing on {name}: rejected {s.unsigned_rejected} unsigned, "
+                  f"{s.bad_signature_rejected} badly signed {s.by_message}",
+                  file=sys.stderr, flush=True)  # fmt: skip
 
     def _install_signals(self) -> None:
         try:

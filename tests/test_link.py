@@ -11,6 +11,7 @@ import pytest
 
 from companion.clock import LockstepClock, RealtimeClock
 from companion.link import AutopilotLink, attitude_sample
+from companion.log_files import LogDirectory, RotatingTlog
 from companion.mavlink_env import mavlink, mavutil
 from companion.service_config import LinkConfig
 from tests.e2e_helpers import encoder, free_udp_port, pack, wait_for
@@ -67,7 +68,7 @@ class Peer:
 def udp_link(tmp_path):
     port = free_udp_port()
     cfg = LinkConfig(url=f"udpin:127.0.0.1:{port}", heartbeat_timeout=1.05)
-    link = AutopilotLink(cfg, RealtimeClock(), tmp_path / "t.tlog")
+    link = AutopilotLink(cfg, RealtimeClock(), RotatingTlog(LogDirectory(tmp_path), "t"))
     assert link.open()
     peer = Peer(port)
     try:

@@ -1,0 +1,241 @@
+"""MAVLink 2 message signing on the autopilot link.
+
+The secret is 32 bytes.  Where it comes from (``[signing]``, see
+:class:`~companion.service_config.SigningConfig`): ``key_file``, or else the systemd credential
+``$CREDENTIALS_DIRECTORY/<credential_name>`` (``LoadCredential=`` in the unit, so the key file
+can stay readable by root only).  Its format (``key_format``):
+
+* ``raw`` -- exactly 32 bytes;
+* ``hex`` -- 64 hexadecimal digits (surrounding white space ignored);
+* ``passphrase`` -- any text; the key is SHA-256 of its UTF-8 bytes without the trailing
+  newline, as MAVProxy's ``signing setup <passphrase>`` derives it;
+* ``auto`` (default) -- hex if it is 64 hex digits, else raw if it is exactly 32 bytes, else a
+  passphrase.
+
+An all-zero key is refused: PX4 treats it as "signing disabled".  :func:`apply_signing` turns
+signing on in pymavlink (``mav.setup_signing(key, sign_outgoing=True, ...)``); incoming
+messages whose signature is missing or wrong are passed to the ``allow_unsigned_callback``,
+which decides by message id.  :func:`autopilot_policy` is the SITL's (and a careful
+autopilot's) choice: every message is accepted unsigned except those that move the vehicle
+(:data:`PROTECTED_MESSAGES`), which are rejected and counted in :class:`SigningCounters`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from companion.errors import ConfigError
+from companion.link import AutopilotLink
+from companion.mavlink_env import mavlink
+
+KEY_BYTES = 32
+_HEX_KEY = re.compile(rb"\s*([0-9a-fA-F]{64})\s*")
+
+#: Messages that move the vehicle: never accepted without a valid signature when signing is on.
+PROTECTED_MESSAGES = frozenset(
+    {
+        mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET,
+        mavlink.MAVLINK_MSG_ID_COMMAND_LONG,
+        mavlink.MAVLINK_MSG_ID_COMMAND_INT,
+        mavlink.MAVLINK_MSG_ID_SET_MODE,
+        mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+        mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
+        mavlink.MAVLINK_MSG_ID_MANUAL_CONTROL,
+        mavlink.MAVLINK_MSG_ID_PARAM_SET,
+        mavlink.MAVLINK_MSG_ID_SETUP_SIGNING,
+    }
+)
+
+
+def parse_key(data: bytes, key_format: str = "auto", where: str = "signing.key_file") -> bytes:
+    """The 32-byte secret from the contents of a key file (see the module docstring)."""
+    hex_match = _HEX_KEY.fullmatch(data)
+    if key_format == "hex" or (key_format == "auto" and hex_match):
+        if not hex_match:
+            raise ConfigError(where, "must hold 64 hexadecimal digits (key_format = 'hex')")
+        key = bytes.fromhex(hex_match.group(1).decode())
+    elif key_format == "raw" or (key_format == "auto" and len(data) == KEY_BYTES):
+        if len(data) != KEY_BYTES:
+            raise ConfigError(where, f"must be exactly {KEY_BYTES} bytes, got {len(data)}")
+        key = bytes(data)
+    elif key_format in ("passphrase", "auto"):
+        text = data.rstrip(b"\r\n")
+        if not text:
+            raise ConfigError(where, "the passphrase is empty")
+        key = hashlib.sha256(text).digest()
+    else:
+        raise ConfigError("signing.key_format", f"unknown key format {key_format!r}")
+    if not any(key):
+        raise ConfigError(where, "an all-zero key means 'signing disabled'; use a real key")
+    return key
+
+
+def key_path(cfg: Any, env: Mapping[str, str] | None = None) -> tuple[Path, str]:
+    """Where the key is read from, and the config key to name in errors."""
+    if cfg.key_file:
+        return Path(cfg.key_file), "signing.key_file"
+    env = os.environ if env is None else env
+    creds = env.get("CREDENTIALS_DIRECTORY", "")
+    if not creds:
+        raise ConfigError(
+            "signing.credential_name",
+            "signing.key_file is empty and $CREDENTIALS_DIRECTORY is not set "
+            "(add LoadCredential= to the unit, or set key_file)",
+        )
+    return Path(creds) / cfg.credential_name, "signing.credential_name"
+
+
+def load_key(cfg: Any, env: Mapping[str, str] | None = None) -> bytes:
+    """Read the key configured in ``cfg`` (a :class:`SigningConfig`); errors name the key."""
+    path, where = key_path(cfg, env)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(where, f"cannot read the signing key {path}: {exc.strerror}") from None
+    return parse_key(data, cfg.key_format, where)
+
+
+@dataclass
+class SigningCounters:
+    """Messages refused for a missing or a wrong signature, by message name."""
+
+    unsigned_rejected: int = 0
+    bad_signature_rejected: int = 0
+    accepted_unsigned: int = 0
+    by_message: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def rejected(self) -> int:
+        return self.unsigned_rejected + self.bad_signature_rejected
+
+
+def message_policy(
+    protected: Iterable[int] = PROTECTED_MESSAGES, counters: SigningCounters | None = None
+) -> Callable[[Any, int], bool]:
+    """An ``allow_unsigned_callback``: accept any message id except ``protected``.
+
+    pymavlink calls it for an unsigned message and for one whose signature failed (right
+    after counting it in ``signing.badsig_count``), which is how the two are told apart.
+    """
+    blocked = frozenset(protected)
+    stats = SigningCounters() if counters is None else counters
+    seen_bad = [0]
+
+    def allow(mav: Any, msg_id: int) -> bool:
+        bad = mav.signing.badsig_count > seen_bad[0]
+        seen_bad[0] = mav.signing.badsig_count
+        if msg_id not in blocked:
+            stats.accepted_unsigned += 1
+            return True
+        if bad:
+            stats.bad_signature_rejected += 1
+        else:
+            stats.unsigned_rejected += 1
+        name = mavlink.mavlink_map[msg_id].msgname if msg_id in mavlink.mavlink_map else msg_id
+        stats.by_message[str(name)] = stats.by_message.get(str(name), 0) + 1
+        return False
+
+    allow.counters = stats  # type: ignore[attr-defined]
+    return allow
+
+
+SIGNING_EPOCH = 1420070400  # 2015-01-01 UTC: MAVLink signing timestamps count 10 us from it
+
+
+def signing_timestamp(now: float | None = None) -> int:
+    """The MAVLink signing timestamp for wall time ``now`` (10 us units since 2015)."""
+    t = time.time() if now is None else now
+    return int(max(t - SIGNING_EPOCH, 0.0) * 100_000)
+
+
+def _callback(allow_unsigned: bool | Callable[[Any, int], bool]) -> Callable[[Any, int], bool]:
+    if callable(allow_unsigned):
+        return allow_unsigned
+    accept = bool(allow_unsigned)
+
+    def callback(mav: Any, msg_id: int) -> bool:
+        return accept
+
+    return callback
+
+
+def apply_signing(
+    conn: Any,
+    key: bytes,
+    link_id: int,
+    allow_unsigned: bool | Callable[[Any, int], bool] = True,
+) -> Callable[[Any, int], bool]:
+    """Sign everything ``conn`` sends; check what it receives.
+
+    ``conn`` is a pymavlink ``mavfile`` (``mav.setup_signing`` is used) or a bare
+    ``MAVLink`` protocol object (its ``signing`` state is set the same way).
+    ``allow_unsigned``: True accepts unsigned (and wrongly signed) incoming messages, False
+    refuses them all, or a callback deciding by message id (:func:`message_policy`).
+    """
+    if len(key) != KEY_BYTES:
+        raise ValueError(f"signing key must be {KEY_BYTES} bytes, got {len(key)}")
+    callback = _callback(allow_unsigned)
+    if hasattr(conn, "setup_signing"):
+        conn.setup_signing(
+            key, sign_outgoing=True, allow_unsigned_callback=callback, link_id=link_id
+        )
+    else:
+        state = conn.signing
+        state.secret_key = key
+        state.sign_outgoing = True
+        state.allow_unsigned_callback = callback
+        state.link_id = link_id
+        state.timestamp = signing_timestamp()
+    return callback
+
+
+def autopilot_policy(conn: Any, key: bytes, link_id: int = 0) -> SigningCounters:
+    """Signing as the SITL applies it: unsigned/badly signed :data:`PROTECTED_MESSAGES` are
+    rejected; returns the counters of what was rejected.  ``conn``: see :func:`apply_signing`."""
+    policy = message_policy()
+    apply_signing(conn, key, link_id, policy)
+    return policy.counters  # type: ignore[attr-defined]
+
+
+class SignedAutopilotLink(AutopilotLink):
+    """:class:`~companion.link.AutopilotLink` that turns signing on at every (re)open."""
+
+    def __init__(
+        self,
+        cfg: Any,
+        clock: Any,
+        tlog: Any = None,
+        *,
+        key: bytes,
+        link_id: int,
+        allow_unsigned: bool | Callable[[Any, int], bool] = True,
+    ) -> None:
+        super().__init__(cfg, clock, tlog)
+        self.signing_key = key
+        self.signing_link_id = link_id
+        self.allow_unsigned = allow_unsigned
+
+    def open(self) -> bool:
+        ok = super().open()
+        if ok and self._conn is not None:
+            apply_signing(self._conn, self.signing_key, self.signing_link_id, self.allow_unsigned)
+        return ok
+
+
+def signing_status(conn: Any) -> dict[str, int]:
+    """pymavlink's own signing counters of a mavfile or MAVLink object (logs, telemetry)."""
+    s = conn.mav.signing if hasattr(conn, "mav") else conn.signing
+    return {
+        "signed_received": s.sig_count,
+        "good_signatures": s.goodsig_count,
+        "bad_signatures": s.badsig_count,
+        "accepted_unsigned": s.unsigned_count,
+        "rejected": s.reject_count,
+    }

@@ -1,0 +1,121 @@
+#!/bin/sh
+# Install adaptive-companion as a systemd service (idempotent: run it again to upgrade).
+#
+#   sudo deploy/install.sh [--enable] [--start] [--signing-key FILE]
+#
+# Installs: a virtual environment with the package in /opt/NAME/venv, the unit in
+# /etc/systemd/system/NAME.service, the example configuration in /etc/NAME/ (companion.toml is
+# written only if it does not exist yet: an existing configuration is always kept), and with
+# --signing-key the key (root only, 0600) plus a drop-in that loads it as a systemd credential.
+#
+# Options:
+#   --root DIR        install under DIR instead of / (tests, images); never runs systemctl
+#   --name NAME       service name (default adaptive-companion)
+#   --python PY       interpreter for the virtual environment (default python3, >= 3.11)
+#   --source DIR|WHL  the project directory or a built wheel to install (default: the
+#                     directory above this script)
+#   --pip-args ARGS   extra pip arguments, e.g. "--no-index --find-links /srv/wheels"
+#   --signing-key F   install F as the MAVLink signing key and the LoadCredential= drop-in
+#   --no-systemctl    do not call systemctl (implied by --root other than /)
+#   --enable          systemctl enable the service
+#   --start           systemctl restart the service now
+set -eu
+
+NAME=adaptive-companion
+ROOT=/
+PYTHON=python3
+HERE=$(cd "$(dirname "$0")" && pwd)
+SOURCE=$(dirname "$HERE")
+PIP_ARGS=
+SIGNING_KEY=
+SYSTEMCTL=yes
+ENABLE=no
+START=no
+
+usage() { sed -n '2,23p' "$0" | sed 's/^# \{0,1\}//'; }
+die() { echo "install.sh: $*" >&2; exit 1; }
+
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --root) ROOT=${2:?--root needs a directory}; shift 2 ;;
+        --name) NAME=${2:?--name needs a name}; shift 2 ;;
+        --python) PYTHON=${2:?--python needs an interpreter}; shift 2 ;;
+        --source) SOURCE=${2:?--source needs a directory}; shift 2 ;;
+        --pip-args) PIP_ARGS=${2-}; shift 2 ;;
+        --signing-key) SIGNING_KEY=${2:?--signing-key needs a file}; shift 2 ;;
+        --no-systemctl) SYSTEMCTL=no; shift ;;
+        --enable) ENABLE=yes; shift ;;
+        --start) START=yes; shift ;;
+        -h|--help) usage; exit 0 ;;
+        *) usage >&2; die "unknown option $1" ;;
+    esac
+done
+
+case "$NAME" in
+    *[!A-Za-z0-9_.-]*|'') die "--name must be letters, digits, '.', '_', '-'" ;;
+esac
+ROOT=${ROOT%/}
+[ -z "$ROOT" ] || SYSTEMCTL=no  # a staging root: never touch the running system
+case "$SOURCE" in
+    *.whl) [ -f "$SOURCE" ] || die "no wheel $SOURCE" ;;
+    *) [ -f "$SOURCE/pyproject.toml" ] || die "$SOURCE is not the project (no pyproject.toml)" ;;
+esac
+[ -z "$SIGNING_KEY" ] || [ -r "$SIGNING_KEY" ] || die "cannot read $SIGNING_KEY"
+
+PREFIX=$ROOT/opt/$NAME
+VENV=$PREFIX/venv
+ETC=$ROOT/etc/$NAME
+UNITDIR=$ROOT/etc/systemd/system
+UNIT=$UNITDIR/$NAME.service
+DROPIN=$UNITDIR/$NAME.service.d
+
+say() { echo "install.sh: $*"; }
+
+# 1. the virtual environment and the package
+if [ ! -x "$VENV/bin/python" ]; then
+    say "creating the virtual environment $VENV"
+    mkdir -p "$PREFIX"
+    "$PYTHON" -m venv "$VENV"
+else
+    say "reusing the virtual environment $VENV"
+fi
+say "installing $SOURCE into it"
+# shellcheck disable=SC2086  # PIP_ARGS is a list of words
+"$VENV/bin/python" -m pip install --disable-pip-version-check --quiet $PIP_ARGS "$SOURCE"
+install -m 0644 "$HERE/README.md" "$PREFIX/README.md"
+
+# 2. the configuration: the example always, companion.toml only if there is none
+install -d -m 0755 "$ETC"
+install -m 0644 "$HERE/companion.example.toml" "$ETC/companion.example.toml"
+if [ -e "$ETC/companion.toml" ]; then
+    say "kept the existing configuration $ETC/companion.toml"
+else
+    install -m 0644 "$HERE/companion.example.toml" "$ETC/companion.toml"
+    say "wrote $ETC/companion.toml from the example: edit it, then check it"
+fi
+
+# 3. the unit (and the signing drop-in)
+install -d -m 0755 "$UNITDIR"
+sed "s/adaptive-companion/$NAME/g" "$HERE/adaptive-companion.service" > "$UNIT.tmp"
+chmod 0644 "$UNIT.tmp"
+mv "$UNIT.tmp" "$UNIT"
+if [ -n "$SIGNING_KEY" ]; then
+    install -m 0600 "$SIGNING_KEY" "$ETC/signing.key"
+    install -d -m 0755 "$DROPIN"
+    sed "s/adaptive-companion/$NAME/g" "$HERE/adaptive-companion.service.d/signing.conf" \
+        > "$DROPIN/signing.conf"
+    chmod 0644 "$DROPIN/signing.conf"
+    say "installed the signing key $ETC/signing.key; set [signing] enabled = true in the config"
+fi
+
+# 4. systemd
+if [ "$SYSTEMCTL" = yes ] && command -v systemctl >/dev/null 2>&1; then
+    systemctl daemon-reload
+    [ "$ENABLE" = no ] || systemctl enable "$NAME.service"
+    [ "$START" = no ] || systemctl restart "$NAME.service"
+else
+    say "not calling systemctl (root $ROOT/, or --no-systemctl)"
+fi
+
+say "done. Check:  $VENV/bin/python -m companion check-config /etc/$NAME/companion.toml"
+say "      start:  systemctl enable --now $NAME   logs:  journalctl -u $NAME -f"

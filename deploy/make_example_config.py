@@ -1,0 +1,235 @@
+#!/usr/bin/env python3
+"""Write deploy/companion.example.toml from the configuration dataclasses.
+
+    python deploy/make_example_config.py > deploy/companion.example.toml
+
+Every key of :class:`companion.service_config.ServiceConfig` is written with its default value
+and a comment: the text in :data:`DESCRIPTIONS`, else the field's trailing ``# comment`` in the
+source.  The few values in :data:`EXAMPLE_VALUES` differ from the defaults (a real vehicle on a
+serial port instead of the SITL on loopback); each says so and names the default.
+``tests/test_deploy.py`` checks that the file is current, covers every key, and loads to the
+defaults except for :data:`EXAMPLE_VALUES`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import json
+import re
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from companion.service_config import ServiceConfig  # noqa: E402
+
+#: Values the example sets for a vehicle on TELEM2 with a mocap relay on the ground network.
+EXAMPLE_VALUES: dict[str, Any] = {
+    "link.url": "/dev/serial0",
+    "mocap.listen": "0.0.0.0:14600",
+    "mocap.allowed_sources": ("192.168.1.10",),
+}
+
+SECTIONS = {
+    "estimate": "The crude prior knowledge of the vehicle (paper Sec. II-C, eq. 4), body FLU, "
+    "metres from the assumed centre of mass.",
+    "control": "The adaptive law (eq. 6) and the lateral PD (Sec. III-C).",
+    "control.gains": "K and Lambda of eq. 6 per axis [z, phi, theta, psi]; keep Lambda < K^2.",
+    "control.robustness": "What a real vehicle needs beyond the proof: limits, projection, "
+    "conditioning guard, dead-zone, leakage.",
+    "control.lateral": "Position PD -> attitude set-points; kp and kd must stay below the "
+    "attitude gains.",
+    "mission": "Where to fly and how fast the set-points move (m, m/s, world z up).",
+    "failsafe": "Stale-sensor behaviour of the flight core (s, m/s).",
+    "link": "The MAVLink link to the autopilot (TELEM2 at 921600 on a Pixhawk).",
+    "mocap": "Motion-capture input: ATT_POS_MOCAP / VISION_POSITION_ESTIMATE over UDP.",
+    "sequence": "What the service does by itself once the link is up.",
+    "commands": "Local command interface (JSON datagrams, loopback only).",
+    "telemetry": "Zenoh telemetry to the ground station (docs/telemetry.md).",
+    "logging": "Logs under the state directory (/var/lib/adaptive-companion under systemd).",
+    "model": "The learned A_hat kept between flights.",
+    "signing": "MAVLink 2 signing on the autopilot link (deploy/README.md, 'Signing').",
+    "debug": "Test-only switches: keep them off on a vehicle.",
+}
+
+DESCRIPTIONS = {
+    "estimate.positions": "[x, y] of each rotor (m, x forward, y left), in motor order",
+    "estimate.spins": "'cw' or 'ccw' per rotor, same order",
+    "estimate.mass": "kg, estimated total mass",
+    "estimate.gamma": "estimated airframe-to-rotor-unit mass ratio",
+    "estimate.k": "thrust coefficient N/(rad/s)^2 (data sheet)",
+    "estimate.b": "drag torque coefficient N m/(rad/s)^2 (data sheet)",
+    "estimate.omega_max": "rad/s at command 1.0",
+    "control.rate_hz": "control loop rate, 1..1000 Hz",
+    "control.yaw_source": "'integrated' (gyro, drift-free start at 0) or 'attitude' (ATTITUDE.yaw)",
+    "control.adapt_from_start": "adapt from take-off instead of on command / sequence.adapt_after",
+    "control.gains.k": "K, all > 0",
+    "control.gains.lam": "Lambda, all > 0",
+    "control.robustness.c_min": "lowest motor command while flying, 0 <= c_min < c_max",
+    "control.robustness.c_max": "highest motor command, <= 1",
+    "control.robustness.projection": "keep every A_hat entry in a box around A_hat_0",
+    "control.robustness.projection_ratio": "[low, high] factor of each nominal entry, "
+    "0 < low < 1 < high",
+    "control.robustness.projection_zero_band": "band for near-zero nominal entries, fraction "
+    "of the row scale, 0..1",
+    "control.robustness.condition_guard": "refuse an update that makes A_hat ill-conditioned",
+    "control.robustness.max_condition": "largest allowed cond(A_hat A_hat_0^+), > 1",
+    "control.robustness.dead_zone": "no adaptation while 1/2 s^T s is below this, >= 0",
+    "control.robustness.leakage": "'none', 'sigma' or 'e' (e-modification)",
+    "control.robustness.sigma": "leakage gain toward A_hat_0, >= 0",
+    "control.robustness.tilt_compensation": "divide the thrust command by cos(phi) cos(theta)",
+    "control.robustness.min_tilt_cos": "lower bound of that cosine, (0, 1]",
+    "control.lateral.kp": "1/s^2, below every attitude gain",
+    "control.lateral.kd": "1/s, below every attitude gain",
+    "control.lateral.tilt_max": "rad, largest commanded tilt, (0, 60 deg)",
+    "control.lateral.full_form": "false: hover approximation T = m g (the paper's formulas)",
+    "mission.takeoff_altitude": "m, in (0, max_altitude]",
+    "mission.x": "m, hover point x (world, north after the frame change)",
+    "mission.y": "m, hover point y",
+    "mission.climb_rate": "m/s, > 0",
+    "mission.descent_rate": "m/s, > 0",
+    "mission.horizontal_speed": "m/s, > 0",
+    "mission.reference_omega": "rad/s, bandwidth of the reference filter, > 0",
+    "mission.reference_accel": "m/s^2, reference acceleration limit, > 0",
+    "mission.airborne_altitude": "m, above this the vehicle counts as airborne",
+    "mission.touchdown_altitude": "m, below this (and airborne_altitude) it has touched down",
+    "mission.max_altitude": "m, set-points above are refused",
+    "failsafe.mocap_timeout": "s without mocap before the blind descent",
+    "failsafe.attitude_timeout": "s without ATTITUDE before the set-point stream stops "
+    "(the autopilot's offboard-loss failsafe then acts)",
+    "failsafe.blind_descent_rate": "m/s, descent rate without mocap",
+    "failsafe.blind_descent_accel": "m/s^2, to reach that rate",
+    "failsafe.blind_margin": "s of extra descent after the dead-reckoned ground",
+    "link.url": "pymavlink URL: udpin:HOST:PORT, udpout:HOST:PORT or a serial device",
+    "link.baud": "serial baud rate (921600 on TELEM2)",
+    "link.system_id": "our MAVLink system id, 0..255",
+    "link.target_system": "the autopilot's system id",
+    "link.target_component": "the autopilot's component id (1: MAV_COMP_ID_AUTOPILOT1)",
+    "link.clock": "'realtime' (a vehicle) or 'lockstep' (sitl serve --clock lockstep)",
+    "link.heartbeat_timeout": "s without an autopilot HEARTBEAT before the link counts as lost",
+    "link.attitude_rate_hz": "ATTITUDE rate requested with MAV_CMD_SET_MESSAGE_INTERVAL",
+    "link.reconnect_interval": "s between reconnection attempts",
+    "mocap.listen": "HOST:PORT to bind",
+    "mocap.allowed_sources": "source addresses accepted; anything else is dropped",
+    "sequence.auto_takeoff": "take off once OFFBOARD and armed",
+    "commands.enabled": "serve the local command interface",
+    "commands.listen": "loopback HOST:PORT",
+    "telemetry.enabled": "publish telemetry over Zenoh",
+    "telemetry.vehicle_id": "key chunk naming this vehicle",
+    "telemetry.prefix": "first key chunk of every key expression",
+    "telemetry.mode": "'peer' or 'client' (then connect to a router)",
+    "telemetry.listen": "Zenoh endpoints to listen on",
+    "telemetry.connect": "Zenoh endpoints to connect to",
+    "telemetry.commands_enabled": "accept ground commands through the queryable",
+    "telemetry.auth_user": "usrpwd user name of this vehicle",
+    "telemetry.auth_password_file": "file holding this vehicle's password",
+    "telemetry.auth_dictionary_file": "file of user:password lines this vehicle accepts",
+    "telemetry.command_users": "users allowed to send commands",
+    "telemetry.command_cert_common_names": "TLS certificate CNs allowed to send commands",
+    "telemetry.tls_root_ca": "CA certificate file for tls/ endpoints",
+    "telemetry.tls_cert": "this vehicle's certificate file",
+    "telemetry.tls_key": "its private key file",
+    "telemetry.tls_mtls": "require client certificates (mutual TLS)",
+    "logging.directory": "relative: under the state directory",
+    "logging.tlog": "write the MAVLink telemetry log (.tlog)",
+    "logging.state_log": "write the per-cycle controller state log (.jsonl)",
+    "logging.level": "'debug', 'info', 'warning' or 'error'",
+    "logging.max_total_mb": "MB all log files together may use (oldest deleted first)",
+    "logging.max_file_mb": "MB at which a log file is closed and a new one started",
+    "logging.keep": "at most this many log files, 2..100000",
+    "model.path": "relative: under the state directory",
+    "model.load_on_start": "start from the saved A_hat (refused -> A_hat_0, with a message)",
+    "model.save": "save A_hat at the end of each flight",
+    "model.save_interval_s": "also every this many s while it changes; 0: only at the end",
+    "signing.enabled": "sign every message to the autopilot",
+    "signing.key_file": "key file; empty: the systemd credential below",
+    "signing.credential_name": "LoadCredential= name ($CREDENTIALS_DIRECTORY/<name>)",
+    "signing.key_format": "'auto', 'raw' (32 bytes), 'hex' (64 digits) or 'passphrase' "
+    "(SHA-256, as MAVProxy)",
+    "signing.link_id": "MAVLink signing link id, 0..255",
+    "signing.allow_unsigned_in": "accept unsigned messages from the autopilot",
+    "debug.allow_fault_injection": "SIGUSR1 hangs the control loop (watchdog test). NEVER on a "
+    "vehicle",
+    "debug.hang_s": "s the loop hangs after SIGUSR1",
+}
+
+
+def source_comments(cls: type) -> dict[str, str]:
+    """Field comments in the dataclass source, by field name: a trailing ``# comment`` or a
+    ``#:`` block above the field."""
+    out: dict[str, str] = {}
+    block: list[str] = []
+    for line in inspect.getsource(cls).splitlines():
+        doc = re.match(r"\s+#:\s?(.*)$", line)
+        if doc:
+            block.append(doc.group(1).strip())
+            continue
+        field_match = re.match(r"\s+(\w+):[^#]*=[^#]*?(?:#\s*(.+))?$", line)
+        if field_match:
+            text = field_match.group(2) or " ".join(block)
+            if text:
+                out[field_match.group(1)] = text.strip()
+        block = []
+    return out
+
+
+def toml_value(v: Any) -> str:
+    if isinstance(v, Enum):
+        v = v.value
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, tuple | list):
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def describe(key: str, name: str, cls: type) -> str:
+    text = DESCRIPTIONS.get(key) or source_comments(cls).get(name)
+    if not text:
+        raise KeyError(f"no description for configuration key {key!r}: add it to DESCRIPTIONS")
+    return text
+
+
+def table_lines(obj: Any, path: str) -> list[str]:
+    lines = ["", f"# {SECTIONS.get(path, '')}".rstrip(), f"[{path}]"]
+    subtables = []
+    for f in dataclasses.fields(obj):
+        key = f"{path}.{f.name}"
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            subtables.append((value, key))
+            continue
+        comment = describe(key, f.name, type(obj))
+        if key in EXAMPLE_VALUES:
+            comment += f"  (example value; default: {toml_value(value)})"
+            value = EXAMPLE_VALUES[key]
+        lines.append(f"# {comment}")
+        lines.append(f"{f.name} = {toml_value(value)}")
+    for value, key in subtables:
+        lines.extend(table_lines(value, key))
+    return lines
+
+
+def example_config() -> str:
+    """The text of companion.example.toml."""
+    head = [
+        "# adaptive-companion configuration: every key, with its default value.",
+        "# Generated by deploy/make_example_config.py; check with: companion check-config FILE",
+        "# Values marked 'example value' differ from the defaults (the defaults fly the SITL).",
+    ]
+    cfg = ServiceConfig()
+    body = []
+    for f in dataclasses.fields(cfg):
+        body.extend(table_lines(getattr(cfg, f.name), f.name))
+    return "\n".join(head + body) + "\n"
+
+
+if __name__ == "__main__":
+    sys.stdout.write(example_config())
