@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Set everything up from nothing but Python, then run the main job or the tests.
 
-    python3 dev.py main    # the paper's experiment, then its report
+    python3 dev.py main    # the paper's experiment over MAVLink (SITL + companion), then its report
     python3 dev.py test    # the whole test suite (ruff + pytest)
 
 Creates ``.venv`` beside this file on first use and installs the project into it (editable,
@@ -60,7 +60,7 @@ def main() -> int:
         if rc != 0:
             return rc
         return run(PY, "-m", "pytest", "-q", *extra)
-    return run(PY, "-m", "sitl", "paper", *extra)
+    return run(PY, "-m", "companion", "experiment", *extra)
 
 
 if __name__ == "__main__":

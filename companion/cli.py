@@ -54,8 +54,16 @@ def _run(args: argparse.Namespace) -> int:
     cfg = run_config(args)
     configure_logging(cfg.logging.level, sys.stdout)  # journald-aware: levels, no timestamps
     from companion.service import run_service
+    from companion.telemetry import make_telemetry
 
-    return run_service(cfg, run_id=args.run_id, watchdog=SdNotifier.from_environment())
+    telemetry = make_telemetry(cfg.telemetry, cfg.control.rate_hz)  # None: disabled / failed
+    try:
+        return run_service(
+            cfg, run_id=args.run_id, watchdog=SdNotifier.from_environment(), telemetry=telemetry
+        )
+    finally:
+        if telemetry is not None:
+            telemetry.close()
 
 
 def _check_config(args: argparse.Namespace) -> int:
@@ -107,17 +115,17 @@ def _command(args: argparse.Namespace) -> int:
 def _experiment(args: argparse.Namespace) -> int:
     from companion.experiment import run_paper_experiment
 
-    result = run_paper_experiment(
+    results = run_paper_experiment(
         realtime=args.realtime,
         duration=args.duration,
         t_on=args.t_on,
         vehicle=args.vehicle,
-        seed=args.seed,
+        seeds=args.seeds,
         out_dir=args.out,
         figures=not args.no_figures,
         compare=args.compare,
     )
-    return result.exit_code
+    return max(r.exit_code for r in results)
 
 
 def _bool_flag(p: argparse.ArgumentParser, name: str, help: str) -> None:
@@ -168,7 +176,8 @@ def _add_experiment(sub) -> None:
     p.add_argument("--duration", type=float, default=75.0, help="flight length (s)")
     p.add_argument("--t-on", type=float, default=23.0, help="adaptation switched on at (s)")
     p.add_argument("--vehicle", default="paper")
-    p.add_argument("--seed", type=int, default=1, help="the SITL's sensor-noise seed")
+    p.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3],
+                   help="one flight per SITL noise seed (the paper flew 3)")  # fmt: skip
     p.add_argument("--out", default="experiment-results", help="logs, figures and summary")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--compare", action="store_true",

@@ -130,7 +130,7 @@ def _spawn(args: list[str], log_path: Path) -> tuple[subprocess.Popen, object]:
     fh = log_path.open("wb")
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
-        [sys.executable, *args], cwd=REPO, stdout=fh, stderr=subprocess.STDOUT, env=env
+        [sys.executable, *args], cwd=log_path.parent, stdout=fh, stderr=subprocess.STDOUT, env=env
     )
     return proc, fh
 
@@ -202,43 +202,53 @@ def run_paper_experiment(
     duration: float = 75.0,
     t_on: float = 23.0,
     vehicle: str = "paper",
-    seed: int = 1,
+    seeds: Sequence[int] = (1, 2, 3),
     out_dir: str | Path = "experiment-results",
     figures: bool = True,
     compare: bool = False,
-) -> ExperimentResult:
-    """``companion experiment``: fly, then print the table (and write the figures)."""
+) -> list[ExperimentResult]:
+    """``companion experiment``: fly each seed over MAVLink, then print the table and write
+    the figures and ``summary.json`` (the same shape as ``sitl paper --json``)."""
     clock = "realtime" if realtime else "lockstep"
     print(
         f"The paper's hover experiment over MAVLink: sitl serve --clock {clock} + companion run,"
-        f" vehicle '{vehicle}', {duration:.0f} s, adaptation on at {t_on:.0f} s"
+        f" vehicle '{vehicle}', {duration:.0f} s, adaptation on at {t_on:.0f} s,"
+        f" seeds {list(seeds)}"
     )
-    result = fly_over_mavlink(
-        out_dir, realtime=realtime, duration=duration, t_on=t_on, vehicle=vehicle, seed=seed
-    )
-    if result.state_log is None:
-        print("companion experiment: no state log was written", file=sys.stderr)
-        return result
-    series, summary = analyse_state_log(result.state_log)
-    result.summary = summary
-    rows = [("MAVLink", summary)]
-    flights = [series]
-    if compare:
-        from sitl.paper import run_flight
-
-        ref = run_flight(seed, duration=duration, t_on=t_on)
-        rows.append(("in-process", ref.summary))
-        flights.append(ref.series)
-    print(format_table(rows))
-    print(
-        f"flown in {result.wall_s:.1f} s of wall time for {result.sim_s:.1f} s of flight "
-        f"({result.sim_s / max(result.wall_s, 1e-9):.1f}x real time); "
-        f"companion exit {result.companion_exit}, sitl exit {result.sitl_exit}"
-    )
-    print(f"state log: {result.state_log}\ntlog: {result.tlog}")
     out = Path(out_dir)
-    if figures:
-        result.figures = write_figures(flights, out)
-        print("figures: " + ", ".join(str(p) for p in result.figures))
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    return result
+    results, rows, flights, summaries = [], [], [], []
+    for seed in seeds:
+        result = fly_over_mavlink(
+            out / f"seed{seed}", realtime=realtime, duration=duration, t_on=t_on,
+            vehicle=vehicle, seed=seed,
+        )  # fmt: skip
+        results.append(result)
+        print(
+            f"seed {seed}: flown in {result.wall_s:.1f} s of wall time for {result.sim_s:.1f} s "
+            f"of flight ({result.sim_s / max(result.wall_s, 1e-9):.1f}x real time); companion "
+            f"exit {result.companion_exit}, sitl exit {result.sitl_exit}; "
+            f"state log {result.state_log}, tlog {result.tlog}"
+        )
+        if result.state_log is None:
+            print(f"companion experiment: seed {seed}: no state log was written", file=sys.stderr)
+            result.exit_code = 1
+            continue
+        series, summary = analyse_state_log(result.state_log, label=f"seed {seed}")
+        result.summary = summary
+        summaries.append({"seed": seed, **summary})
+        rows.append((f"seed {seed}", summary))
+        flights.append(series)
+        if compare:
+            from sitl.paper import run_flight
+
+            ref = run_flight(seed, duration=duration, t_on=t_on)
+            rows.append((f"in-proc {seed}", ref.summary))
+    if rows:
+        print(format_table(rows))
+    out.mkdir(parents=True, exist_ok=True)
+    if figures and flights:
+        paths = write_figures(flights, out)
+        print("figures: " + ", ".join(str(p) for p in paths))
+    (out / "summary.json").write_text(json.dumps({"flights": summaries}, indent=2))
+    print(f"summary: {out / 'summary.json'}")
+    return results

@@ -225,7 +225,7 @@ class Proc:
         self._fh = log_path.open("wb")
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(REPO), **(env or {})}
         self.popen = subprocess.Popen(
-            [sys.executable, *args], cwd=REPO, stdout=self._fh, stderr=subprocess.STDOUT,
+            [sys.executable, *args], cwd=log_path.parent, stdout=self._fh, stderr=subprocess.STDOUT,
             env=full_env,
         )  # fmt: skip
 
