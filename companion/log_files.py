@@ -24,7 +24,6 @@ time itself and reads the level from the prefix; elsewhere, a plain timestamped 
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import sys
@@ -34,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, TextIO
 
-from companion.state_log import SCHEMA, VERSION, _clean_dict
+from companion.state_log import SCHEMA, VERSION, json_line
 
 MB = 1_000_000
 LOG_SUFFIXES = (".tlog", ".jsonl")
@@ -309,7 +308,7 @@ class RotatingStateLog:
 
 
 def _json_line(obj: dict) -> bytes:
-    return (json.dumps(_clean_dict(obj), separators=(",", ":")) + "\n").encode()
+    return json_line(obj).encode()
 
 
 # -- console / journald --------------------------------------------------------------------

@@ -32,6 +32,19 @@ def _clean(x: Any) -> Any:
     return x
 
 
+def json_line(obj: dict) -> str:
+    """One JSON Lines line; non-finite floats become null (JSON has no NaN).
+
+    The common case (everything finite) is one ``json.dumps`` call; only a record that
+    really holds a NaN or infinity pays for the recursive clean-up.
+    """
+    try:
+        text = json.dumps(obj, separators=(",", ":"), allow_nan=False)
+    except ValueError:
+        text = json.dumps(_clean_dict(obj), separators=(",", ":"))
+    return text + "\n"
+
+
 def cycle_record(out: Any, a_hat: np.ndarray | None = None, extra: dict | None = None) -> dict:
     """A JSON-ready dict from a :class:`~companion.flight.CycleOutput`."""
     rec = {
@@ -72,7 +85,7 @@ class StateLogWriter:
         self._fh.flush()
 
     def _write(self, obj: dict) -> None:
-        self._fh.write(json.dumps(_clean_dict(obj), separators=(",", ":")) + "\n")
+        self._fh.write(json_line(obj))
         self._pending += 1
         if self._pending >= self.flush_every:
             self._fh.flush()
