@@ -1,0 +1,272 @@
+"""``ground`` command line: watch, record, report, mocap-relay, command."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from contextlib import contextmanager
+
+from companion.ground.connect import add_zenoh_args, open_ground_session, wait_for_peers
+from companion.ground.view import CLEAR, FleetView, render
+
+
+@contextmanager
+def _stop_on_signals(stop: threading.Event):
+    """SIGINT and SIGTERM set ``stop`` (so the main loop closes files cleanly)."""
+
+    def handler(signum, frame) -> None:
+        stop.set()
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _subscribe_queue(session, key: str) -> tuple[object, queue.SimpleQueue]:
+    """A subscriber whose callback only queues (key, payload, receive time)."""
+    q: queue.SimpleQueue = queue.SimpleQueue()
+
+    def on_sample(sample) -> None:
+        q.put((str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+
+    return session.declare_subscriber(key, on_sample), q
+
+
+def _drain(q: queue.SimpleQueue, timeout: float):
+    try:
+        yield q.get(timeout=timeout)
+    except queue.Empty:
+        return
+    while True:
+        try:
+            yield q.get_nowait()
+        except queue.Empty:
+            return
+
+
+def _watch(args: argparse.Namespace) -> int:
+    fleet = FleetView()
+    stop = threading.Event()
+    session = open_ground_session(args)
+    sub, q = _subscribe_queue(session, f"{args.prefix}/*/**")
+    deadline = time.monotonic() + (args.duration if args.duration else float("inf"))
+    period = 1.0 / args.rate
+    next_draw = time.monotonic() + period
+    try:
+        with _stop_on_signals(stop):
+            while not stop.is_set() and time.monotonic() < deadline:
+                for key, payload, rx in _drain(q, 0.05):
+                    fleet.update(key, payload, rx)
+                if args.once and any(v.state for v in fleet.vehicles.values()):
+                    time.sleep(min(args.settle, max(deadline - time.monotonic(), 0.0)))
+                    for key, payload, rx in _drain(q, 0.0):
+                        fleet.update(key, payload, rx)
+                    break
+                if not args.once and time.monotonic() >= next_draw:
+                    text = render(fleet, time.time())
+                    sys.stdout.write(text + "\n" if args.plain else CLEAR + text + "\n")
+                    sys.stdout.flush()
+                    next_draw += period
+        print(render(fleet, time.time()))
+        if args.json:
+            print(json.dumps(_fleet_summary(fleet)))
+    finally:
+        sub.undeclare()
+        session.close()
+    return 0 if fleet.vehicles or not args.once else 3
+
+
+def _fleet_summary(fleet: FleetView) -> dict:
+    from companion.ground.view import delivery_ratio
+
+    return {
+        vid: {
+            "mode": v.mode.get("mode", v.state.get("mode")),
+            "t": v.state.get("t"),
+            "state_samples": v.state_count,
+            "state_seq": v.state_seq,
+            "delivery": delivery_ratio(v),
+            "samples": v.samples,
+        }
+        for vid, v in fleet.vehicles.items()
+    }
+
+
+def _record(args: argparse.Namespace) -> int:
+    from companion.ground.recording import Recorder
+
+    stop = threading.Event()
+    session = open_ground_session(args)
+    key = f"{args.prefix}/**"
+    recorder = Recorder(args.file, key, flush_s=args.flush)
+    sub, q = _subscribe_queue(session, key)
+    deadline = time.monotonic() + (args.duration if args.duration else float("inf"))
+    print(f"ground record: {key} -> {args.file}", file=sys.stderr, flush=True)
+    try:
+        with _stop_on_signals(stop):
+            while not stop.is_set() and time.monotonic() < deadline:
+                for sample in _drain(q, 0.05):
+                    recorder.write(*sample)
+                recorder.maybe_flush()
+    finally:
+        sub.undeclare()
+        for sample in _drain(q, 0.0):
+            recorder.write(*sample)
+        recorder.close()
+        session.close()
+    print(
+        f"ground record: {recorder.samples} samples ({recorder.bad} unreadable) in {args.file}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _report(args: argparse.Namespace) -> int:
+    from companion.ground.report import build_report
+
+    rep = build_report(args.file, args.out, vehicles=args.vehicle, window=args.window)
+    print(rep.table)
+    for p in rep.figures:
+        print(f"figure: {p}")
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(rep.summaries, fh, indent=2)
+    return 0
+
+
+def _mocap_relay(args: argparse.Namespace) -> int:
+    from companion.ground.mocap_relay import (
+        AxisMap,
+        MocapRelay,
+        motioncapture_frames,
+        parse_options,
+    )
+
+    host, _, port = args.to.rpartition(":")
+    axes = AxisMap.parse(args.axes)
+    options = parse_options(args.option or [])
+    if args.hostname:
+        options.setdefault("hostname", args.hostname)
+    relay = MocapRelay(args.body, (host, int(port)), axes, args.max_rate, args.max_repeats)
+    stop = threading.Event()
+    if args.duration:
+        timer = threading.Timer(args.duration, stop.set)
+        timer.daemon = True
+        timer.start()
+    print(
+        f"ground mocap-relay: {args.backend} body {args.body!r} axes {args.axes} -> udp {args.to}",
+        file=sys.stderr,
+        flush=True,
+    )
+    try:
+        with _stop_on_signals(stop):
+            frames = motioncapture_frames(args.backend, options)
+            stats = relay.run(frames, stop, lambda line: print(line, flush=True), args.stats_every)
+    finally:
+        relay.close()
+    return 0 if stats.sent else 3
+
+
+def _command(args: argparse.Namespace) -> int:
+    from companion.ground.command import EXIT_NO_REPLY, command_object, send_command
+
+    try:
+        obj = command_object(args.words)
+    except ValueError as exc:
+        print(f"ground command: {exc}", file=sys.stderr)
+        return 2
+    session = open_ground_session(args)
+    try:
+        if not wait_for_peers(session, args.connect_timeout):
+            print("ground command: no vehicle or router reachable", file=sys.stderr)
+            return EXIT_NO_REPLY
+        time.sleep(args.settle)  # let the vehicle's declarations arrive
+        result = send_command(session, args.prefix, args.vehicle, obj, args.timeout)
+    finally:
+        session.close()
+    for reply in result.replies:
+        print(json.dumps(reply))
+    for err in result.errors:
+        print(f"error: {err}")
+    if result.exit_code == EXIT_NO_REPLY:
+        print(
+            f"no reply from {args.prefix}/{args.vehicle}/command: not authorized, commands "
+            "disabled on the vehicle, or the vehicle is unreachable",
+            file=sys.stderr,
+        )
+    return result.exit_code
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ground", description="Adaptive-flight ground station.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("watch", help="live view of every vehicle")
+    add_zenoh_args(p)
+    p.add_argument("--rate", type=float, default=4.0, help="redraws per second")
+    p.add_argument("--once", action="store_true", help="print one view once data arrived, exit")
+    p.add_argument("--settle", type=float, default=1.0, help="--once: collect this long first")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds")
+    p.add_argument("--plain", action="store_true", help="no ANSI screen clearing")
+    p.add_argument("--json", action="store_true", help="also print a JSON summary at the end")
+    p.set_defaults(func=_watch)
+
+    p = sub.add_parser("record", help="record everything received as JSON Lines")
+    add_zenoh_args(p)
+    p.add_argument("file")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds")
+    p.add_argument("--flush", type=float, default=0.2, help="flush at least this often (s)")
+    p.set_defaults(func=_record)
+
+    p = sub.add_parser("report", help="table and Figs. 6-8 from a recording or a state log")
+    p.add_argument("file")
+    p.add_argument("--out", default="report", help="directory for the PNG figures")
+    p.add_argument("--vehicle", action="append", help="only this vehicle (repeatable)")
+    p.add_argument("--window", type=float, default=20.0, help="before/after window (s)")
+    p.add_argument("--json", help="also write the before/after metrics as JSON")
+    p.set_defaults(func=_report)
+
+    p = sub.add_parser("mocap-relay", help="motion capture -> ATT_POS_MOCAP over UDP")
+    p.add_argument("--backend", default="optitrack", help="motioncapture backend (or mock)")
+    p.add_argument("--hostname", default="", help="mocap server address")
+    p.add_argument("--option", action="append", help="KEY=VALUE for motioncapture.connect")
+    p.add_argument("--body", required=True, help="the vehicle's rigid-body name")
+    p.add_argument("--to", default="127.0.0.1:14600", help="companion mocap HOST:PORT")
+    p.add_argument("--axes", default="yup", help="yup | zup | N,E,D axes such as x,z,-y")
+    p.add_argument("--max-rate", type=float, default=0.0, help="cap the send rate (Hz)")
+    p.add_argument("--max-repeats", type=int, default=0, help="identical poses before stale")
+    p.add_argument("--stats-every", type=float, default=1.0, help="stats line period (s)")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds")
+    p.set_defaults(func=_mocap_relay)
+
+    p = sub.add_parser("command", help="send a command to a vehicle and print the reply")
+    add_zenoh_args(p)
+    p.add_argument("--vehicle", default="vehicle1")
+    p.add_argument("--timeout", type=float, default=3.0)
+    p.add_argument("--connect-timeout", type=float, default=3.0)
+    p.add_argument("--settle", type=float, default=0.3)
+    p.add_argument("words", nargs="+", help="adapt on|off, setpoint X Y Z, takeoff, land, ...")
+    p.set_defaults(func=_command)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, OSError, RuntimeError) as exc:
+        print(f"ground {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

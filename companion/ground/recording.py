@@ -1,0 +1,167 @@
+"""``ground record``'s file format, its reader, and the report input from either kind of file.
+
+A recording is JSON Lines.  Line 1 is a header
+``{"schema": "adaptive-flight/zenoh-recording", "version": 1, "started": <unix s>, "subscribed":
+<key expr>}``; every other line is one received sample
+``{"rx": <unix s at receipt>, "key": "<prefix>/<vehicle>/<topic>", "msg": {...}}`` -- or, for a
+payload that is not a telemetry message, ``{"rx", "key", "bad": "<first bytes, escaped>"}`` (so
+everything received is kept).  The writer flushes at least every ``flush_s``; a file cut off
+mid-line (SIGKILL, power loss) loses at most that line: the reader skips and counts it.
+
+:func:`load_flights` reads a recording or the companion's own state log (told apart by the
+header) and returns per-vehicle cycle records in the state log's shape, which
+:class:`companion.report.FlightSeries` turns into the same table and figures either way.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from companion.state_log import SCHEMA as STATE_LOG_SCHEMA
+from companion.state_log import parse_state_lines
+from companion.telemetry import SchemaError, decode, encode, split_key
+
+SCHEMA = "adaptive-flight/zenoh-recording"
+VERSION = 1
+BAD_PREVIEW = 200
+
+
+class Recorder:
+    """Appends received samples to a recording; flushes every ``flush_s`` and on close."""
+
+    def __init__(self, path: str | Path, subscribed: str, flush_s: float = 0.2) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh: IO[str] = self.path.open("w", encoding="utf-8")
+        self.flush_s = flush_s
+        self.samples = 0
+        self.bad = 0
+        header = {"schema": SCHEMA, "version": VERSION, "started": time.time()}
+        self._fh.write(json.dumps({**header, "subscribed": subscribed}) + "\n")
+        self._fh.flush()
+        self._last_flush = time.monotonic()
+
+    def write(self, key: str, payload: bytes, rx: float) -> None:
+        try:
+            line = {"rx": rx, "key": key, "msg": decode(payload)}
+        except SchemaError:
+            self.bad += 1
+            line = {"rx": rx, "key": key, "bad": repr(bytes(payload[:BAD_PREVIEW]))}
+        self._fh.write(encode(line).decode() + "\n")
+        self.samples += 1
+        self.maybe_flush()
+
+    def maybe_flush(self) -> None:
+        if time.monotonic() - self._last_flush >= self.flush_s:
+            self._fh.flush()
+            self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+            self._fh.close()
+
+
+@dataclass
+class Recording:
+    header: dict
+    samples: list[dict] = field(default_factory=list)
+    bad_lines: int = 0  # truncated / corrupt lines
+    bad_payloads: int = 0  # samples that were not telemetry messages
+
+
+def parse_recording_lines(lines: Iterable[str]) -> Recording:
+    rec = Recording(header={})
+    for i, line in enumerate(lines):
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError:
+            rec.bad_lines += 1
+            continue
+        if not isinstance(obj, dict):
+            rec.bad_lines += 1
+        elif i == 0 and obj.get("schema") == SCHEMA:
+            rec.header = obj
+        elif "bad" in obj:
+            rec.bad_payloads += 1
+        elif isinstance(obj.get("msg"), dict) and isinstance(obj.get("key"), str):
+            rec.samples.append(obj)
+        else:
+            rec.bad_lines += 1
+    return rec
+
+
+def read_recording(path: str | Path) -> Recording:
+    with Path(path).open(encoding="utf-8", errors="replace") as fh:
+        rec = parse_recording_lines(fh)
+    if rec.header.get("schema") != SCHEMA:
+        raise ValueError(f"{path}: not a recording (missing '{SCHEMA}' header)")
+    return rec
+
+
+def cycle_records(rec: Recording) -> dict[str, list[dict]]:
+    """Per vehicle, the state log's cycle records rebuilt from ``state`` + ``command_u`` +
+    ``a_hat`` (joined by ``seq``), in seq order, duplicates dropped."""
+    by_vehicle: dict[str, dict[int, dict]] = {}
+    extras: dict[tuple[str, int], dict] = {}
+    for sample in rec.samples:
+        parts = split_key(sample["key"])
+        msg = sample["msg"]
+        seq = msg.get("seq")
+        if parts is None or not isinstance(seq, int):
+            continue
+        vid, topic = parts[1], parts[2]
+        if topic == "state" and isinstance(msg.get("t"), int | float):
+            by_vehicle.setdefault(vid, {})[seq] = msg
+        elif topic == "command_u":
+            extras.setdefault((vid, seq), {}).update(
+                {k: msg.get(k) for k in ("u", "c", "saturated")}
+            )
+        elif topic == "a_hat":
+            extras.setdefault((vid, seq), {})["a_hat"] = msg.get("a_hat")
+    out: dict[str, list[dict]] = {}
+    for vid, states in by_vehicle.items():
+        records = []
+        for seq in sorted(states):
+            r = {k: v for k, v in states[seq].items() if k not in ("v", "vehicle", "wall")}
+            r.update(extras.get((vid, seq), {}))
+            records.append(r)
+        out[vid] = records
+    return out
+
+
+def file_kind(path: str | Path) -> str:
+    """``recording`` or ``state-log`` from the header line; ValueError otherwise."""
+    with Path(path).open(encoding="utf-8", errors="replace") as fh:
+        first = fh.readline()
+    try:
+        schema = json.loads(first).get("schema")
+    except (json.JSONDecodeError, AttributeError):
+        schema = None
+    if schema == SCHEMA:
+        return "recording"
+    if schema == STATE_LOG_SCHEMA:
+        return "state-log"
+    raise ValueError(f"{path}: neither a ground recording nor a companion state log")
+
+
+def load_flights(path: str | Path) -> dict[str, list[dict]]:
+    """Cycle records per vehicle from a recording or a state log (vehicle id from its header)."""
+    kind = file_kind(path)
+    if kind == "recording":
+        return cycle_records(read_recording(path))
+    with Path(path).open(encoding="utf-8", errors="replace") as fh:
+        log = parse_state_lines(fh)
+    telemetry = (log.header.get("config") or {}).get("telemetry") or {}
+    vid = str(telemetry.get("vehicle_id") or log.header.get("vehicle_id") or Path(path).stem)
+    return {vid: log.records}

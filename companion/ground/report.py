@@ -1,0 +1,45 @@
+"""``ground report``: the paper's before/after table and Figs. 6-8 from a recording or a log.
+
+Both inputs become the same cycle records (:func:`companion.ground.recording.load_flights`),
+and the analysis is :mod:`companion.report`'s, so the two paths give the same report.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from companion.ground.recording import load_flights
+from companion.report import WINDOW_S, FlightSeries, before_after, format_table, write_figures
+
+
+@dataclass
+class Report:
+    table: str
+    summaries: dict[str, dict]
+    series: dict[str, FlightSeries]
+    figures: list[Path]
+
+
+def build_report(
+    path: str | Path,
+    out_dir: str | Path | None = None,
+    *,
+    vehicles: list[str] | None = None,
+    window: float = WINDOW_S,
+    prefix: str = "",
+) -> Report:
+    """Table (always) and PNG figures (when ``out_dir`` is given) for every vehicle in ``path``."""
+    flights = load_flights(path)
+    if vehicles:
+        missing = [v for v in vehicles if v not in flights]
+        if missing:
+            raise ValueError(f"{path}: no records of {missing}; found {sorted(flights)}")
+        flights = {v: flights[v] for v in vehicles}
+    if not flights:
+        raise ValueError(f"{path}: no cycle records")
+    series = {vid: FlightSeries.from_records(recs, label=vid) for vid, recs in flights.items()}
+    summaries = {vid: before_after(s, window) for vid, s in series.items()}
+    table = format_table(list(summaries.items()))
+    figures = write_figures(list(series.values()), out_dir, prefix) if out_dir is not None else []
+    return Report(table, summaries, series, figures)

@@ -1,0 +1,141 @@
+"""``ground watch``'s model and rendering: pure functions of the telemetry messages received.
+
+:class:`FleetView` keeps the newest of each topic per vehicle; :func:`render` turns it into a
+fixed-width text table (one block per vehicle), redrawn by the CLI with plain ANSI codes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from companion.telemetry import SchemaError, decode, split_key
+
+CLEAR = "\x1b[H\x1b[2J"
+
+
+@dataclass
+class VehicleView:
+    """What the station knows about one vehicle."""
+
+    vehicle: str
+    last_rx: float = 0.0
+    samples: int = 0
+    state: dict = field(default_factory=dict)
+    command_u: dict = field(default_factory=dict)
+    a_hat: dict = field(default_factory=dict)
+    mode: dict = field(default_factory=dict)
+    health: dict = field(default_factory=dict)
+    timing: dict = field(default_factory=dict)
+    last_event: dict = field(default_factory=dict)
+    state_seq: tuple[int, int] | None = None  # first and last state seq seen
+    state_count: int = 0
+
+
+@dataclass
+class FleetView:
+    """Every vehicle seen under the prefix, and how many payloads were unreadable."""
+
+    vehicles: dict[str, VehicleView] = field(default_factory=dict)
+    bad: int = 0
+
+    def update(self, key: str, payload: bytes, rx: float) -> bool:
+        """Account one received sample; garbage is counted, never raised."""
+        parts = split_key(key)
+        try:
+            msg = decode(payload)
+        except SchemaError:
+            self.bad += 1
+            return False
+        if parts is None or parts[2] not in TOPIC_FIELDS:
+            self.bad += 1
+            return False
+        return self.apply(parts[1], parts[2], msg, rx)
+
+    def apply(self, vehicle: str, topic: str, msg: dict, rx: float) -> bool:
+        view = self.vehicles.setdefault(vehicle, VehicleView(vehicle))
+        view.last_rx = rx
+        view.samples += 1
+        setattr(view, TOPIC_FIELDS[topic], msg)
+        if topic == "state" and isinstance(msg.get("seq"), int):
+            seq = msg["seq"]
+            first = seq if view.state_seq is None else min(view.state_seq[0], seq)
+            last = seq if view.state_seq is None else max(view.state_seq[1], seq)
+            view.state_seq = (first, last)
+            view.state_count += 1
+        return True
+
+
+TOPIC_FIELDS = {
+    "state": "state",
+    "command_u": "command_u",
+    "a_hat": "a_hat",
+    "mode": "mode",
+    "health": "health",
+    "timing": "timing",
+    "events": "last_event",
+}
+
+
+def _num(x, fmt: str, scale: float = 1.0) -> str:
+    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+        return "-"
+    return format(scale * x, fmt)
+
+
+def _vec(v, fmt: str, scale: float = 1.0) -> str:
+    if not isinstance(v, list):
+        return "-"
+    return " ".join(_num(x, fmt, scale) for x in v)
+
+
+def delivery_ratio(view: VehicleView) -> float | None:
+    """Fraction of the state samples between the first and last seen that arrived."""
+    if view.state_seq is None:
+        return None
+    first, last = view.state_seq
+    return view.state_count / max(last - first + 1, 1)
+
+
+def vehicle_lines(view: VehicleView, now: float) -> list[str]:
+    st, md, hl, tm, ah = view.state, view.mode, view.health, view.timing, view.a_hat
+    e = st.get("e")
+    err = "-"
+    if isinstance(e, list) and len(e) == 4:
+        err = (
+            f"z~ {_num(e[0], '+.3f', 100)} cm  phi~ {_num(e[1], '+.2f', 57.29578)}  "
+            f"theta~ {_num(e[2], '+.2f', 57.29578)}  psi~ {_num(e[3], '+.2f', 57.29578)} deg"
+        )
+    mode = md.get("mode", st.get("mode", "?"))
+    adapt = "adapting" if md.get("adapting", st.get("adapting")) else "not adapting"
+    fs = hl.get("failsafe") or "none"
+    ratio = delivery_ratio(view)
+    ev = view.last_event
+    event = (
+        f"{_num(ev.get('t'), '.2f')} s {ev.get('kind', '')}: {ev.get('detail', '')}" if ev else "-"
+    )
+    return [
+        f"== {view.vehicle}  t {_num(st.get('t'), '.2f')} s  mode {mode} ({adapt})  "
+        f"last rx {_num(now - view.last_rx, '.2f')} s ago",
+        f"   errors   {err}",
+        f"   V' {_num(st.get('v_prime'), '.3e')}   |A_hat-A_hat_0|/|A_hat_0| "
+        f"{_num(ah.get('rel_dev'), '.3f')}   z {_num((st.get('beta') or [None])[0], '.3f')} m",
+        f"   health   failsafe {fs}  mocap age {_num(hl.get('mocap_age'), '.3f')} s  "
+        f"rejected att/mocap {hl.get('rejected_attitude', '-')}/{hl.get('rejected_mocap', '-')}  "
+        f"link {hl.get('link') or '-'}",
+        f"   loop     period p50 {_num(tm.get('period_p50_ms'), '.2f')} ms  "
+        f"p99 {_num(tm.get('period_p99_ms'), '.2f')} ms  "
+        f"compute p99 {_num(tm.get('compute_p99_ms'), '.2f')} ms  "
+        f"drops {tm.get('queue_drops', '-')}  received {_num(ratio, '.1%')}",
+        f"   event    {event}",
+    ]
+
+
+def render(fleet: FleetView, now: float, title: str = "ground watch") -> str:
+    """The whole view as text (no ANSI codes; the CLI adds them)."""
+    lines = [f"{title}: {len(fleet.vehicles)} vehicle(s), {fleet.bad} unreadable sample(s)"]
+    for vid in sorted(fleet.vehicles):
+        lines += vehicle_lines(fleet.vehicles[vid], now)
+    if not fleet.vehicles:
+        lines.append("   (waiting for telemetry)")
+    return "\n".join(lines)
