@@ -7,11 +7,18 @@ exact, not a small-angle approximation: Rx(pi) Rz(psi) Ry(theta) Rx(phi) Rx(pi) 
 Rz(-psi) Ry(-theta) Rx(phi).
 
 Every conversion is its own inverse; the paired names exist so call sites say which way they go.
+
+A motion-capture system's own world frame reaches NED through :class:`AxisMap` (used by the
+ground station's mocap relay), so this module holds every frame conversion of the project.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -64,3 +71,62 @@ def ctrl_quat_to_ned(q: Quat) -> Quat:
 def wrap_pi(angle: float) -> float:
     """An angle wrapped into [-pi, pi)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+# -- motion-capture world frame -> NED --------------------------------------------------
+AXIS_PRESETS = {"zup": "x,-y,-z", "yup": "x,z,-y"}
+
+
+@dataclass(frozen=True)
+class AxisMap:
+    """NED axis i = ``signs[i]`` * mocap axis ``index[i]``; a proper rotation (det +1)."""
+
+    index: tuple[int, int, int]
+    signs: tuple[int, int, int]
+
+    @classmethod
+    def parse(cls, spec: str) -> AxisMap:
+        """``zup``, ``yup`` or three signed axis names for north, east, down (``x,z,-y``)."""
+        text = AXIS_PRESETS.get(spec.strip().lower(), spec)
+        parts = [p.strip().lower() for p in text.split(",")]
+        if len(parts) != 3:
+            raise ValueError(f"axis map {spec!r}: need 3 comma-separated axes (north, east, down)")
+        index, signs = [], []
+        for p in parts:
+            sign = -1 if p.startswith("-") else 1
+            name = p.lstrip("+-")
+            if name not in ("x", "y", "z"):
+                raise ValueError(f"axis map {spec!r}: {p!r} is not [+-]x, y or z")
+            index.append("xyz".index(name))
+            signs.append(sign)
+        amap = cls(tuple(index), tuple(signs))  # type: ignore[arg-type]
+        if sorted(index) != [0, 1, 2]:
+            raise ValueError(f"axis map {spec!r}: each mocap axis must appear once")
+        if round(np.linalg.det(amap.matrix)) != 1:
+            raise ValueError(f"axis map {spec!r} is a reflection (det -1), not a rotation")
+        return amap
+
+    @property
+    def matrix(self) -> np.ndarray:
+        m = np.zeros((3, 3))
+        for row, (col, sign) in enumerate(zip(self.index, self.signs, strict=True)):
+            m[row, col] = sign
+        return m
+
+    def vector(self, v: Sequence[float]) -> Vec3:
+        """A mocap-world vector in NED."""
+        i, s = self.index, self.signs
+        return (s[0] * float(v[i[0]]), s[1] * float(v[i[1]]), s[2] * float(v[i[2]]))
+
+    def quaternion(self, q: Quat) -> Quat:
+        """Body -> mocap-world attitude as FRD -> NED: R' = M R M^T, i.e. (w, M v)."""
+        x, y, z = self.vector(q[1:])
+        w = float(q[0])
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        if w < 0.0:  # one hemisphere, so repeated poses compare equal
+            w, x, y, z = -w, -x, -y, -z
+        return (w / n, x / n, y / n, z / n)
+
+
+def pose_to_ned(axes: AxisMap, position: Sequence[float], q: Quat) -> tuple[Vec3, Quat]:
+    return axes.vector(position), axes.quaternion(q)

@@ -78,9 +78,13 @@ Reply = Callable[[dict], None]
 class TelemetryPublisher(Protocol):
     """Zenoh telemetry (companion.telemetry).  Must never block the loop."""
 
-    def publish_cycle(self, out: CycleOutput, core: FlightCore) -> None: ...
+    def publish_cycle(
+        self, out: CycleOutput, core: FlightCore, compute_s: float | None = None
+    ) -> None: ...
 
     def publish_event(self, event: Event) -> None: ...
+
+    def set_link_status(self, **fields: Any) -> None: ...
 
     def poll_commands(self) -> list[tuple[Command, Reply]]: ...
 
@@ -98,7 +102,12 @@ class Watchdog(Protocol):
 
 
 class NullTelemetry:
-    def publish_cycle(self, out: CycleOutput, core: FlightCore) -> None:
+    def publish_cycle(
+        self, out: CycleOutput, core: FlightCore, compute_s: float | None = None
+    ) -> None:
+        pass
+
+    def set_link_status(self, **fields: Any) -> None:
         pass
 
     def publish_event(self, event: Event) -> None:
@@ -445,6 +454,8 @@ class Service:
             self._maybe_exit_landed()
 
     def _on_link_event(self, t: float, ev: LinkEvent) -> None:
+        if ev.kind in ("connected", "lost"):
+            self.telemetry.set_link_status(connected=ev.kind == "connected", detail=ev.detail)
         if ev.kind == "connected":
             log.info("autopilot link up: %s", ev.detail)
             self._event(t, "link", f"connected: {ev.detail}")
@@ -695,6 +706,7 @@ class Service:
                 self.stats.overruns += 1
                 self._next_t = t + self.dt
         self._sequence(t)
+        start_ns = time.perf_counter_ns()
         out = self.core.step(t)
         send = out.stream and self.link.status.connected
         latency_us = None
@@ -702,10 +714,11 @@ class Service:
             self.link.send_actuators(t, out.c)
             self.stats.sent += 1
             latency_us = (time.perf_counter_ns() - self.link.last_attitude_ns) / 1000.0
+        compute_s = (time.perf_counter_ns() - start_ns) * 1e-9  # core step + actuator send
         self.stats.cycles += 1
         self._save_model(t)
         self._record(out, send, latency_us, late_us)
-        self.telemetry.publish_cycle(out, self.core)
+        self.telemetry.publish_cycle(out, self.core, compute_s)
         if send:
             self.watchdog.watchdog()
 

@@ -19,10 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.frames import ctrl_to_ned
+from companion.frames import AxisMap, ctrl_to_ned
 from companion.ground.command import command_object
 from companion.ground.mocap_relay import (
-    AxisMap,
     MocapRelay,
     motioncapture_frames,
     parse_options,

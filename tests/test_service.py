@@ -129,7 +129,9 @@ class Recorder:
     def __init__(self) -> None:
         self.calls: list[str] = []
         self.cycles = 0
+        self.computed = 0
         self.events: list = []
+        self.link_status: list[dict] = []
 
     def ready(self) -> None:
         self.calls.append("ready")
@@ -143,8 +145,12 @@ class Recorder:
     def stopping(self) -> None:
         self.calls.append("stopping")
 
-    def publish_cycle(self, out, core) -> None:
-        pass
+    def publish_cycle(self, out, core, compute_s=None) -> None:
+        assert compute_s is None or 0.0 < compute_s < 1.0
+        self.computed += 1
+
+    def set_link_status(self, **fields) -> None:
+        self.link_status.append(fields)
 
     def publish_event(self, event) -> None:
         self.events.append(event)
@@ -168,6 +174,8 @@ def test_sequence_offboard_arm_takeoff_and_hooks(tmp_path):
             assert run.stop() == 0
     assert hooks.calls[0] == "ready" and hooks.calls[-1] == "stopping"
     assert hooks.cycles > 50 and any(e.kind == "mode" for e in hooks.events)
+    assert hooks.computed >= hooks.cycles  # every cycle published, with its compute time
+    assert hooks.link_status and hooks.link_status[0]["connected"] is True
     log = read_state_log(tmp_path / "latest.state.jsonl")
     assert log.header["clock"] == "lockstep" and log.records[0]["t"] >= t_first
     assert any(e["event"] == "shutdown" for e in log.events)

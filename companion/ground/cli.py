@@ -144,8 +144,8 @@ def _report(args: argparse.Namespace) -> int:
 
 
 def _mocap_relay(args: argparse.Namespace) -> int:
+    from companion.frames import AxisMap
     from companion.ground.mocap_relay import (
-        AxisMap,
         MocapRelay,
         motioncapture_frames,
         parse_options,
