@@ -81,6 +81,39 @@ def bench_simulation(duration: float = 20.0) -> dict[str, float]:
     return {"sim_s": duration, "wall_s": wall, "realtime_factor": duration / wall}
 
 
+def _campaign_chunk(args: tuple[list[int], float]) -> int:
+    from sitl.batch import fly_batch
+    from sitl.simulate import paper_scenario
+    from sitl.vehicle import load_vehicle, random_vehicle
+
+    seeds, duration = args
+    base = load_vehicle("quad")
+    vehicles = [random_vehicle(s, 4, base) for s in seeds]
+    fly_batch(vehicles, paper_scenario(duration, t_on=0.5), controller="adaptive", seeds=seeds)
+    return len(seeds)
+
+
+def bench_campaign_throughput(
+    n_flights: int = 1000, duration: float = 75.0, workers: int = 2
+) -> dict[str, float]:
+    """Vehicle-flights of ``duration`` s through the vectorized batch (sitl.batch), 500 Hz RK4,
+    adaptive law, noise on, split over ``workers`` processes; wall time including set-up."""
+    from multiprocessing import get_context
+
+    chunks = [(list(range(1 + w, n_flights + 1, workers)), duration) for w in range(workers)]
+    t0 = time.perf_counter()
+    with get_context("fork").Pool(workers) as pool:
+        done = sum(pool.map(_campaign_chunk, chunks))
+    wall = time.perf_counter() - t0
+    return {
+        "flights": done,
+        "flight_s": duration,
+        "workers": workers,
+        "wall_s": wall,
+        "wall_per_1000_s": wall * 1000.0 / done,
+    }
+
+
 def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
     n = 3000 if quick else 20000
     results = {
@@ -92,6 +125,7 @@ def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
         "adaptive_step_hexa": bench_adaptive_step(6, n),
         "flight_core_cycle": bench_flight_core(n),
         "simulation_quad_1khz": bench_simulation(5.0 if quick else 20.0),
+        "campaign_throughput": bench_campaign_throughput(100 if quick else 1000),
     }
     print(format_bench(results))
     if json_path:
@@ -114,6 +148,13 @@ def format_bench(results: dict) -> str:
         f"{'in-process sim, quad, 1 kHz RK4':<34} {sim['realtime_factor']:>9.0f}x "
         f"{'':>10}  >= 100x real time ({sim['sim_s']:.0f} s simulated in {sim['wall_s']:.2f} s)"
     )
+    if "campaign_throughput" in results:
+        c = results["campaign_throughput"]
+        lines.append(
+            f"{'campaign, batch vehicle-flights':<34} {c['wall_per_1000_s']:>8.1f} s "
+            f"{'':>10}  1000 x {c['flight_s']:.0f} s flights <= 60 s on {c['workers']} cores "
+            f"({c['flights']} flown in {c['wall_s']:.1f} s)"
+        )
     m = results["machine"]
     lines.append(f"measured on: Python {m['python']}, {m['cpu']}")
     return "\n".join(lines)

@@ -23,6 +23,21 @@ def _paper(args: argparse.Namespace) -> int:
     return 1 if any(f.result.crashed for f in flights) else 0
 
 
+def _signing_key(path: str | None) -> bytes | None:
+    """The 32-byte key from --signing-key FILE (raw, hex or passphrase; companion.signing)."""
+    if path is None:
+        return None
+    from pathlib import Path
+
+    from companion.signing import parse_key
+
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise ConfigError("--signing-key", f"cannot read {path}: {exc.strerror}") from None
+    return parse_key(data, "auto", "--signing-key")
+
+
 def _serve(args: argparse.Namespace) -> int:
     """``sitl serve``: a PX4 v1.13-like autopilot over MAVLink plus a mocap emitter."""
     from dataclasses import replace
@@ -71,6 +86,7 @@ def _serve(args: argparse.Namespace) -> int:
             exit_after_landed=args.exit_after_landed,
             quiet=args.quiet,
             ready_file=args.ready_file,
+            signing_key=_signing_key(args.signing_key),
             autopilot=autopilot,
         )
     except ValueError as exc:
@@ -122,8 +138,38 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         help="exit once the vehicle has flown, landed and disarmed",
     )
     s.add_argument("--quiet", action="store_true", help="no status line on stderr")
+    s.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes raw, 64 hex "
+                   "digits or a passphrase): unsigned or wrongly signed actuator targets and "
+                   "commands are rejected and counted")  # fmt: skip
     s.add_argument("--ready-file", help="write JSON (ports, pty) here once the links are open")
     s.set_defaults(func=_serve)
+
+
+def _campaign(args: argparse.Namespace) -> int:
+    from sitl.campaign import run_campaign
+
+    res = run_campaign(
+        quick=args.quick,
+        out_dir=args.out,
+        json_path=args.json,
+        workers=args.workers,
+        scenarios=args.scenarios,
+        random_count=args.random_count,
+        plots=not args.no_plots,
+    )
+    return 0 if res.rows else 1
+
+
+def _add_campaign(sub) -> None:
+    p = sub.add_parser("campaign", help="adaptive vs nominal, oracle and PX4-style PID, in-process")
+    p.add_argument("--quick", action="store_true", help="a small version of every scenario")
+    p.add_argument("--out", default="campaign-results", help="directory for table, CSV, plots")
+    p.add_argument("--json", help="write the results as JSON to this file")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: up to 2)")
+    p.add_argument("--scenarios", nargs="+", help="only these scenarios (default: all)")
+    p.add_argument("--random-count", type=int, help="vehicles per random-hover scenario")
+    p.add_argument("--no-plots", action="store_true")
+    p.set_defaults(func=_campaign)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -139,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the summary as JSON to this file")
     p.set_defaults(func=_paper)
     _add_serve(sub)
+    _add_campaign(sub)
     return parser
 
 

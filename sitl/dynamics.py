@@ -32,7 +32,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+
+import numpy as np
 
 from companion.constants import G
 from companion.dynamic_matrix import spin_sign
@@ -105,14 +107,22 @@ class Multirotor:
         params.validate()
         if not math.isfinite(rate_hz) or rate_hz < MIN_PHYSICS_RATE_HZ:
             raise ValueError(f"physics rate must be >= {MIN_PHYSICS_RATE_HZ} Hz, got {rate_hz}")
-        self.params = params
         self.rate_hz = float(rate_hz)
         self.dt = 1.0 / self.rate_hz
         self.crash_speed = float(crash_speed)
         self.crash_cos_tilt = math.cos(crash_tilt)
-        n = params.n_rotors
-        self.n_rotors = n
+        self.n_rotors = params.n_rotors
+        self._base_k = tuple(float(k) for k in params.k)
+        self._base_b = tuple(float(b) for b in params.b)
+        self._load(params)
+        self.reset()
 
+    def _load(self, params: VehicleParams) -> None:
+        """Take the vehicle constants from ``params`` (at construction or after a plant change)."""
+        params.validate()
+        if params.n_rotors != self.n_rotors:
+            raise ValueError(f"rotor count cannot change ({self.n_rotors} -> {params.n_rotors})")
+        self.params = params
         m = params.mass
         self._m = m
         self._inv_m = 1.0 / m
@@ -121,9 +131,7 @@ class Multirotor:
         self._ang = params.angular_drag
         inertia = params.inertia_matrix()
         self._I = tuple(float(x) for x in inertia.ravel())
-        from numpy.linalg import inv
-
-        self._Iinv = tuple(float(x) for x in inv(inertia).ravel())
+        self._Iinv = tuple(float(x) for x in np.linalg.inv(inertia).ravel())
 
         r = params.positions_from_cm()
         self._kf = tuple(float(k) for k in params.k)
@@ -137,9 +145,63 @@ class Multirotor:
         self._tau = tau
         self._e_half = math.exp(-0.5 * self.dt / tau) if tau > 0 else 0.0
         self._e_full = self._e_half * self._e_half
-
         self._deriv = self._make_deriv()
-        self.reset()
+
+    # ---------------------------------------------------------------------------------------
+    # plant changes in flight (campaign scenarios: payload, motor degradation)
+
+    def set_rotor_thrust_scale(self, i: int, factor: float) -> None:
+        """Rotor ``i`` now produces ``factor`` times its original thrust and drag torque.
+
+        A weakened motor or a chipped propeller at the same command: both ``k_i`` and ``b_i``
+        (thrust and reaction torque scale with the same Omega^2) become ``factor`` times their
+        values at construction.  ``factor`` must be > 0 (VehicleParams needs k, b > 0).
+        """
+        if not 0 <= i < self.n_rotors:
+            raise ValueError(f"rotor index {i} out of range for {self.n_rotors} rotors")
+        if not (math.isfinite(factor) and factor > 0.0):
+            raise ValueError(f"thrust scale must be a finite number > 0, got {factor}")
+        k = list(self.params.k)
+        b = list(self.params.b)
+        k[i] = self._base_k[i] * factor
+        b[i] = self._base_b[i] * factor
+        self._load(replace(self.params, k=tuple(k), b=tuple(b)))
+
+    def add_payload(self, mass: float, offset: Sequence[float]) -> None:
+        """Attach a point mass ``mass`` (kg) at ``offset`` (m, body FLU from the frame centre).
+
+        The new CM is the mass-weighted mean of the old CM and the payload; the inertia about it
+        follows from the parallel-axis theorem (the lever arms r_i of eqs. 1-2 change with the
+        CM).  The state keeps the body's motion: the CM position and velocity jump to those of
+        the new CM (p += R d, v += R (w x d) with d the CM shift); rates and attitude are kept.
+        """
+        if not (math.isfinite(mass) and mass > 0.0):
+            raise ValueError(f"payload mass must be a finite number > 0, got {mass}")
+        r = np.asarray(_finite_list("offset", offset, 3))
+        par = self.params
+        m0 = par.mass
+        cm0 = np.asarray(par.cm_offset, dtype=float)
+        m1 = m0 + mass
+        cm1 = (m0 * cm0 + mass * r) / m1
+        inertia = (
+            par.inertia_matrix() + m0 * _parallel_axis(cm0 - cm1) + mass * _parallel_axis(r - cm1)
+        )
+        d = tuple(float(x) for x in cm1 - cm0)
+        dp = rotate(self._q, d)
+        w = self._w
+        wxd = (w[1] * d[2] - w[2] * d[1], w[2] * d[0] - w[0] * d[2], w[0] * d[1] - w[1] * d[0])
+        dv = rotate(self._q, wxd)
+        self._load(
+            replace(
+                par,
+                mass=m1,
+                cm_offset=(float(cm1[0]), float(cm1[1]), float(cm1[2])),
+                inertia=tuple(tuple(float(x) for x in row) for row in inertia),
+            )
+        )
+        if not self.on_ground:
+            self._p = [self._p[j] + dp[j] for j in range(3)]
+            self._v = [self._v[j] + dv[j] for j in range(3)]
 
     # ---------------------------------------------------------------------------------------
     # state
@@ -489,6 +551,11 @@ class Multirotor:
             ty += ky * ui
             tz += kb * ui
         return f, tx, ty, tz
+
+
+def _parallel_axis(d: np.ndarray) -> np.ndarray:
+    """|d|^2 E - d d^T: the inertia of a unit point mass at d (parallel-axis theorem)."""
+    return float(d @ d) * np.eye(3) - np.outer(d, d)
 
 
 def _finite_list(name: str, values: Sequence[float], n: int) -> list[float]:

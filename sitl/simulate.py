@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from companion.config import FlightConfig
-from companion.flight import FlightCore
+from companion.flight import CycleOutput, FlightCore
 from companion.state_log import cycle_record
 from sitl.dynamics import Multirotor
 from sitl.sensors import SensorConfig, Sensors
@@ -28,7 +28,9 @@ class Action:
 
     kinds: ``takeoff``, ``land``, ``adaptation`` (value: bool), ``setpoint`` (value: (x, y, z)),
     ``mocap`` (value: bool, the mocap stream on or off), ``plant`` (value: a callable applied
-    to the :class:`~sitl.dynamics.Multirotor`, e.g. a payload or a motor fault).
+    to the :class:`~sitl.dynamics.Multirotor`, e.g. a payload or a motor fault), ``trajectory``
+    (value: a :class:`~companion.flight.Trajectory` flown from the current set-point, or None
+    to stop one).
     """
 
     t: float
@@ -68,12 +70,14 @@ def fly(
     record_every: int = 1,
     on_cycle: Callable[[float, FlightCore, Multirotor], None] | None = None,
     core: FlightCore | None = None,
+    observer: Callable[[CycleOutput, FlightCore, Multirotor], None] | None = None,
 ) -> SimResult:
     """Fly ``scenario`` with the flight core configured by ``config`` (default: the vehicle's
     own crude estimate with default gains) on ``vehicle``; returns the per-cycle records.
 
     Pass ``core`` to fly a prepared flight core instead (an oracle with the true A, a baseline
-    controller); ``config`` is then ignored."""
+    controller); ``config`` is then ignored.  ``record_every=0`` keeps no records (long flights);
+    ``observer`` sees every cycle's output before the plant moves (streaming metrics)."""
     if core is None:
         core = FlightCore(config or FlightConfig(estimate=vehicle.estimate))
     plant = Multirotor(vehicle, rate_hz=physics_hz)
@@ -102,7 +106,9 @@ def fly(
         out = core.step(t)
         if out.stream:
             c = out.c
-        if k % record_every == 0:
+        if observer is not None:
+            observer(out, core, plant)
+        if record_every and k % record_every == 0:
             records.append(cycle_record(out, core.controller.a_hat, _truth(plant)))
         if on_cycle is not None:
             on_cycle(t, core, plant)
@@ -127,6 +133,8 @@ def _apply(action: Action, t: float, core: FlightCore, plant: Multirotor, mocap_
         return bool(action.value)
     elif kind == "plant":
         action.value(plant)
+    elif kind == "trajectory":
+        core.follow(t, action.value)
     else:
         raise ValueError(f"unknown scenario action {kind!r}")
     return mocap_on

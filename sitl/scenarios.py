@@ -1,0 +1,323 @@
+"""The campaign's scenarios, as data: vehicles, events, set-points, trajectories, windows.
+
+Every scenario flies with the default sensor noise and latency (:class:`sitl.sensors.
+SensorConfig`: attitude 0.2 deg, gyro 0.02 rad/s + bias, 4 ms; mocap 0.5 mm, 10 ms) and the
+default flight configuration built from the vehicle's crude estimate (eq. 4).  Take-off is at
+0.5 s to z_d = 0.8 m.  When adaptation is on (controller "adaptive" only): at 23 s in the paper's
+hover (as in Sec. IV-B), otherwise from take-off -- :class:`~companion.flight.FlightCore` adapts
+only while airborne, so it learns from lift-off on.  Faults, steps and trajectories start well
+after convergence (30-35 s).
+
+The campaign's mission config differs from the default in one value, for every controller:
+``airborne_altitude`` = 3 cm instead of 12 cm (:data:`CAMPAIGN_MISSION`).  The core holds the
+lateral law and adaptation off below that height; on the strongly mismatched random vehicles the
+torque imbalance tips the vehicle within the first 10 cm of lift-off, and a third of them were lost
+before either could act (the ``random_hover_4_default`` scenario keeps the 12 cm default to show
+it).
+
+:func:`campaign_scenarios` lists them; ``quick=True`` gives a small version of every one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from functools import lru_cache
+
+from companion.config import ControlConfig, FlightConfig, MissionConfig
+from companion.flight import Vec3
+from sitl.dynamics import Multirotor
+from sitl.metrics import MetricWindow
+from sitl.simulate import Action, Scenario
+from sitl.vehicle import VehicleParams, load_vehicle, random_vehicle
+
+CONTROLLERS = ("adaptive", "nominal", "oracle", "pid")
+TAKEOFF_AT = 0.5
+CAMPAIGN_MISSION = MissionConfig(airborne_altitude=0.03, touchdown_altitude=0.015)
+
+
+@lru_cache(maxsize=16)
+def _preset(name: str) -> VehicleParams:
+    return load_vehicle(name)
+
+
+_PRESET_FOR_N = {4: "quad", 6: "hexa", 8: "octa"}
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """A vehicle by recipe: a preset, a seeded random vehicle, or an underpowered one.
+
+    ``thrust_to_weight`` (if set) rescales every true k so the vehicle has that thrust-to-weight
+    ratio; the estimate (what the user believes) is left alone.
+    """
+
+    preset: str = "paper"
+    random_seed: int | None = None
+    n_rotors: int = 4
+    thrust_to_weight: float | None = None
+
+    @property
+    def label(self) -> str:
+        if self.random_seed is not None:
+            return f"random{self.n_rotors}-{self.random_seed}"
+        tw = f"-tw{self.thrust_to_weight:g}" if self.thrust_to_weight else ""
+        return f"{self.preset}{tw}"
+
+    def build(self) -> VehicleParams:
+        if self.random_seed is not None:
+            base = _preset(_PRESET_FOR_N[self.n_rotors])
+            v = random_vehicle(self.random_seed, self.n_rotors, base)
+        else:
+            v = _preset(self.preset)
+        if self.thrust_to_weight is not None:
+            f = self.thrust_to_weight / v.thrust_to_weight()
+            v = replace(v, name=self.label, k=tuple(k * f for k in v.k)).validate()
+        return v
+
+
+@dataclass(frozen=True)
+class PlantEvent:
+    """A payload attached (``payload``) or a motor degraded (``motor``) at time ``t``.
+
+    payload: ``mass_fraction`` of the vehicle's mass as a point mass at ``offset`` (body FLU from
+    the frame centre); motor: rotor ``rotor`` keeps ``thrust_scale`` of its thrust and torque.
+    """
+
+    t: float
+    kind: str
+    mass_fraction: float = 0.3
+    offset: Vec3 = (0.05, 0.03, -0.06)
+    rotor: int = 0
+    thrust_scale: float = 0.7
+
+    def apply(self, plant: Multirotor) -> None:
+        if self.kind == "payload":
+            plant.add_payload(self.mass_fraction * plant.params.mass, self.offset)
+        elif self.kind == "motor":
+            plant.set_rotor_thrust_scale(self.rotor, self.thrust_scale)
+        else:
+            raise ValueError(f"unknown plant event {self.kind!r}")
+
+
+@dataclass(frozen=True)
+class FigureEight:
+    """A lemniscate x = a sin(w s), y = b sin(2 w s) flown ``laps`` times (a Trajectory).
+
+    The phase s(tau) accelerates smoothly from rest over ``ramp`` seconds (s' = smoothstep) and
+    decelerates the same way at the end, so position, velocity and acceleration start and end at
+    zero (the figure-8 joins the hover set-point without a jump); w = 2 pi laps / s(duration).
+    """
+
+    duration: float = 30.0
+    a: float = 0.8
+    b: float = 0.4
+    laps: int = 3
+    ramp: float = 3.0
+
+    @property
+    def omega(self) -> float:
+        return 2.0 * math.pi * self.laps / (self.duration - self.ramp)
+
+    def _phase(self, tau: float) -> tuple[float, float, float]:
+        """(s, s', s'') at tau."""
+        d, r = self.duration, self.ramp
+        tau = min(max(tau, 0.0), d)
+        if tau < r:
+            x = tau / r
+            return r * (x**3 - 0.5 * x**4), 3 * x * x - 2 * x**3, (6 * x - 6 * x * x) / r
+        if tau > d - r:
+            x = (d - tau) / r
+            return (d - r) - r * (x**3 - 0.5 * x**4), 3 * x * x - 2 * x**3, -(6 * x - 6 * x * x) / r
+        return tau - 0.5 * r, 1.0, 0.0
+
+    def sample(self, tau: float) -> tuple[Vec3, Vec3, Vec3]:
+        s, sd, sdd = self._phase(tau)
+        w = self.omega
+        out = []
+        for amp, f in ((self.a, w), (self.b, 2.0 * w)):
+            sn, cs = math.sin(f * s), math.cos(f * s)
+            out.append((amp * sn, amp * f * cs * sd, amp * f * (cs * sdd - f * sn * sd * sd)))
+        (x, vx, ax), (y, vy, ay) = out
+        return (x, y, 0.0), (vx, vy, 0.0), (ax, ay, 0.0)
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """One campaign scenario: which flights, what happens when, where metrics are taken.
+
+    ``flights`` pairs a vehicle with a sensor-noise seed.  ``window`` = (t0, t1) for RMS / max;
+    ``settle_from`` the event settling is timed from (None: not meaningful, e.g. a trajectory).
+    ``batch``: hover-only scenarios that the vectorized :mod:`sitl.batch` path can fly.
+    """
+
+    name: str
+    description: str
+    flights: tuple[tuple[VehicleSpec, int], ...]
+    duration: float
+    t_on: float
+    window: tuple[float, float]
+    settle_from: float | None
+    setpoints: tuple[tuple[float, Vec3], ...] = ()
+    events: tuple[PlantEvent, ...] = ()
+    trajectory: tuple[float, FigureEight] | None = None
+    batch: bool = False
+    long_flight: bool = False
+    mission: MissionConfig = CAMPAIGN_MISSION
+    yaw_source: str = "integrated"
+
+    def flight_config(self, vehicle: VehicleParams) -> FlightConfig:
+        """Default gains and limits, the vehicle's crude estimate, this scenario's mission."""
+        control = replace(ControlConfig(), yaw_source=self.yaw_source)
+        return FlightConfig(
+            estimate=vehicle.estimate, control=control, mission=self.mission
+        ).validate()
+
+    def scenario(self, controller: str) -> Scenario:
+        """The :class:`sitl.simulate.Scenario` this controller flies."""
+        actions = [Action(TAKEOFF_AT, "takeoff")]
+        if controller == "adaptive":
+            actions.append(Action(self.t_on, "adaptation", True))
+        actions += [Action(t, "setpoint", p) for t, p in self.setpoints]
+        actions += [Action(e.t, "plant", e.apply) for e in self.events]
+        if self.trajectory is not None:
+            actions.append(Action(self.trajectory[0], "trajectory", self.trajectory[1]))
+        return Scenario(self.duration, tuple(actions))
+
+    def metric_window(self) -> MetricWindow:
+        t0, t1 = self.window
+        return MetricWindow(t0, t1, math.inf if self.settle_from is None else self.settle_from)
+
+
+def _fault_vehicles(quick: bool) -> tuple[tuple[VehicleSpec, int], ...]:
+    paper = ((VehicleSpec("paper"), 1),)
+    if quick:
+        return paper
+    return (
+        *paper,
+        (VehicleSpec("paper"), 2),
+        (VehicleSpec(random_seed=101, n_rotors=4), 101),
+        (VehicleSpec(random_seed=102, n_rotors=6), 102),
+        (VehicleSpec(random_seed=103, n_rotors=8), 103),
+    )
+
+
+def campaign_scenarios(quick: bool = False, random_count: int | None = None) -> list[ScenarioSpec]:
+    """Every scenario of the campaign (``quick``: fewer flights, a 5-minute 'long' flight)."""
+    on = TAKEOFF_AT
+    n_random = random_count or (4 if quick else 100)
+    seeds = (1,) if quick else (1, 2, 3)
+    faults = _fault_vehicles(quick)
+    long_s = 300.0 if quick else 3600.0
+    specs = [
+        ScenarioSpec(
+            "paper_hover",
+            "the paper's hover (Sec. IV-B): paper vehicle, 75 s, adaptation on at 23 s",
+            tuple((VehicleSpec("paper"), s) for s in seeds),
+            75.0,
+            23.0,
+            (55.0, 75.0),
+            23.0,
+            mission=MissionConfig(),
+        ),
+    ]
+    for n in (4, 6, 8):
+        specs.append(
+            ScenarioSpec(
+                f"random_hover_{n}",
+                f"hover on {n_random} random {n}-rotor vehicles (mass, k +-30 %, b +-50 %, arms, "
+                "CM, inertia products), metrics over the last 20 s",
+                tuple((VehicleSpec(random_seed=i, n_rotors=n), i) for i in range(1, n_random + 1)),
+                75.0,
+                on,
+                (55.0, 75.0),
+                on,
+                batch=True,
+            )
+        )
+    specs.append(
+        ScenarioSpec(
+            "random_hover_4_default",
+            f"as random_hover_4 with the default 12 cm airborne altitude ({n_random} vehicles)",
+            tuple((VehicleSpec(random_seed=i, n_rotors=4), i) for i in range(1, n_random + 1)),
+            75.0,
+            on,
+            (55.0, 75.0),
+            on,
+            batch=True,
+            mission=MissionConfig(),
+        )
+    )
+    specs += [
+        ScenarioSpec(
+            "payload",
+            "+30 % mass at (5, 3, -6) cm attached at 35 s; metrics 35-60 s",
+            faults,
+            60.0,
+            on,
+            (35.0, 60.0),
+            35.0,
+            events=(PlantEvent(35.0, "payload"),),
+        ),
+        ScenarioSpec(
+            "motor_fault",
+            "rotor 1 loses 30 % of its thrust (and torque) at 35 s; metrics 35-60 s",
+            faults,
+            60.0,
+            on,
+            (35.0, 60.0),
+            35.0,
+            events=(PlantEvent(35.0, "motor"),),
+        ),
+        ScenarioSpec(
+            "setpoint_step",
+            "set-point step (0, 0, 0.8) -> (0.6, -0.4, 1.2) m at 30 s; metrics 30-50 s",
+            faults,
+            50.0,
+            on,
+            (30.0, 50.0),
+            30.0,
+            setpoints=((30.0, (0.6, -0.4, 1.2)),),
+        ),
+        ScenarioSpec(
+            "figure8",
+            "figure-8, 1.6 x 0.8 m, 3 laps in 30 s (up to 0.9 m/s, 1 m/s^2) from 20 s",
+            faults,
+            55.0,
+            on,
+            (20.0, 50.0),
+            None,
+            trajectory=(20.0, FigureEight()),
+        ),
+        ScenarioSpec(
+            "long_flight",
+            f"{long_s / 60:.0f}-minute hover of the paper vehicle: A_hat bounded, no drift, "
+            "memory flat; metrics over the last 20 % of the flight; heading from the attitude "
+            "estimate (integrated yaw drifts with the gyro bias: 0.001 rad/s turns the lateral "
+            "law's frame 40 deg in 11 min and every controller leaves the arena)",
+            ((VehicleSpec("paper"), 7),),
+            long_s,
+            23.0,
+            (0.8 * long_s, long_s),
+            None,
+            long_flight=True,
+            yaw_source="attitude",
+        ),
+        ScenarioSpec(
+            "underpowered",
+            "thrust-to-weight 0.9 quad: cannot hover, must be a failure for every controller",
+            ((VehicleSpec("quad", thrust_to_weight=0.9), 1),),
+            20.0,
+            on,
+            (10.0, 20.0),
+            None,
+        ),
+    ]
+    return specs
+
+
+def scenario_by_name(name: str, quick: bool = False, random_count: int | None = None):
+    for spec in campaign_scenarios(quick, random_count):
+        if spec.name == name:
+            return spec
+    raise KeyError(name)
