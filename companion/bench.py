@@ -1,16 +1,29 @@
-"""``companion bench``: measured performance figures, printed (never asserted in tests).
+"""``companion bench``: every performance figure of the project, measured side by side in one run.
 
-Each figure is measured in this run on this machine: the adaptive law's step (eq. 6 with all
-robustness parts on, N = 4 and N = 6), the whole flight-core cycle, and the in-process
-simulation's real-time factor for one quad at 1 kHz physics.
+Printed as one table (median and p99 where a figure has a distribution, the target beside it)
+and, with ``--json``, written for machines.  Nothing here is asserted in a test: these machines
+are shared and noisy.  The figures:
+
+* the adaptive law's step (eq. 6 with every robustness part on; N = 4 and N = 6) and the whole
+  flight-core cycle, in-process;
+* the in-process simulation's real-time factor (one quad, 1 kHz RK4);
+* the service over MAVLink against ``sitl serve``: sensor-to-actuator latency and real-time
+  factor of the lockstep paper flight (:mod:`companion.bench_service`), 50 Hz period jitter,
+  CPU and RSS of ``companion run`` in a realtime hover;
+* ``sitl serve`` alone in lockstep with a minimal client (:mod:`sitl.bench_server`);
+* telemetry: publish cost on the loop and delivery latency (:mod:`companion.bench_telemetry`);
+* campaign throughput: batch vehicle-flights (:mod:`sitl.batch`).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import platform
+import sys
 import time
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -115,46 +128,144 @@ def bench_campaign_throughput(
 
 
 def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
+    """Measure everything (``quick``: fewer samples, shorter flights), print one table."""
+    from companion.bench_service import bench_lockstep_paper, bench_realtime_hover
+    from companion.bench_telemetry import bench_telemetry
+    from sitl.bench_server import lockstep_rtf
+
     n = 3000 if quick else 20000
-    results = {
+    steps = [
+        ("adaptive_step_quad", lambda: bench_adaptive_step(4, n)),
+        ("adaptive_step_hexa", lambda: bench_adaptive_step(6, n)),
+        ("flight_core_cycle", lambda: bench_flight_core(n)),
+        ("simulation_quad_1khz", lambda: bench_simulation(5.0 if quick else 20.0)),
+        ("service_lockstep", lambda: bench_lockstep_paper(30.0 if quick else 75.0)),
+        ("service_realtime", lambda: bench_realtime_hover(5.0 if quick else 10.0)),
+        ("sitl_lockstep", lambda: asdict(lockstep_rtf(15.0 if quick else 75.0))),
+        ("telemetry", lambda: bench_telemetry(quick=quick)),
+        ("campaign_throughput", lambda: bench_campaign_throughput(1000, 15.0 if quick else 75.0)),
+    ]
+    results: dict = {
         "machine": {
             "python": platform.python_version(),
             "cpu": platform.processor() or platform.machine(),
-        },
-        "adaptive_step_quad": bench_adaptive_step(4, n),
-        "adaptive_step_hexa": bench_adaptive_step(6, n),
-        "flight_core_cycle": bench_flight_core(n),
-        "simulation_quad_1khz": bench_simulation(5.0 if quick else 20.0),
-        "campaign_throughput": bench_campaign_throughput(100 if quick else 1000),
+            "cores": os.cpu_count(),
+            "load_average_1min": os.getloadavg()[0],
+        }
     }
+    for key, measure in steps:
+        print(f"measuring {key} ...", file=sys.stderr, flush=True)
+        results[key] = measure()
     print(format_bench(results))
     if json_path:
         Path(json_path).write_text(json.dumps(results, indent=2))
     return results
 
 
-def format_bench(results: dict) -> str:
-    lines = [f"{'figure':<34} {'p50':>10} {'p99':>10}  target", "-" * 72]
-    targets = {
-        "adaptive_step_quad": "p50 <= 20 us, p99 <= 100 us",
-        "adaptive_step_hexa": "p50 <= 20 us, p99 <= 100 us",
-        "flight_core_cycle": "(whole cycle, for reference)",
-    }
-    for key, target in targets.items():
-        r = results[key]
-        lines.append(f"{key + ' (us)':<34} {r['p50_us']:>10.1f} {r['p99_us']:>10.1f}  {target}")
-    sim = results["simulation_quad_1khz"]
-    lines.append(
-        f"{'in-process sim, quad, 1 kHz RK4':<34} {sim['realtime_factor']:>9.0f}x "
-        f"{'':>10}  >= 100x real time ({sim['sim_s']:.0f} s simulated in {sim['wall_s']:.2f} s)"
-    )
-    if "campaign_throughput" in results:
-        c = results["campaign_throughput"]
-        lines.append(
-            f"{'campaign, batch vehicle-flights':<34} {c['wall_per_1000_s']:>8.1f} s "
-            f"{'':>10}  1000 x {c['flight_s']:.0f} s flights <= 60 s on {c['workers']} cores "
-            f"({c['flights']} flown in {c['wall_s']:.1f} s)"
+def _row(name: str, p50: str, p99: str, target: str) -> str:
+    return f"{name:<46} {p50:>11} {p99:>11}  {target}"
+
+
+def bench_rows(r: dict) -> list[str]:
+    """The table rows, one figure each (missing figures are left out)."""
+    rows = [_row("figure", "p50", "p99", "target"), "-" * 100]
+    for key, label in (
+        ("adaptive_step_quad", "adaptive law step, quad (us)"),
+        ("adaptive_step_hexa", "adaptive law step, hexa (us)"),
+        ("flight_core_cycle", "flight-core cycle, quad (us)"),
+    ):
+        if key in r:
+            target = "(reference)" if key == "flight_core_cycle" else "p50 <= 20, p99 <= 100"
+            rows.append(_row(label, f"{r[key]['p50_us']:.1f}", f"{r[key]['p99_us']:.1f}", target))
+    if "simulation_quad_1khz" in r:
+        sim = r["simulation_quad_1khz"]
+        rows.append(
+            _row(
+                "in-process simulation, quad, 1 kHz RK4",
+                f"{sim['realtime_factor']:.0f}x",
+                "",
+                f">= 100x real time ({sim['sim_s']:.0f} s in {sim['wall_s']:.2f} s)",
+            )
         )
+    if "service_lockstep" in r:
+        ls = r["service_lockstep"]
+        rows.append(
+            _row(
+                "sensor-to-actuator latency, lockstep (us)",
+                f"{ls['latency_us']['p50']:.0f}",
+                f"{ls['latency_us']['p99']:.0f}",
+                "p99 <= 1000",
+            )
+        )
+        rows.append(
+            _row(
+                "paper flight over MAVLink, lockstep",
+                f"{ls['realtime_factor']:.1f}x",
+                "",
+                f">= 30x real time ({ls['flight_sim_s']:.0f} s in {ls['flight_wall_s']:.1f} s)",
+            )
+        )
+    if "service_realtime" in r:
+        rt = r["service_realtime"]
+        rows.append(
+            _row(
+                "50 Hz period jitter, realtime (us)",
+                f"{rt['jitter_us']['p50']:.0f}",
+                f"{rt['jitter_us']['p99']:.0f}",
+                "p99 <= 500",
+            )
+        )
+        rows.append(
+            _row(
+                "companion run CPU at 50 Hz, realtime",
+                f"{rt['cpu_percent']:.2f}%",
+                "",
+                "<= 3 % of one core",
+            )
+        )
+        rows.append(
+            _row("companion run resident memory", f"{rt['rss_mb']:.1f} MB", "", "<= 100 MB")
+        )
+    if "sitl_lockstep" in r:
+        sl = r["sitl_lockstep"]
+        rows.append(
+            _row(
+                "sitl serve alone, lockstep round trip (ms)",
+                f"{sl['round_trip_p50_ms']:.3f}",
+                f"{sl['round_trip_p99_ms']:.3f}",
+                f"real-time factor {sl['rtf']:.1f}x",
+            )
+        )
+    if "telemetry" in r:
+        tm = r["telemetry"]
+        rows.append(
+            _row(
+                "telemetry publish on the loop (us)",
+                f"{tm['publish_us']['p50']:.1f}",
+                f"{tm['publish_us']['p99']:.1f}",
+                "p50 <= 20",
+            )
+        )
+        rows.append(
+            _row(
+                "telemetry delivery latency, loopback (ms)",
+                f"{tm['latency_ms']['p50']:.2f}",
+                f"{tm['latency_ms']['p99']:.2f}",
+                f"p99 <= 2 ({100 * tm['delivered']:.1f} % delivered)",
+            )
+        )
+    if "campaign_throughput" in r:
+        c = r["campaign_throughput"]
+        label = f"campaign: {c['flights']} vehicle-flights of {c['flight_s']:.0f} s"
+        target = f"1000 x 75 s <= 60 s ({c['workers']} processes)"
+        rows.append(_row(label, f"{c['wall_s']:.1f} s", "", target))
+    return rows
+
+
+def format_bench(results: dict) -> str:
     m = results["machine"]
-    lines.append(f"measured on: Python {m['python']}, {m['cpu']}")
-    return "\n".join(lines)
+    foot = (
+        f"measured on: Python {m['python']}, {m['cpu']}, {m.get('cores', '?')} cores, "
+        f"1-min load average {m.get('load_average_1min', float('nan')):.2f} at start"
+    )
+    return "\n".join([*bench_rows(results), foot])
