@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from companion.errors import ConfigError
+from companion.errors import run_command
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -202,12 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"companion: configuration error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":

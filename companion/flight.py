@@ -444,12 +444,13 @@ class FlightCore:
             position_d=pos_d,
         )
 
-    def _idle_output(self, t, beta, pos, vel) -> CycleOutput:
+    def _idle_output(self, t, beta, pos, vel, stream: bool = True) -> CycleOutput:
+        """Motors at zero: on the ground (streamed), or with the stream stopped."""
         zeros = (0.0,) * self.n
         return CycleOutput(
             t=t,
             mode=self.mode,
-            stream=True,
+            stream=stream,
             c=zeros,
             u=zeros,
             beta=beta,
@@ -466,23 +467,5 @@ class FlightCore:
         )
 
     def _no_output(self, t: float) -> CycleOutput:
-        zeros = (0.0,) * self.n
         z3 = (0.0, 0.0, 0.0)
-        return CycleOutput(
-            t=t,
-            mode=self.mode,
-            stream=False,
-            c=zeros,
-            u=zeros,
-            beta=ZERO4,
-            beta_d=ZERO4,
-            e=ZERO4,
-            e_dot=ZERO4,
-            s=ZERO4,
-            v_prime=0.0,
-            adapting=False,
-            saturated=False,
-            position=z3,
-            velocity=z3,
-            position_d=z3,
-        )
+        return self._idle_output(t, ZERO4, z3, z3, stream=False)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -117,8 +117,9 @@ class StateLog:
     bad_lines: int = 0
 
 
-def parse_state_lines(lines: Iterable[str]) -> StateLog:
-    log = StateLog(header={})
+def json_objects(lines: Iterable[str]) -> Iterator[tuple[int, dict | None]]:
+    """(line index, object) for each non-blank JSON Lines line; None where the line is not a
+    JSON object (truncated by an interrupted write, or corrupt)."""
     for i, line in enumerate(lines):
         line = line.strip()
         if not line:
@@ -126,9 +127,15 @@ def parse_state_lines(lines: Iterable[str]) -> StateLog:
         try:
             obj = json.loads(line)
         except json.JSONDecodeError:
-            log.bad_lines += 1
+            yield i, None
             continue
-        if not isinstance(obj, dict):
+        yield i, obj if isinstance(obj, dict) else None
+
+
+def parse_state_lines(lines: Iterable[str]) -> StateLog:
+    log = StateLog(header={})
+    for i, obj in json_objects(lines):
+        if obj is None:
             log.bad_lines += 1
         elif i == 0 and obj.get("schema") == SCHEMA:
             log.header = obj

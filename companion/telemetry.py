@@ -56,6 +56,7 @@ import numpy as np
 from companion.commands import Command, CommandError, parse_command
 from companion.flight import CycleOutput, Event, FlightCore, Mode
 from companion.service_config import TelemetryConfig
+from companion.state_log import cycle_record
 
 log = logging.getLogger("companion.telemetry")
 
@@ -125,26 +126,11 @@ def decode(payload: bytes | bytearray | memoryview | str) -> dict:
 
 
 def state_message(vid: str, seq: int, out: CycleOutput, wall: float) -> dict:
-    """The ``state`` message: the cycle record of the state log minus the commands."""
-    return {
-        "v": SCHEMA_VERSION,
-        "vehicle": vid,
-        "seq": seq,
-        "wall": wall,
-        "t": out.t,
-        "mode": str(out.mode),
-        "stream": out.stream,
-        "beta": list(out.beta),
-        "beta_d": list(out.beta_d),
-        "e": list(out.e),
-        "e_dot": list(out.e_dot),
-        "s": list(out.s),
-        "v_prime": out.v_prime,
-        "adapting": out.adapting,
-        "position": list(out.position),
-        "velocity": list(out.velocity),
-        "position_d": list(out.position_d),
-    }
+    """The ``state`` message: the state log's cycle record minus the commands (``command_u``)."""
+    rec = cycle_record(out)
+    for key in ("u", "c", "saturated"):
+        del rec[key]
+    return {"v": SCHEMA_VERSION, "vehicle": vid, "seq": seq, "wall": wall, **rec}
 
 
 def command_message(vid: str, seq: int, out: CycleOutput) -> dict:

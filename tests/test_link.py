@@ -212,8 +212,16 @@ def test_serial_link_through_a_pty():
         assert link.open()
         mav = encoder(1, 1)
         hb = mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 3)
-        os.write(master, os.urandom(50) + pack(mav, hb))
-        assert wait_for(lambda: bool(link.poll() is not None and link.status.connected), 2.0)
+        os.write(master, os.urandom(50))
+        # garbage can open a bogus frame that swallows what follows (as on any serial MAVLink
+        # link), so the autopilot's heartbeat repeats, as a real one does at 1 Hz
+
+        def heartbeat_then_connected() -> bool:
+            os.write(master, pack(mav, hb))
+            link.poll()
+            return link.status.connected
+
+        assert wait_for(heartbeat_then_connected, 2.0)
         assert link.counters.bad_data >= 1
         data = os.read(master, 4096)  # the stream requests went out on the serial line
         msgs = encoder(0, 0).parse_buffer(data) or []

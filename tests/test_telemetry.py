@@ -43,6 +43,7 @@ from companion.telemetry import (
     state_message,
     vehicle_session_config,
 )
+from tests.e2e_helpers import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 RATE = 50.0
@@ -71,15 +72,6 @@ def cycle(core: FlightCore, k: int) -> CycleOutput:
     core.on_attitude(AttitudeSample(t, 0.01, -0.01, 0.0, 0.0, 0.0, 0.0))
     core.on_position(PositionSample(t, 0.0, 0.0, min(0.01 * k, 0.8)))
     return core.step(t)
-
-
-def wait_for(pred, timeout: float, interval: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(interval)
-    return bool(pred())
 
 
 def run_loop(tm, core: FlightCore, n: int, rate: float = RATE) -> dict:

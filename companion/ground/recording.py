@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import IO
 
 from companion.state_log import SCHEMA as STATE_LOG_SCHEMA
-from companion.state_log import parse_state_lines
+from companion.state_log import json_objects, parse_state_lines
 from companion.telemetry import SchemaError, decode, encode, split_key
 
 SCHEMA = "adaptive-flight/zenoh-recording"
@@ -79,16 +79,8 @@ class Recording:
 
 def parse_recording_lines(lines: Iterable[str]) -> Recording:
     rec = Recording(header={})
-    for i, line in enumerate(lines):
-        line = line.strip()
-        if not line:
-            continue
-        try:
-            obj = json.loads(line)
-        except json.JSONDecodeError:
-            rec.bad_lines += 1
-            continue
-        if not isinstance(obj, dict):
+    for i, obj in json_objects(lines):
+        if obj is None:
             rec.bad_lines += 1
         elif i == 0 and obj.get("schema") == SCHEMA:
             rec.header = obj
