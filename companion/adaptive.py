@@ -21,6 +21,21 @@ switchable parts below (DESIGN.md; Ioannou & Sun, *Robust Adaptive Control*) cov
 * dead-zone -- no adaptation while V' = 1/2 s^T s is below a threshold (noise floor);
 * leakage -- sigma-modification (-sigma (A_hat - A_hat_0)) or e-modification
   (-sigma |s| (A_hat - A_hat_0)) against noise-driven drift;
+* decorrelated regressor (``regressor_tau``) -- the update uses a first-order low-pass of the
+  applied command, u_f (time constant ``regressor_tau``, updated every cycle), instead of u
+  itself: A_hat_dot = Lambda s u_f^T.  Why: s and u are computed from the same noisy sample
+  (s = e_dot + K e, while u = A_hat^+ v with v = -2K e_dot - K^2 e + ...), so their noise parts are
+  correlated with a fixed negative sign, E[s_n u_n^T] ~ -(2K sigma_rate^2 + K^3 sigma_att^2)
+  A_hat^+-scaled.  On the axes a hover hardly excites (attitude, above all yaw, whose
+  effectiveness per unit u is smallest) this bias shrinks A_hat steadily, i.e. raises the loop
+  gain A / A_hat until a limit cycle saturates the rotors.  Measured on random octorotors
+  (``random_hover_8``): M = A_hat A_hat_0^+ stays in its row space (no saturation) while its yaw
+  diagonal falls 0.93 -> 0.60 in 40 s (true 1.53), then the yaw oscillation saturates, the
+  applied u leaves the row space and cond(M) jumps to ~40.  A low-pass with tau >> one sample
+  is nearly uncorrelated with this cycle's noise, and with tau << the ~2.5 s convergence time it
+  carries the excitation the law learns from (hover level, activation, payload) almost unchanged;
+  the proof's V_dot = -s^T K s picks up the term s^T A_tilde (u - u_f), small while u varies
+  slowly.  ``regressor_tau = 0`` is the paper's law (u_f = u).
 * tilt compensation of thrust (optional; off reproduces the paper).
 
 The update is integrated explicitly at the control rate: A_hat[k+1] = A_hat[k] + dt * A_hat_dot.
@@ -84,6 +99,7 @@ class Robustness:
     sigma: float = 0.0
     tilt_compensation: bool = False
     min_tilt_cos: float = 0.5
+    regressor_tau: float = 0.2
 
     def validate(self, prefix: str = "robustness") -> None:
         if not (0.0 <= self.c_min < self.c_max <= 1.0):
@@ -108,6 +124,10 @@ class Robustness:
             raise ConfigError(f"{prefix}.sigma", f"must be >= 0, got {self.sigma}")
         if not (0.0 < self.min_tilt_cos <= 1.0):
             raise ConfigError(f"{prefix}.min_tilt_cos", "must be in (0, 1]")
+        if not (self.regressor_tau >= 0.0 and math.isfinite(self.regressor_tau)):
+            raise ConfigError(
+                f"{prefix}.regressor_tau", f"must be >= 0 (seconds), got {self.regressor_tau}"
+            )
 
 
 @dataclass
@@ -196,6 +216,8 @@ class AdaptiveController:
         self._lo, self._hi = self._projection_box(a0)
         self._u_min = self.robust.c_min**2
         self._u_max = self.robust.c_max**2
+        tau = self.robust.regressor_tau
+        self._reg_alpha = 1.0 if tau == 0.0 else self.dt / (tau + self.dt)
         self.reset()
 
     # -- estimate management -------------------------------------------------------------
@@ -222,6 +244,7 @@ class AdaptiveController:
             raise ConfigError("a_hat", "estimate is ill-conditioned relative to A_hat_0")
         self.a_hat = start.copy()
         self._b_hat = inverse
+        self.u_filtered: np.ndarray | None = None  # the regressor's low-pass (seeded by u)
 
     def set_adapting(self, on: bool) -> None:
         """Switch the update of eq. (6) on or off (the paper switches it on mid-flight)."""
@@ -299,15 +322,24 @@ class AdaptiveController:
         if saturated:
             self.stats.saturated_cycles += 1
         u = np.array(ul)
+        uf = self.u_filtered
+        if uf is None or self._reg_alpha == 1.0:
+            uf = u.copy()
+        else:
+            uf += self._reg_alpha * (u - uf)
+        self.u_filtered = uf
         v_prime = 0.5 * (s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + s[3] * s[3])
-        adapted = self.adapting and self._adapt(s, u, v_prime)
+        adapted = self.adapting and self._adapt(s, uf, v_prime)
         c = tuple([math.sqrt(x) for x in ul])
         return ControlOutput(
             u=u, c=c, s=s, v=tuple(vv), v_prime=v_prime, saturated=saturated, adapted=adapted
         )
 
     def _adapt(self, s: tuple[float, ...], u: np.ndarray, v_prime: float) -> bool:
-        """A_hat += dt (Lambda s u^T - leakage), projected; refused if ill-conditioned."""
+        """A_hat += dt (Lambda s u^T - leakage), projected; refused if ill-conditioned.
+
+        ``u`` is the regressor: the applied command, low-passed if ``regressor_tau`` > 0.
+        """
         r = self.robust
         if v_prime < r.dead_zone:
             self.stats.skipped_dead_zone += 1

@@ -299,7 +299,8 @@ class BatchAdaptive:
 
     With the robustness parts of :class:`~companion.adaptive.AdaptiveController` (command limits
     with the applied u in the update, projection box, conditioning guard in the unit-free space
-    cond(A_hat A_hat_0^+), dead-zone, sigma-/e-modification), operation for operation.
+    cond(A_hat A_hat_0^+), dead-zone, sigma-/e-modification, low-passed regressor), operation for
+    operation.
     """
 
     def __init__(
@@ -327,6 +328,9 @@ class BatchAdaptive:
             raise ValueError("a nominal matrix is ill-conditioned")
         self.b_hat = b
         self.updates = np.zeros(self.m, dtype=int)
+        tau = robust.regressor_tau
+        self.reg_alpha = 1.0 if tau == 0.0 else self.dt / (tau + self.dt)
+        self.u_filtered: np.ndarray | None = None
 
     def _checked_inverse(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(right inverses, ok) -- ok False where non-finite, singular or ill-conditioned."""
@@ -365,10 +369,14 @@ class BatchAdaptive:
         u_raw = (self.b_hat @ v[:, :, None])[:, :, 0]
         u = np.clip(np.nan_to_num(u_raw, nan=self.u_min), self.u_min, self.u_max)
         saturated = (u != u_raw).any(axis=1)
+        if self.u_filtered is None or self.reg_alpha == 1.0:
+            self.u_filtered = u.copy()
+        else:
+            self.u_filtered += self.reg_alpha * (u - self.u_filtered)
         v_prime = 0.5 * (s * s).sum(axis=1)
         act = adapting & (v_prime >= r.dead_zone)
         if act.any():
-            self._adapt(act, s, u, v_prime)
+            self._adapt(act, s, self.u_filtered, v_prime)
         return u, v, saturated
 
     def _adapt(self, act: np.ndarray, s: np.ndarray, u: np.ndarray, v_prime: np.ndarray) -> None:

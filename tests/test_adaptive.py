@@ -174,3 +174,46 @@ def test_poor_estimate_and_extreme_errors_stay_finite_and_limited(e, e_dot, scal
         assert all(math.isfinite(c) and 0.05 - 1e-12 <= c <= 0.95 + 1e-12 for c in out.c)
         assert np.all(np.isfinite(ctl.a_hat))
         assert ctl.condition() < 50.0
+
+
+def _noise_hover(robust: Robustness, a0: np.ndarray, cycles: int = 6000) -> np.ndarray:
+    """Adapt on pure zero-mean sensor noise at a perfect hover; returns diag(A_hat A_hat_0^+)."""
+    ctl = AdaptiveController(a0, robust=robust, adapting=True)
+    rng = np.random.default_rng(5)
+    for _ in range(cycles):
+        e = tuple(rng.normal(0.0, [5e-4, 3.5e-3, 3.5e-3, 3.5e-3]))
+        e_dot = tuple(rng.normal(0.0, [5e-3, 0.02, 0.02, 0.02]))
+        ctl.update(e, e_dot)
+    return np.diag(ctl.a_hat @ ctl._a0_pinv)
+
+
+@pytest.mark.parametrize("a0", [A0, nominal_matrix(hexa_estimate())], ids=["quad", "hexa"])
+def test_low_passed_regressor_removes_the_noise_bias_that_shrinks_a_hat(a0):
+    # s and u = A_hat^+ v share this cycle's noise with a negative correlation: with the
+    # paper's regressor (tau = 0) white noise alone shrinks the attitude rows, most of all yaw
+    paper = _noise_hover(Robustness(regressor_tau=0.0), a0)
+    filtered = _noise_hover(Robustness(regressor_tau=0.2), a0)
+    # (measured: yaw -3 % on the paper quad, -39 % on the hexa in 2 minutes; the tilt is 10x less)
+    assert np.all(paper[1:] < 1.0) and paper[3] < 0.99
+    assert np.all(np.abs(filtered[1:] - 1.0) < 0.2 * np.abs(paper[1:] - 1.0))
+    if a0.shape[1] > 4:
+        assert paper[3] < 0.8 and filtered[3] > 0.95
+
+
+def test_regressor_is_the_low_passed_applied_command():
+    tau, rate = 0.2, 50.0
+    ctl = AdaptiveController(A0, robust=Robustness(regressor_tau=tau), rate_hz=rate, adapting=True)
+    first = ctl.update((-0.1, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    assert np.array_equal(ctl.u_filtered, first.u)  # seeded by the first applied command
+    before, uf0 = ctl.a_hat.copy(), ctl.u_filtered.copy()
+    out = ctl.update((0.05, 0.02, -0.01, 0.0), (0.1, 0.0, 0.0, 0.0))
+    alpha = (1.0 / rate) / (tau + 1.0 / rate)
+    uf = uf0 + alpha * (out.u - uf0)
+    assert np.allclose(ctl.u_filtered, uf)
+    lam = np.array(ctl.gains.lam)[:, None]
+    assert np.allclose(ctl.a_hat, before + lam / rate * np.outer(out.s, uf))
+    assert not np.allclose(ctl.a_hat, before + lam / rate * np.outer(out.s, out.u))
+    ctl.reset()
+    assert ctl.u_filtered is None
+    with pytest.raises(ConfigError, match="regressor_tau"):
+        AdaptiveController(A0, robust=Robustness(regressor_tau=-1.0))
