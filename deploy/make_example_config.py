@@ -82,6 +82,9 @@ DESCRIPTIONS = {
     "control.robustness.sigma": "leakage gain toward A_hat_0, >= 0",
     "control.robustness.tilt_compensation": "divide the thrust command by cos(phi) cos(theta)",
     "control.robustness.min_tilt_cos": "lower bound of that cosine, (0, 1]",
+    "control.robustness.regressor_tau": (
+        "s: low-pass of u in the update (removes the noise bias that shrinks A_hat); 0 = paper"
+    ),
     "control.lateral.kp": "1/s^2, below every attitude gain",
     "control.lateral.kd": "1/s, below every attitude gain",
     "control.lateral.tilt_max": "rad, largest commanded tilt, (0, 60 deg)",
