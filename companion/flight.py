@@ -227,6 +227,15 @@ class FlightCore:
             self.target[2] = 0.0
             self._set_mode(t, Mode.LAND, "land commanded")
 
+    def autopilot_landed(self, t: float, why: str) -> bool:
+        """The autopilot detected the landing (and disarmed) while this core was bringing the
+        vehicle down (``land`` or ``blind_descent``): that is a touchdown, so ``landed``.
+        Returns False (and changes nothing) in any other mode."""
+        if self.mode not in (Mode.LAND, Mode.BLIND_DESCENT):
+            return False
+        self._set_mode(t, Mode.LANDED, why)
+        return True
+
     def stop_motors(self, t: float, why: str = "disarm commanded") -> None:
         """Motors to zero at once, whatever the mode (disarm / kill)."""
         self._set_mode(t, Mode.IDLE, why)
@@ -352,15 +361,17 @@ class FlightCore:
         out = self._control(e, e_dot, (azd, 0.0, 0.0, 0.0), att, adapt)
         if airborne and self.mode is Mode.HOLD:
             self._remember_hover(out.v[0], phi_d, theta_d, vel)
-        self._advance_modes(t, pos, zd)
+        self._advance_modes(t, pos, vel, zd)
         return self._output(t, beta, beta_d, e, e_dot, out, adapt, pos, vel, (xd, yd, zd))
 
-    def _advance_modes(self, t: float, pos, zd: float) -> None:
+    def _advance_modes(self, t: float, pos, vel, zd: float) -> None:
         m = self.config.mission
         if self.mode is Mode.TAKEOFF and abs(zd - self.target[2]) < 0.01:
             self._set_mode(t, Mode.HOLD, f"reached z = {self.target[2]:.2f} m")
         if self.mode is Mode.LAND:
-            if pos[2] < m.touchdown_altitude and zd < m.touchdown_altitude:
+            # on the ground and still for 0.5 s; the reference may still be above the ground
+            # when an unadapted model flies below it (the paper vehicle hovers 21 cm low)
+            if pos[2] < m.touchdown_altitude and abs(vel[2]) < 0.1:
                 if self._touchdown_since is None:
                     self._touchdown_since = t
                 elif t - self._touchdown_since > 0.5:

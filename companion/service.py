@@ -653,6 +653,10 @@ class Service:
 
     def _autopilot_took_over(self, t: float) -> None:
         ap = self.link.status
+        if not ap.armed and self.core.autopilot_landed(
+            t, f"autopilot detected the landing ({ap.describe()})"
+        ):
+            return  # a normal end of a landing (PX4 disarms on touchdown): the core is landed
         why = f"autopilot left offboard control ({ap.describe()}): its failsafe is in charge"
         log.warning("%s", why)
         self.core.stop_motors(t, why)

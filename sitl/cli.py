@@ -6,7 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from companion.errors import ConfigError
+from companion.errors import ConfigError, run_command
 
 
 def _paper(args: argparse.Namespace) -> int:
@@ -190,12 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except ConfigError as exc:
-        print(f"sitl: configuration error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -8,12 +8,11 @@ hover (as in Sec. IV-B), otherwise from take-off -- :class:`~companion.flight.Fl
 only while airborne, so it learns from lift-off on.  Faults, steps and trajectories start well
 after convergence (30-35 s).
 
-The campaign's mission config differs from the default in one value, for every controller:
-``airborne_altitude`` = 3 cm instead of 12 cm (:data:`CAMPAIGN_MISSION`).  The core holds the
-lateral law and adaptation off below that height; on the strongly mismatched random vehicles the
-torque imbalance tips the vehicle within the first 10 cm of lift-off, and a third of them were lost
-before either could act (the ``random_hover_4_default`` scenario keeps the 12 cm default to show
-it).
+Every scenario flies the default mission (:class:`~companion.config.MissionConfig`).  Its
+``airborne_altitude`` (3 cm) gates the lateral law and adaptation: on the strongly mismatched
+random vehicles the torque imbalance tips the vehicle within the first 10 cm of lift-off, and
+with a 12 cm gate a third of them were lost before either could act (33/100 against 6/100 at
+3 cm, measured; 8/50 at 5 cm), so the default gate is at lift-off.
 
 :func:`campaign_scenarios` lists them; ``quick=True`` gives a small version of every one.
 """
@@ -33,7 +32,6 @@ from sitl.vehicle import VehicleParams, load_vehicle, random_vehicle
 
 CONTROLLERS = ("adaptive", "nominal", "oracle", "pid")
 TAKEOFF_AT = 0.5
-CAMPAIGN_MISSION = MissionConfig(airborne_altitude=0.03, touchdown_altitude=0.015)
 
 
 @lru_cache(maxsize=16)
@@ -163,7 +161,7 @@ class ScenarioSpec:
     trajectory: tuple[float, FigureEight] | None = None
     batch: bool = False
     long_flight: bool = False
-    mission: MissionConfig = CAMPAIGN_MISSION
+    mission: MissionConfig = MissionConfig()
     yaw_source: str = "integrated"
 
     def flight_config(self, vehicle: VehicleParams) -> FlightConfig:
@@ -235,19 +233,6 @@ def campaign_scenarios(quick: bool = False, random_count: int | None = None) -> 
                 batch=True,
             )
         )
-    specs.append(
-        ScenarioSpec(
-            "random_hover_4_default",
-            f"as random_hover_4 with the default 12 cm airborne altitude ({n_random} vehicles)",
-            tuple((VehicleSpec(random_seed=i, n_rotors=4), i) for i in range(1, n_random + 1)),
-            75.0,
-            on,
-            (55.0, 75.0),
-            on,
-            batch=True,
-            mission=MissionConfig(),
-        )
-    )
     specs += [
         ScenarioSpec(
             "payload",

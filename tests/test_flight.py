@@ -126,3 +126,20 @@ def test_yaw_source_integrated_or_from_the_attitude_estimate():
         core.on_position(PositionSample(0.5, 0.0, 0.0, 0.0))
         out = core.step(0.5)
         assert out.beta[3] == pytest.approx(expected, abs=1e-6), source
+
+
+def test_unadapted_landing_touches_down_while_the_reference_is_still_above_ground():
+    """The nominal model flies 21 cm below its reference: touchdown is detected on the ground."""
+    res = flight([Action(0.5, "takeoff"), Action(10.0, "land")], 20.0)
+    landed = next(r for r in res.records if r["mode"] == "landed")
+    assert landed["t"] < 14.5  # 0.8 m at 0.3 m/s from 10 s, minus the 21 cm deficit, + 0.5 s
+    assert not res.crashed and res.plant.max_touchdown_speed < 0.6
+
+
+def test_autopilot_detected_landing_ends_a_landing_only():
+    core = fed_core()
+    assert not core.autopilot_landed(0.0, "landing detected")  # idle: nothing to end
+    core.takeoff(0.0)
+    assert not core.autopilot_landed(0.1, "landing detected")  # taking off: not a landing
+    core.land(0.2)
+    assert core.autopilot_landed(0.3, "landing detected") and core.mode is Mode.LANDED
