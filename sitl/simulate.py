@@ -8,6 +8,7 @@ The physics rate (RK4, default 1 kHz) is the plant's and independent of the cont
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,8 +19,6 @@ from companion.state_log import cycle_record
 from sitl.dynamics import Multirotor
 from sitl.sensors import SensorConfig, Sensors
 from sitl.vehicle import VehicleParams
-
-SENSOR_PERIOD = 0.005  # s: how often the sensor models look at the plant (attitude/mocap <= 200 Hz)
 
 
 @dataclass(frozen=True)
@@ -83,7 +82,10 @@ def fly(
     plant = Multirotor(vehicle, rate_hz=physics_hz)
     sense = Sensors(sensors or SensorConfig(), seed=seed)
     dt = core.dt
-    n_sub = max(1, round(dt / SENSOR_PERIOD))
+    # the sensor models look at the plant at least as often as the fastest sensor samples
+    sensor_cfg = sense.config
+    fastest = 1.0 / max(sensor_cfg.attitude_rate, sensor_cfg.mocap_rate)
+    n_sub = max(1, math.ceil(dt / fastest - 1e-9))
     sub_dt = dt / n_sub
     actions = sorted(scenario.actions, key=lambda a: a.t)
     next_action = 0
