@@ -351,7 +351,7 @@ class AdaptiveController:
             step -= (gain * self.dt) * (self.a_hat - self.a0)
         candidate = self.a_hat + step
         if r.projection:
-            clipped = np.clip(candidate, self._lo, self._hi)
+            clipped = np.minimum(np.maximum(candidate, self._lo), self._hi)  # np.clip, faster
             if (clipped != candidate).any():
                 self.stats.projected += 1
             candidate = clipped
