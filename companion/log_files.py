@@ -271,7 +271,7 @@ class RotatingTlog:
 
 
 class RotatingStateLog:
-    """:class:`~companion.state_log.StateLogWriter`'s interface over rotating files.
+    """The per-cycle state log (:mod:`companion.state_log`'s format) over rotating files.
 
     Every part begins with the state-log header (plus ``"part"``), so
     :func:`~companion.state_log.read_state_log` reads each part on its own.

@@ -6,6 +6,7 @@ and the fields of :class:`~companion.flight.CycleOutput`, plus ``a_hat`` row-maj
 (key ``"event"``).  JSON Lines because a non-Python tool reads it line by line, and because a
 log cut off mid-write (power loss, SIGKILL) loses at most its last line: :func:`read_state_log`
 skips a truncated or corrupt line and counts it instead of failing.
+Writing goes through :class:`companion.log_files.RotatingStateLog` (size-bounded parts).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
@@ -70,37 +71,6 @@ def cycle_record(out: Any, a_hat: np.ndarray | None = None, extra: dict | None =
     if extra:
         rec.update(extra)
     return rec
-
-
-class StateLogWriter:
-    """Appends records to a JSON Lines file, flushing every ``flush_every`` lines."""
-
-    def __init__(self, path: str | Path, header: dict, flush_every: int = 50) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: IO[str] = self.path.open("w", encoding="utf-8")
-        self._pending = 0
-        self.flush_every = flush_every
-        self._write({"schema": SCHEMA, "version": VERSION, **header})
-        self._fh.flush()
-
-    def _write(self, obj: dict) -> None:
-        self._fh.write(json_line(obj))
-        self._pending += 1
-        if self._pending >= self.flush_every:
-            self._fh.flush()
-            self._pending = 0
-
-    def record(self, rec: dict) -> None:
-        self._write(rec)
-
-    def event(self, t: float, kind: str, detail: str) -> None:
-        self._write({"event": kind, "t": t, "detail": detail})
-
-    def close(self) -> None:
-        if not self._fh.closed:
-            self._fh.flush()
-            self._fh.close()
 
 
 def _clean_dict(obj: dict) -> dict:

@@ -35,9 +35,10 @@ from companion.ground.recording import (
 )
 from companion.ground.report import build_report
 from companion.ground.view import FleetView, render
+from companion.log_files import LogDirectory, RotatingStateLog
 from companion.mavlink_env import mavlink
 from companion.service_config import TelemetryConfig
-from companion.state_log import StateLogWriter, cycle_record
+from companion.state_log import cycle_record
 from companion.telemetry import ZenohTelemetry, encode
 from tests.e2e_helpers import wait_for
 from tests.test_telemetry import hovering_core, run_loop
@@ -268,7 +269,11 @@ def fly_and_publish(telemetry, log_path: Path, duration: float = 30.0, t_on: flo
     from sitl.simulate import fly, paper_scenario
     from sitl.vehicle import load_vehicle
 
-    writer = StateLogWriter(log_path, {"source": "test", "vehicle_id": "vehicle1"})
+    writer = RotatingStateLog(
+        LogDirectory(log_path.parent),
+        {"source": "test", "vehicle_id": "vehicle1"},
+        stem=log_path.name.removesuffix(".jsonl"),
+    )
 
     def observer(out, core, plant) -> None:
         writer.record(cycle_record(out, core.controller.a_hat))
