@@ -88,10 +88,14 @@ def bench_simulation(duration: float = 20.0) -> dict[str, float]:
     from sitl.vehicle import load_vehicle
 
     vehicle = load_vehicle("paper")
-    t0 = time.perf_counter()
-    fly(vehicle, paper_scenario(duration, t_on=5.0), seed=1, physics_hz=1000.0)
-    wall = time.perf_counter() - t0
-    return {"sim_s": duration, "wall_s": wall, "realtime_factor": duration / wall}
+    fly(vehicle, paper_scenario(1.0, t_on=0.5), seed=1)  # one-time imports (numpy.random) out
+    walls = []
+    for _ in range(3):  # median of three: this machine is shared
+        t0 = time.perf_counter()
+        fly(vehicle, paper_scenario(duration, t_on=5.0), seed=1, physics_hz=1000.0)
+        walls.append(time.perf_counter() - t0)
+    wall = sorted(walls)[1]
+    return {"sim_s": duration, "wall_s": wall, "realtime_factor": duration / wall, "walls_s": walls}
 
 
 def _campaign_chunk(args: tuple[list[int], float]) -> int:
@@ -184,7 +188,7 @@ def bench_rows(r: dict) -> list[str]:
                 "in-process simulation, quad, 1 kHz RK4",
                 f"{sim['realtime_factor']:.0f}x",
                 "",
-                f">= 100x real time ({sim['sim_s']:.0f} s in {sim['wall_s']:.2f} s)",
+                f">= 100x real time (median of 3: {sim['sim_s']:.0f} s in {sim['wall_s']:.2f} s)",
             )
         )
     if "service_lockstep" in r:

@@ -32,7 +32,7 @@ class PositionFilter:
     def update(self, sample: PositionSample) -> bool:
         """Fuse one sample; returns False (and counts it) if it is rejected."""
         z = (sample.x, sample.y, sample.z)
-        if not all(math.isfinite(v) for v in (*z, sample.t)):
+        if not math.isfinite(z[0] + z[1] + z[2] + sample.t):  # NaN / infinity propagate
             self.rejected += 1
             return False
         if self.t is not None and sample.t <= self.t:

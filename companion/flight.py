@@ -48,6 +48,7 @@ from companion.measurements import AttitudeSample, PositionSample
 from companion.trajectory import ReferenceAxis
 
 MAX_RATE = 50.0  # rad/s: anything faster is not a real attitude sample
+HALF_PI = 0.5 * math.pi
 
 
 class Mode(StrEnum):
@@ -176,11 +177,13 @@ class FlightCore:
     # -- inputs ------------------------------------------------------------------------------
     def on_attitude(self, sample: AttitudeSample) -> bool:
         """Accept one attitude sample; a non-finite, absurd or out-of-order one is counted."""
-        values = (sample.t, sample.phi, sample.theta, sample.psi, sample.p, sample.q, sample.r)
-        ok = all(math.isfinite(v) for v in values)
-        ok = ok and abs(sample.phi) <= math.pi and abs(sample.theta) <= math.pi / 2
-        ok = ok and max(abs(sample.p), abs(sample.q), abs(sample.r)) <= MAX_RATE
-        ok = ok and (self.attitude is None or sample.t > self.attitude.t)
+        t, phi, theta, p, q, r = sample.t, sample.phi, sample.theta, sample.p, sample.q, sample.r
+        # one sum is finite only if every term is (NaN and infinity propagate); it runs 100x/s
+        ok = math.isfinite(t + phi + theta + sample.psi + p + q + r)
+        ok = ok and -math.pi <= phi <= math.pi and -HALF_PI <= theta <= HALF_PI
+        ok = ok and -MAX_RATE <= p <= MAX_RATE and -MAX_RATE <= q <= MAX_RATE
+        ok = ok and -MAX_RATE <= r <= MAX_RATE
+        ok = ok and (self.attitude is None or t > self.attitude.t)
         if not ok:
             self.rejected_attitude += 1
             return False
