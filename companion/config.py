@@ -64,9 +64,8 @@ class MissionConfig:
     horizontal_speed: float = 0.5
     reference_omega: float = 1.5
     reference_accel: float = 1.0
-    # the lateral law and adaptation act above airborne_altitude: at lift-off, because on a badly
-    # mismatched vehicle the torque imbalance tips it within the first 10 cm (README, campaign);
-    # mocap z must read 0 with the vehicle on the ground
+    # the lateral law acts above airborne_altitude, adaptation (in hold) too; mocap z must read 0
+    # with the vehicle on the ground
     airborne_altitude: float = 0.03
     touchdown_altitude: float = 0.015
     max_altitude: float = 2.0

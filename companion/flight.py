@@ -13,7 +13,10 @@ the adaptive law (eq. 6) gives u; c = sqrt(u).
 Modes and failsafes (each tested):
 
 * ``idle`` / ``landed`` -- on the ground, motors stopped (commands 0), nothing adapts.
-* ``takeoff`` -> ``hold`` -- the z reference climbs to the target at ``climb_rate``.
+* ``takeoff`` -> ``hold`` -- the z reference climbs to the target at ``climb_rate``.  When
+  adaptation is enabled it runs from the start of the take-off (on the ground the attitude
+  errors are zero, so only the thrust row learns); the lateral law waits for
+  ``airborne_altitude``.
 * ``land`` -- the z reference descends at ``descent_rate``; touchdown -> ``landed``.
 * ``blind_descent`` -- mocap stale in flight: attitude held level on the IMU (at the roll and
   pitch set-points that last kept the vehicle still, so an unadapted bias does not drift it);
@@ -360,7 +363,10 @@ class FlightCore:
         beta_d = (zd, phi_d, theta_d, self.psi_target)
         e = (beta[0] - zd, beta[1] - phi_d, beta[2] - theta_d, wrap_pi(beta[3] - self.psi_target))
         e_dot = (vel[2] - vzd, att.p, att.q, att.r)
-        adapt = self.adaptation_enabled and airborne
+        # adapting from the start of the take-off, not from an altitude: on the ground the
+        # attitude errors are zero (nothing to learn there) and a badly mismatched vehicle tips
+        # while its CM is still within millimetres of the ground (README, campaign)
+        adapt = self.adaptation_enabled and (airborne or self.mode is Mode.TAKEOFF)
         out = self._control(e, e_dot, (azd, 0.0, 0.0, 0.0), att, adapt)
         if airborne and self.mode is Mode.HOLD:
             self._remember_hover(out.v[0], phi_d, theta_d, vel)

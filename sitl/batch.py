@@ -462,6 +462,7 @@ class BatchCore:
         ]
         self.target = np.zeros((3, m))
         self.flying = False
+        self.taking_off = np.zeros(self.m, dtype=bool)  # FlightCore's TAKEOFF mode, per vehicle
         self.adapting = False
         self.att = None  # newest attitude sample tuple
         self.yaw = np.zeros(m)
@@ -519,6 +520,7 @@ class BatchCore:
             integrated = self.cfg.control.yaw_source == "integrated"
             self.psi_target = np.zeros(self.m) if integrated else self.att[3].copy()
             self.flying = True
+            self.taking_off[:] = True
         elif kind == "adaptation":
             self.adapting = bool(value)
         elif kind == "setpoint":
@@ -561,7 +563,9 @@ class BatchCore:
         e = np.where(live[:, None], e, 0.0)
         e_dot = np.where(live[:, None], e_dot, 0.0)
         tilt = np.cos(phi) * np.cos(theta)
-        u, v, sat = self.ctl.step(e, e_dot, acc_ff, tilt, self.adapting & airborne & live)
+        adapt = self.adapting & (airborne | self.taking_off) & live  # as FlightCore
+        u, v, sat = self.ctl.step(e, e_dot, acc_ff, tilt, adapt)
+        self.taking_off &= ~(np.abs(zd - self.target[2]) < 0.01)  # -> hold, after the cycle
         self.thrust_accel = v[:, 0]
         self.c = np.where(live[:, None], np.sqrt(u), 0.0)
         return {"beta_d": (zd, phi_d, theta_d), "e_psi": e[:, 3], "pd": (xd, yd, zd), "sat": sat}

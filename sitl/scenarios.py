@@ -8,11 +8,11 @@ hover (as in Sec. IV-B), otherwise from take-off -- :class:`~companion.flight.Fl
 only while airborne, so it learns from lift-off on.  Faults, steps and trajectories start well
 after convergence (30-35 s).
 
-Every scenario flies the default mission (:class:`~companion.config.MissionConfig`).  Its
-``airborne_altitude`` (3 cm) gates the lateral law and adaptation: on the strongly mismatched
-random vehicles the torque imbalance tips the vehicle within the first 10 cm of lift-off, and
-with a 12 cm gate a third of them were lost before either could act (33/100 against 6/100 at
-3 cm, measured; 8/50 at 5 cm), so the default gate is at lift-off.
+Every scenario flies the default mission (:class:`~companion.config.MissionConfig`).  On the
+strongly mismatched random vehicles the torque imbalance tips the vehicle while its CM is still
+within millimetres of the ground, so when adaptation is enabled it runs from the start of the
+take-off (the lateral law waits for ``airborne_altitude``, 3 cm).  Measured on the random quads:
+gating adaptation at 12 cm lost 33/100, at 3 cm 7/100, from the start of the take-off 0/50.
 
 :func:`campaign_scenarios` lists them; ``quick=True`` gives a small version of every one.
 """

@@ -143,3 +143,36 @@ def test_autopilot_detected_landing_ends_a_landing_only():
     assert not core.autopilot_landed(0.1, "landing detected")  # taking off: not a landing
     core.land(0.2)
     assert core.autopilot_landed(0.3, "landing detected") and core.mode is Mode.LANDED
+
+
+def test_adaptation_runs_from_the_start_of_the_take_off_when_enabled():
+    """On the ground the attitude errors are zero, so only the thrust row learns; a badly
+    mismatched vehicle tips while its CM is still within millimetres of the ground, so waiting
+    for an altitude before adapting loses it (the campaign's take-off losses)."""
+    core = fed_core()
+    core.set_adaptation(0.0, True)
+    core.takeoff(0.0)
+    out = core.step(0.02)  # still on the ground (z = 0), taking off
+    assert out.mode is Mode.TAKEOFF and out.adapting
+    off = fed_core()
+    off.takeoff(0.0)
+    assert not off.step(0.02).adapting  # disabled stays disabled (the paper switches it at 23 s)
+
+
+def test_a_badly_mismatched_quad_survives_its_take_off_when_adapting():
+    """random4-15 of the campaign (per-rotor k +-30 %): the nominal law tips it over at lift-off;
+    adapting from the start of the take-off flies it."""
+    from sitl.scenarios import scenario_by_name
+
+    spec = scenario_by_name("random_hover_4", random_count=15)
+    vspec, noise = spec.flights[14]
+    vehicle = vspec.build()
+    cfg = spec.flight_config(vehicle)
+    scenario = Scenario(10.0, (Action(0.5, "takeoff"), Action(0.5, "adaptation", True)))
+    adaptive = fly(vehicle, scenario, config=cfg, seed=noise)
+    nominal = fly(vehicle, Scenario(10.0, (Action(0.5, "takeoff"),)), config=cfg, seed=noise)
+    assert nominal.crashed  # the vehicle really is that badly mismatched
+    assert not adaptive.crashed
+    end = adaptive.records[-1]
+    assert end["mode"] == "hold" and abs(end["e"][0]) < 0.05
+    assert max(abs(x) for x in end["true_position"][:2]) < 1.5
