@@ -306,7 +306,8 @@ class Autopilot:
         self.plant = Multirotor(vehicle, rate_hz=c.physics_hz)
         self.sensors = Sensors(c.sensors, seed=c.seed)
         self._noise = np.random.default_rng([c.seed, 7])
-        self._sensor_steps = max(1, round(SENSOR_PERIOD * c.physics_hz))
+        period = min(SENSOR_PERIOD, c.sensors.sampling_period)  # a > 200 Hz sensor: finer
+        self._sensor_steps = max(1, int(period * c.physics_hz + 1e-9))
         self._alloc = right_inverse(vehicle.true_matrix())
         self.params: dict[str, float] = _params_from(c)
         self.counters = Counters()

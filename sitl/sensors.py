@@ -62,6 +62,12 @@ class SensorConfig:
     mocap_noise: float = 0.0005
     mocap_latency: float = 0.010
 
+    @property
+    def sampling_period(self) -> float:
+        """How often a simulation loop must let the sensor models look at the plant (s): the
+        fastest sensor's period, so no sample time is skipped."""
+        return 1.0 / max(self.attitude_rate, self.mocap_rate)
+
     def validate(self) -> SensorConfig:
         """Raise :class:`ConfigError` naming the first invalid field."""
         for name in ("attitude_noise", "gyro_noise", "attitude_latency", "mocap_noise",

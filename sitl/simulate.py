@@ -82,10 +82,7 @@ def fly(
     plant = Multirotor(vehicle, rate_hz=physics_hz)
     sense = Sensors(sensors or SensorConfig(), seed=seed)
     dt = core.dt
-    # the sensor models look at the plant at least as often as the fastest sensor samples
-    sensor_cfg = sense.config
-    fastest = 1.0 / max(sensor_cfg.attitude_rate, sensor_cfg.mocap_rate)
-    n_sub = max(1, math.ceil(dt / fastest - 1e-9))
+    n_sub = max(1, math.ceil(dt / sense.config.sampling_period - 1e-9))
     sub_dt = dt / n_sub
     actions = sorted(scenario.actions, key=lambda a: a.t)
     next_action = 0
