@@ -110,33 +110,13 @@ def bench_realtime_hover(hover_s: float = 10.0) -> dict:
     }
 
 
-def format_service_bench(lockstep: dict, realtime: dict) -> str:
-    ls, rt = lockstep, realtime
-    return "\n".join(
-        [
-            f"{'figure':<44} {'p50':>10} {'p99':>10}  target",
-            "-" * 80,
-            f"{'sensor-to-actuator latency, lockstep (us)':<44} {ls['latency_us']['p50']:>10.0f} "
-            f"{ls['latency_us']['p99']:>10.0f}  p99 <= 1000 us",
-            f"{'50 Hz period jitter, realtime (us)':<44} {rt['jitter_us']['p50']:>10.0f} "
-            f"{rt['jitter_us']['p99']:>10.0f}  p99 <= 500 us",
-            f"{'newest ATTITUDE age at send, realtime (us)':<44} "
-            f"{rt['attitude_age_us']['p50']:>10.0f} {rt['attitude_age_us']['p99']:>10.0f}"
-            "  (<= 10 ms at 100 Hz)",
-            f"{'service CPU at 50 Hz, realtime':<44} {rt['cpu_percent']:>9.2f}% {'':>10}"
-            "  <= 3 % of one core",
-            f"{'service RSS':<44} {rt['rss_mb']:>8.1f}MB {'':>10}  <= 100 MB",
-            f"{'lockstep paper flight, real-time factor':<44} {ls['realtime_factor']:>9.1f}x "
-            f"{'':>10}  >= 30x ({ls['flight_sim_s']:.0f} s in {ls['flight_wall_s']:.1f} s)",
-        ]
-    )
-
-
 def run_service_bench(quick: bool = False) -> dict:
     """Both benchmarks, printed; returns {"lockstep": ..., "realtime": ...}."""
     lockstep = bench_lockstep_paper(30.0 if quick else 75.0)
     realtime = bench_realtime_hover(5.0 if quick else 10.0)
-    print(format_service_bench(lockstep, realtime))
+    from companion.bench import bench_rows  # the one table format of `companion bench`
+
+    print("\n".join(bench_rows({"service_lockstep": lockstep, "service_realtime": realtime})))
     return {"lockstep": lockstep, "realtime": realtime}
 
 
