@@ -14,6 +14,10 @@ switchable parts below (DESIGN.md; Ioannou & Sun, *Robust Adaptive Control*) cov
 
 * command limits -- each rotor's u is clipped to [c_min^2, c_max^2] and the update uses the
   command actually applied, so the estimate does not wind up while saturated;
+* collective desaturation (``desaturate_collective``) -- a rotor above its limit is first relieved
+  by lowering the collective along A_hat^+ e_z (PX4's mixer does the same, and so does the PID
+  baseline), so the torques survive and a vehicle at full throttle keeps its attitude;
+  :mod:`companion.allocation` explains it;
 * projection -- every entry of A_hat stays in a box around A_hat_0 with its sign kept
   (ratio bounds, as Paparazzi's INDI does), near-zero nominal entries in a small band;
 * conditioning guard -- an update whose result is ill-conditioned in the unit-free input space,
@@ -49,6 +53,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from companion.allocation import lower_collective
 from companion.constants import G
 from companion.errors import ConfigError
 
@@ -100,6 +105,7 @@ class Robustness:
     tilt_compensation: bool = False
     min_tilt_cos: float = 0.5
     regressor_tau: float = 0.2
+    desaturate_collective: bool = True
 
     def validate(self, prefix: str = "robustness") -> None:
         if not (0.0 <= self.c_min < self.c_max <= 1.0):
@@ -284,6 +290,9 @@ class AdaptiveController:
         u = (self._b_hat @ v).tolist()
         lo, hi = self._u_min, self._u_max
         saturated = False
+        if self.robust.desaturate_collective and max(u) > hi:
+            u = lower_collective(np.array([u]), self._b_hat[None, :, 0], hi)[0].tolist()
+            saturated = True
         for i, x in enumerate(u):
             if x < lo:
                 u[i] = lo

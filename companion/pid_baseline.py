@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.adaptive import AdaptiveGains, ControlOutput
+from companion.allocation import lower_collective
 from companion.constants import G
 from companion.dynamic_matrix import right_inverse
 from companion.errors import ConfigError
@@ -174,12 +175,11 @@ class PidLaw:
 
     def _mix(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Fixed pseudo-inverse allocation, collective lowered first on upper saturation."""
-        u = np.einsum("mnk,mk->mn", self.mixer, v)
-        over = np.max((u - self.u_max) / np.maximum(self._collective, 1e-9), axis=1)
-        shift = np.maximum(over, 0.0)
-        u = u - shift[:, None] * self._collective
-        saturated = (shift > 0.0) | np.any(u < self.u_min, axis=1) | np.any(u > self.u_max, axis=1)
-        return np.clip(u, self.u_min, self.u_max), saturated
+        raw = np.einsum("mnk,mk->mn", self.mixer, v)
+        u = lower_collective(raw, self._collective, self.u_max)
+        limited = np.clip(u, self.u_min, self.u_max)
+        saturated = np.any(raw > self.u_max, axis=1) | np.any(limited != u, axis=1)
+        return limited, saturated
 
 
 @dataclass

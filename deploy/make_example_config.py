@@ -85,6 +85,9 @@ DESCRIPTIONS = {
     "control.robustness.regressor_tau": (
         "s: low-pass of u in the update (removes the noise bias that shrinks A_hat); 0 = paper"
     ),
+    "control.robustness.desaturate_collective": (
+        "a rotor above its limit lowers the collective first, keeping the torques (as PX4)"
+    ),
     "control.lateral.kp": "1/s^2, below every attitude gain",
     "control.lateral.kd": "1/s, below every attitude gain",
     "control.lateral.tilt_max": "rad, largest commanded tilt, (0, 60 deg)",

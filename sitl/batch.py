@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.adaptive import AdaptiveGains, Leakage, Robustness
+from companion.allocation import lower_collective
 from companion.config import FlightConfig
 from companion.constants import G
 from companion.dynamic_matrix import spin_sign
@@ -298,9 +299,9 @@ class BatchAdaptive:
     """Eq. (6) for M vehicles: s = e_dot + K e, u = A_hat^-1 v, A_hat_dot = Lambda s u^T.
 
     With the robustness parts of :class:`~companion.adaptive.AdaptiveController` (command limits
-    with the applied u in the update, projection box, conditioning guard in the unit-free space
-    cond(A_hat A_hat_0^+), dead-zone, sigma-/e-modification, low-passed regressor), operation for
-    operation.
+    with the applied u in the update, collective desaturation, projection box, conditioning guard
+    in the unit-free space cond(A_hat A_hat_0^+), dead-zone, sigma-/e-modification, low-passed
+    regressor), operation for operation.
     """
 
     def __init__(
@@ -367,7 +368,10 @@ class BatchAdaptive:
         if r.tilt_compensation:
             v[:, 0] /= np.maximum(tilt_cos, r.min_tilt_cos)
         u_raw = (self.b_hat @ v[:, :, None])[:, :, 0]
-        u = np.clip(np.nan_to_num(u_raw, nan=self.u_min), self.u_min, self.u_max)
+        u = u_raw
+        if r.desaturate_collective:
+            u = lower_collective(u_raw, self.b_hat[:, :, 0], self.u_max)
+        u = np.clip(np.nan_to_num(u, nan=self.u_min), self.u_min, self.u_max)
         saturated = (u != u_raw).any(axis=1)
         if self.u_filtered is None or self.reg_alpha == 1.0:
             self.u_filtered = u.copy()

@@ -163,10 +163,12 @@ class ScenarioSpec:
     long_flight: bool = False
     mission: MissionConfig = MissionConfig()
     yaw_source: str = "integrated"
+    control: ControlConfig = ControlConfig()
 
     def flight_config(self, vehicle: VehicleParams) -> FlightConfig:
-        """Default gains and limits, the vehicle's crude estimate, this scenario's mission."""
-        control = replace(ControlConfig(), yaw_source=self.yaw_source)
+        """This scenario's gains and limits (default: the defaults), the vehicle's crude
+        estimate, this scenario's mission."""
+        control = replace(self.control, yaw_source=self.yaw_source)
         return FlightConfig(
             estimate=vehicle.estimate, control=control, mission=self.mission
         ).validate()
