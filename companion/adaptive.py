@@ -69,11 +69,15 @@ class AdaptiveGains:
     """K and Lambda of eq. (6), per axis [z, phi, theta, psi].
 
     DESIGN.md: Lambda above roughly K^2 drives a limit cycle through motor lag and sampling
-    delay, so the defaults keep Lambda < K^2 on every axis.
+    delay, so the defaults keep Lambda < K^2 on every axis.  Yaw adapts slowest (2, was 8): it
+    is the weakest axis per unit u, so its row of A_hat moves most per unit of noise, and every
+    rotor's command carries that noise into thrust and roll/pitch through the (unlearned) yaw
+    column of the crude model.  Measured on 8 random hexas / octos: altitude noise floor
+    0.050 -> 0.046 cm and 0.076 -> 0.069 cm, payload and motor-fault recovery unchanged.
     """
 
     k: tuple[float, float, float, float] = (2.5, 8.0, 8.0, 4.0)
-    lam: tuple[float, float, float, float] = (4.0, 20.0, 20.0, 8.0)
+    lam: tuple[float, float, float, float] = (4.0, 20.0, 20.0, 2.0)
 
     def validate(self, prefix: str = "gains") -> None:
         for name, values in (("k", self.k), ("lam", self.lam)):

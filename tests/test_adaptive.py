@@ -177,8 +177,11 @@ def test_poor_estimate_and_extreme_errors_stay_finite_and_limited(e, e_dot, scal
 
 
 def _noise_hover(robust: Robustness, a0: np.ndarray, cycles: int = 6000) -> np.ndarray:
-    """Adapt on pure zero-mean sensor noise at a perfect hover; returns diag(A_hat A_hat_0^+)."""
-    ctl = AdaptiveController(a0, robust=robust, adapting=True)
+    """Adapt on pure zero-mean sensor noise at a perfect hover; returns diag(A_hat A_hat_0^+).
+
+    Yaw adapts at Lambda = 8 here (the default is 2) so two minutes show the bias clearly."""
+    gains = AdaptiveGains(lam=(4.0, 20.0, 20.0, 8.0))
+    ctl = AdaptiveController(a0, gains=gains, robust=robust, adapting=True)
     rng = np.random.default_rng(5)
     for _ in range(cycles):
         e = tuple(rng.normal(0.0, [5e-4, 3.5e-3, 3.5e-3, 3.5e-3]))
