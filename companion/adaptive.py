@@ -17,7 +17,9 @@ switchable parts below (DESIGN.md; Ioannou & Sun, *Robust Adaptive Control*) cov
 * projection -- every entry of A_hat stays in a box around A_hat_0 with its sign kept
   (ratio bounds, as Paparazzi's INDI does), near-zero nominal entries in a small band;
 * conditioning guard -- an update whose result is ill-conditioned in the unit-free input space,
-  cond(A_hat A_hat_0^+), is refused; A_hat is never inverted when near-singular;
+  cond(A_hat_0^+ A_hat) (DESIGN.md), is refused and A_hat keeps its last good value, so the
+  command never comes from a near-singular estimate; the check reuses the one 4 x 4 inverse
+  the right inverse needs (:func:`unit_free_condition_sq`);
 * dead-zone -- no adaptation while V' = 1/2 s^T s is below a threshold (noise floor);
 * leakage -- sigma-modification (-sigma (A_hat - A_hat_0)) or e-modification
   (-sigma |s| (A_hat - A_hat_0)) against noise-driven drift;
@@ -172,9 +174,24 @@ except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
             return np.full_like(m, np.nan)
 
 
-def frobenius_condition(m: np.ndarray, m_inv: np.ndarray) -> float:
-    """||M||_F ||M^-1||_F: cond_2 <= this <= n cond_2, and it costs no SVD."""
-    return float(math.sqrt(float(np.vdot(m, m)) * float(np.vdot(m_inv, m_inv))))
+def unit_free_condition_sq(
+    gram: np.ndarray, gram_inv: np.ndarray, gram0: np.ndarray, gram0_inv: np.ndarray
+) -> float:
+    """Squared Frobenius condition of A_hat in the unit-free input space, without an SVD.
+
+    ``gram`` = A_hat A_hat^T and ``gram_inv`` its inverse; ``gram0``, ``gram0_inv`` the same for
+    A_hat_0.  With R R^T = A_hat_0 A_hat_0^T, the matrices A_hat_0^+ A_hat (N x N, DESIGN.md's
+    cond(A_hat_0^-1 A_hat) for N > 4) and X = R^-1 A_hat (4 x N) share their non-zero singular
+    values s_i, and P = X X^T = R^-1 A_hat A_hat^T R^-T needs no inverse of its own:
+
+        tr(P) tr(P^-1) = tr(gram gram0^-1) tr(gram^-1 gram0) = (sum s_i^2) (sum s_i^-2)
+                       = (||X||_F ||X^+||_F)^2,
+
+    so the square root bounds cond_2 = s_max / s_min: cond_2 <= sqrt(this) <= 4 cond_2 (four
+    rows); it is 4 at A_hat = A_hat_0.  A NaN or infinity in ``gram`` or ``gram_inv`` (a
+    non-finite or exactly singular estimate) propagates into the result.
+    """
+    return float(np.vdot(gram, gram0_inv)) * float(np.vdot(gram_inv, gram0))
 
 
 @dataclass
@@ -206,13 +223,19 @@ class AdaptiveController:
         self.n = a0.shape[1]
         self.dt = 1.0 / self.rate_hz
         self._k = tuple(float(x) for x in self.gains.k)
+        self._2k = tuple(2.0 * x for x in self._k)  # eq. (6)'s 2K and K^2, per axis
+        self._kk = tuple(x * x for x in self._k)
         self._lam_dt = tuple(float(x) * self.dt for x in self.gains.lam)
         sv = np.linalg.svd(a0 / np.abs(a0).max(axis=1, keepdims=True), compute_uv=False)
         if sv[-1] < 1e-9 * sv[0]:
             raise ConfigError(
                 "a0", "nominal matrix is singular: the rotor layout cannot control all four axes"
             )
-        self._a0_pinv = a0.T @ np.linalg.inv(a0 @ a0.T)
+        self._gram0 = a0 @ a0.T
+        self._gram0_inv = np.linalg.inv(self._gram0)
+        # X = R^-1 A_hat with R R^T = A_hat_0 A_hat_0^T: A_hat in the unit-free input space
+        self._unit_free = np.linalg.inv(np.linalg.cholesky(self._gram0))
+        self._max_condition_sq = self.robust.max_condition**2
         self._lo, self._hi = self._projection_box(a0)
         self._u_min = self.robust.c_min**2
         self._u_max = self.robust.c_max**2
@@ -251,37 +274,37 @@ class AdaptiveController:
         self.adapting = bool(on)
 
     def condition(self, a_hat: np.ndarray | None = None) -> float:
-        """cond_2 of A_hat A_hat_0^+ -- conditioning in the unit-free input space (DESIGN.md)."""
+        """cond_2 of A_hat in the unit-free input space: of A_hat_0^+ A_hat on its row space
+        (cond(A_hat_0^-1 A_hat) for N = 4, DESIGN.md); 1 at A_hat = A_hat_0."""
         a = self.a_hat if a_hat is None else a_hat
-        return float(np.linalg.cond(a @ self._a0_pinv))
+        return float(np.linalg.cond(self._unit_free @ a))
 
     def _checked_inverse(self, a_hat: np.ndarray) -> np.ndarray | None:
-        """The right inverse of ``a_hat``, or None if it is not finite or is ill-conditioned.
+        """The right inverse A_hat^T (A_hat A_hat^T)^-1 (A_hat^-1 for N = 4) of ``a_hat``, or
+        None if it is not finite or is ill-conditioned in the unit-free input space.
 
-        A NaN or infinity anywhere in ``a_hat`` propagates into M^-1 and its sum, so one finite
-        check of that sum covers both.
+        One 4 x 4 inverse serves both: the guard (:func:`unit_free_condition_sq`, refused above
+        ``max_condition`` squared) reads (A_hat A_hat^T)^-1 through the constant A_hat_0 A_hat_0^T,
+        and that one finite check also catches NaN or infinity in ``a_hat`` and a singular
+        A_hat A_hat^T.  An inverse whose guard value is not positive (it is >= 16 in exact
+        arithmetic) is garbage from a numerically singular matrix and refused too.
         """
-        m = a_hat @ self._a0_pinv
-        m_inv = fast_inv(m)
-        if not math.isfinite(float(m_inv.sum())):
+        gram = np.dot(a_hat, a_hat.T)
+        gram_inv = fast_inv(gram)
+        cond_sq = unit_free_condition_sq(gram, gram_inv, self._gram0, self._gram0_inv)
+        if not (0.0 < cond_sq < math.inf):  # False for NaN
             return None
-        if (
-            self.robust.condition_guard
-            and frobenius_condition(m, m_inv) > self.robust.max_condition
-        ):
+        if self.robust.condition_guard and cond_sq > self._max_condition_sq:
             return None
-        if self.n == 4:
-            return self._a0_pinv @ m_inv  # A_hat = M A_hat_0  =>  A_hat^-1 = A_hat_0^-1 M^-1
-        inverse = a_hat.T @ fast_inv(a_hat @ a_hat.T)
-        return inverse if math.isfinite(float(inverse.sum())) else None
+        return np.dot(a_hat.T, gram_inv)
 
     # -- the law ---------------------------------------------------------------------------
-    def command(self, v: np.ndarray) -> tuple[list[float], bool]:
+    def command(self, v: list[float]) -> tuple[list[float], bool]:
         """u = A_hat^-1 v (or the right inverse), limited per rotor; returns (u, saturated).
 
         Plain floats: at N <= 8 a Python loop is cheaper than numpy's clip call.
         """
-        u = (self._b_hat @ v).tolist()
+        u = self._b_hat.dot(v).tolist()
         lo, hi = self._u_min, self._u_max
         saturated = False
         for i, x in enumerate(u):
@@ -308,17 +331,24 @@ class AdaptiveController:
         ``e`` = beta - beta_d and ``e_dot`` its rate, both [z, phi, theta, psi] (yaw error
         already wrapped); ``beta_dd_d`` the desired acceleration; ``tilt_cos`` = cos(phi)cos(theta)
         for the optional tilt compensation.  Computes u from the current estimate, then
-        advances the estimate by one step (if adapting).
+        advances the estimate by one step (if adapting).  Written out per axis in plain floats
+        (four axes; loops and numpy calls would cost more than the arithmetic).
         """
-        k = self._k
-        s = tuple(e_dot[i] + k[i] * e[i] for i in range(4))
-        vv = [beta_dd_d[i] - 2.0 * k[i] * e_dot[i] - k[i] * k[i] * e[i] for i in range(4)]
-        vv[0] += G
+        k0, k1, k2, k3 = self._k
+        c0, c1, c2, c3 = self._2k
+        q0, q1, q2, q3 = self._kk
+        e0, e1, e2, e3 = e
+        d0, d1, d2, d3 = e_dot
+        f0, f1, f2, f3 = beta_dd_d
+        s = (d0 + k0 * e0, d1 + k1 * e1, d2 + k2 * e2, d3 + k3 * e3)
+        v0 = f0 - c0 * d0 - q0 * e0 + G
         if self.robust.tilt_compensation:
-            vv[0] /= max(tilt_cos, self.robust.min_tilt_cos)
-        if not math.isfinite(sum(vv) + sum(s)):  # NaN and infinity propagate into the sum
+            v0 /= max(tilt_cos, self.robust.min_tilt_cos)
+        vv = [v0, f1 - c1 * d1 - q1 * e1, f2 - c2 * d2 - q2 * e2, f3 - c3 * d3 - q3 * e3]
+        # NaN and infinity propagate into the sum
+        if not math.isfinite(vv[0] + vv[1] + vv[2] + vv[3] + s[0] + s[1] + s[2] + s[3]):
             raise ValueError(f"non-finite tracking error: e={e}, e_dot={e_dot}")
-        ul, saturated = self.command(np.array(vv))
+        ul, saturated = self.command(vv)
         if saturated:
             self.stats.saturated_cycles += 1
         u = np.array(ul)
@@ -352,7 +382,7 @@ class AdaptiveController:
         candidate = self.a_hat + step
         if r.projection:
             clipped = np.minimum(np.maximum(candidate, self._lo), self._hi)  # np.clip, faster
-            if (clipped != candidate).any():
+            if clipped.tobytes() != candidate.tobytes():  # bitwise; cheaper than (!=).any()
                 self.stats.projected += 1
             candidate = clipped
         inverse = self._checked_inverse(candidate)

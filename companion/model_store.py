@@ -206,7 +206,7 @@ def start_estimate(path: str | Path, est: RotorEstimate, controller: Any) -> Sta
         return StartEstimate(None, f"saved model {path} refused: {exc}; starting from A_hat_0")
     cond = controller.condition() if hasattr(controller, "condition") else math.nan
     return StartEstimate(
-        a_hat, f"loaded the learned model from {path} (cond(A_hat A_hat_0^+) = {cond:.2f})"
+        a_hat, f"loaded the learned model from {path} (cond(A_hat_0^+ A_hat) = {cond:.2f})"
     )
 
 

@@ -76,7 +76,7 @@ DESCRIPTIONS = {
     "control.robustness.projection_zero_band": "band for near-zero nominal entries, fraction "
     "of the row scale, 0..1",
     "control.robustness.condition_guard": "refuse an update that makes A_hat ill-conditioned",
-    "control.robustness.max_condition": "largest allowed cond(A_hat A_hat_0^+), > 1",
+    "control.robustness.max_condition": "largest allowed Frobenius cond(A_hat_0^+ A_hat), > 1",
     "control.robustness.dead_zone": "no adaptation while 1/2 s^T s is below this, >= 0",
     "control.robustness.leakage": "'none', 'sigma' or 'e' (e-modification)",
     "control.robustness.sigma": "leakage gain toward A_hat_0, >= 0",

@@ -298,9 +298,9 @@ class BatchAdaptive:
     """Eq. (6) for M vehicles: s = e_dot + K e, u = A_hat^-1 v, A_hat_dot = Lambda s u^T.
 
     With the robustness parts of :class:`~companion.adaptive.AdaptiveController` (command limits
-    with the applied u in the update, projection box, conditioning guard in the unit-free space
-    cond(A_hat A_hat_0^+), dead-zone, sigma-/e-modification, low-passed regressor), operation for
-    operation.
+    with the applied u in the update, projection box, conditioning guard in the unit-free input
+    space (:func:`~companion.adaptive.unit_free_condition_sq`), dead-zone, sigma-/e-modification,
+    low-passed regressor), operation for operation.
     """
 
     def __init__(
@@ -312,8 +312,8 @@ class BatchAdaptive:
         self.dt = 1.0 / rate_hz
         self.k = np.array(gains.k, dtype=float)
         self.lam_dt = np.array(gains.lam, dtype=float)[:, None] * self.dt
-        a0t = np.swapaxes(self.a0, 1, 2)
-        self.a0_pinv = a0t @ np.linalg.inv(self.a0 @ a0t)  # (M, N, 4)
+        self.gram0 = self.a0 @ np.swapaxes(self.a0, 1, 2)  # (M, 4, 4)
+        self.gram0_inv = np.linalg.inv(self.gram0)
         lo_r, hi_r = robust.projection_ratio
         scale = np.abs(self.a0).max(axis=2, keepdims=True)
         small = np.abs(self.a0) < 1e-6 * scale
@@ -333,23 +333,22 @@ class BatchAdaptive:
         self.u_filtered: np.ndarray | None = None
 
     def _checked_inverse(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(right inverses, ok) -- ok False where non-finite, singular or ill-conditioned."""
+        """(right inverses A^T (A A^T)^-1, ok) -- ok False where non-finite, singular or
+        ill-conditioned (AdaptiveController._checked_inverse, batched)."""
         finite = np.isfinite(a).all(axis=(1, 2))
         a = np.where(finite[:, None, None], a, self.a0)
-        m = a @ self.a0_pinv
-        det = np.linalg.det(m)
-        ok = finite & np.isfinite(det) & (np.abs(det) > 1e-300)
-        m_inv = np.linalg.inv(np.where(ok[:, None, None], m, np.eye(4)))
-        ok &= np.isfinite(m_inv).all(axis=(1, 2))
-        if self.r.condition_guard:
-            cond = np.sqrt((m * m).sum(axis=(1, 2)) * (m_inv * m_inv).sum(axis=(1, 2)))
-            ok &= cond <= self.r.max_condition
-        if self.n == 4:
-            return self.a0_pinv @ m_inv, ok
         at = np.swapaxes(a, 1, 2)
-        aat = a @ at
-        ok &= np.abs(np.linalg.det(aat)) > 1e-300
-        return at @ np.linalg.inv(np.where(ok[:, None, None], aat, np.eye(4))), ok
+        gram = a @ at
+        det = np.linalg.det(gram)
+        ok = finite & np.isfinite(det) & (np.abs(det) > 1e-300)
+        gram_inv = np.linalg.inv(np.where(ok[:, None, None], gram, np.eye(4)))
+        cond_sq = (gram * self.gram0_inv).sum(axis=(1, 2)) * (gram_inv * self.gram0).sum(
+            axis=(1, 2)
+        )
+        ok &= np.isfinite(cond_sq) & (cond_sq > 0.0)
+        if self.r.condition_guard:
+            ok &= cond_sq <= self.r.max_condition**2
+        return at @ gram_inv, ok
 
     def step(
         self,

@@ -7,7 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from companion.adaptive import AdaptiveController, AdaptiveGains, Leakage, Robustness
+from companion.adaptive import (
+    AdaptiveController,
+    AdaptiveGains,
+    Leakage,
+    Robustness,
+    unit_free_condition_sq,
+)
 from companion.config import PAPER_ESTIMATE
 from companion.constants import G
 from companion.dynamic_matrix import RotorEstimate, nominal_matrix
@@ -115,6 +121,46 @@ def test_conditioning_guard_refuses_a_near_singular_estimate():
     assert ctl.stats.rejected_ill_conditioned > 0
 
 
+def octa_estimate() -> RotorEstimate:
+    angles = [math.radians(22.5 + 45 * i) for i in range(8)]
+    pos = tuple((0.3 * math.cos(a), 0.3 * math.sin(a)) for a in angles)
+    spins = tuple("cw" if i % 2 else "ccw" for i in range(8))
+    return RotorEstimate(pos, spins, 2.5, 2.0, 1.25e-5, 2e-7, 820.0)
+
+
+@pytest.mark.parametrize("est", [PAPER_ESTIMATE, hexa_estimate(), octa_estimate()])
+def test_guard_is_the_frobenius_condition_of_a0_pinv_a_hat_and_reuses_the_inverse(est):
+    """The guard's trace formula against an SVD of A_hat_0^+ A_hat on random estimates."""
+    a0 = nominal_matrix(est)
+    ctl = AdaptiveController(a0, robust=Robustness(condition_guard=False))
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        a = a0 * rng.uniform(0.3, 3.0, a0.shape) + rng.normal(0.0, 0.5, a0.shape)
+        sv = np.linalg.svd(np.linalg.pinv(a0) @ a, compute_uv=False)[:4]  # rank 4
+        frobenius = math.sqrt(np.sum(sv**2) * np.sum(sv**-2.0))
+        gram = a @ a.T
+        measured = unit_free_condition_sq(gram, np.linalg.inv(gram), ctl._gram0, ctl._gram0_inv)
+        assert math.sqrt(measured) == pytest.approx(frobenius, rel=1e-8)
+        assert ctl.condition(a) == pytest.approx(sv[0] / sv[-1], rel=1e-8)
+        assert ctl.condition(a) <= math.sqrt(measured) <= 4.0 * ctl.condition(a) + 1e-9
+        assert np.allclose(ctl._checked_inverse(a), np.linalg.pinv(a), rtol=1e-9, atol=1e-12)
+    assert ctl.condition() == pytest.approx(1.0)
+
+
+def test_guard_refuses_non_finite_singular_and_ill_conditioned_estimates():
+    for guard in (True, False):
+        ctl = AdaptiveController(A0, robust=Robustness(condition_guard=guard))
+        for bad in (np.where(np.eye(4, dtype=bool), math.nan, A0), A0[[0, 1, 1, 3]], 0.0 * A0):
+            assert ctl._checked_inverse(bad) is None
+        assert ctl._checked_inverse(A0) is not None
+    # a roll row that is mostly the pitch row: invertible, but refused by the guard
+    near = A0.copy()
+    near[1] = A0[2] + 0.01 * A0[1]
+    assert 50.0 < ctl.condition(near) < 1e4
+    assert ctl._checked_inverse(near) is not None  # guard off
+    assert AdaptiveController(A0)._checked_inverse(near) is None
+
+
 def test_saturated_command_is_limited_and_update_uses_applied():
     robust = Robustness(c_min=0.1, c_max=0.9)
     ctl = AdaptiveController(A0, robust=robust, adapting=True)
@@ -184,7 +230,7 @@ def _noise_hover(robust: Robustness, a0: np.ndarray, cycles: int = 6000) -> np.n
         e = tuple(rng.normal(0.0, [5e-4, 3.5e-3, 3.5e-3, 3.5e-3]))
         e_dot = tuple(rng.normal(0.0, [5e-3, 0.02, 0.02, 0.02]))
         ctl.update(e, e_dot)
-    return np.diag(ctl.a_hat @ ctl._a0_pinv)
+    return np.diag(ctl.a_hat @ np.linalg.pinv(a0))
 
 
 @pytest.mark.parametrize("a0", [A0, nominal_matrix(hexa_estimate())], ids=["quad", "hexa"])

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from companion.adaptive import AdaptiveController
 from companion.config import FlightConfig
 from sitl.batch import BatchAdaptive, fly_batch
 from sitl.campaign import fly_batch_flights, fly_flight, make_core
@@ -116,3 +117,21 @@ def test_batch_adaptive_refuses_ill_conditioned_updates() -> None:
     assert not ok.any()
     _, ok = law._checked_inverse(law.a0)
     assert ok.all()
+
+
+@pytest.mark.parametrize("n_rotors", [4, 6])
+def test_batch_guard_and_inverse_agree_with_the_controller(n_rotors: int) -> None:
+    a0 = load_vehicle("quad" if n_rotors == 4 else "hexa").nominal_matrix()
+    cfg = FlightConfig().control
+    single = AdaptiveController(a0, cfg.gains, cfg.robustness)
+    rng = np.random.default_rng(2)
+    cands = a0 * rng.uniform(0.2, 5.0, (400, *a0.shape))
+    cands[:, 3] *= 10.0 ** rng.uniform(-3.0, 0.0, (400, 1))  # a weak yaw row: some ill-conditioned
+    law = BatchAdaptive(np.repeat(a0[None], len(cands), axis=0), cfg.gains, cfg.robustness, 50.0)
+    b, ok = law._checked_inverse(cands)
+    assert 0 < ok.sum() < len(cands)
+    for i, cand in enumerate(cands):
+        inverse = single._checked_inverse(cand)
+        assert ok[i] == (inverse is not None)
+        if ok[i]:
+            assert np.allclose(b[i], inverse, rtol=1e-12, atol=1e-15)

@@ -176,7 +176,7 @@ def test_refuses_wrong_shape(tmp_path):
 def test_refuses_ill_conditioned(tmp_path):
     """A finite, well-formed model that the controller finds ill-conditioned (ConfigError)."""
     degenerate = A0.copy()
-    degenerate[1] = 1e-3 * A0[1]  # roll row almost gone: cond(A_hat A_hat_0^+) ~ 1000
+    degenerate[1] = 1e-3 * A0[1]  # roll row almost gone: cond(A_hat_0^+ A_hat) ~ 1000
 
     def make(p):
         save_model(p, degenerate, A0, EST)
