@@ -336,12 +336,15 @@ class Multirotor:
         return f, tx, ty, tz
 
     def _make_deriv(self) -> Callable[..., tuple[float, ...]]:
-        """d/dt of (v, q, w) for a body thrust f along z and body torque (tx, ty, tz).
+        """(v_dot, 2 q_dot, w_dot) for a body thrust f along z and body torque (tx, ty, tz).
 
         A closure over the vehicle constants (plain floats): attribute look-ups and numpy calls
-        would cost more than the arithmetic itself.
+        would cost more than the arithmetic itself.  The quaternion part is returned doubled
+        (without q_dot = 1/2 q (0, w)'s factor 1/2, four multiplications a call): :meth:`step`
+        folds the 1/2 into its stage factors, which is exact (a power of two), so the result
+        is bit for bit that of the textbook form.
         """
-        inv_m = self._inv_m
+        two_inv_m = 2.0 * self._inv_m
         lin = self._lin
         ang = self._ang
         g = G
@@ -364,7 +367,7 @@ class Multirotor:
             ty: float,
             tz: float,
         ) -> tuple[float, ...]:
-            a = 2.0 * f * inv_m
+            a = f * two_inv_m
             lx = i00 * wx + i01 * wy + i02 * wz
             ly = i10 * wx + i11 * wy + i12 * wz
             lz = i20 * wx + i21 * wy + i22 * wz
@@ -375,10 +378,10 @@ class Multirotor:
                 a * (qx * qz + qw * qy) - lin * vx,
                 a * (qy * qz - qw * qx) - lin * vy,
                 a * (0.5 - qx * qx - qy * qy) - g - lin * vz,
-                -0.5 * (qx * wx + qy * wy + qz * wz),
-                0.5 * (qw * wx + qy * wz - qz * wy),
-                0.5 * (qw * wy - qx * wz + qz * wx),
-                0.5 * (qw * wz + qx * wy - qy * wx),
+                -(qx * wx + qy * wy + qz * wz),
+                qw * wx + qy * wz - qz * wy,
+                qw * wy - qx * wz + qz * wx,
+                qw * wz + qx * wy - qy * wx,
                 j00 * rx + j01 * ry + j02 * rz,
                 j10 * rx + j11 * ry + j12 * rz,
                 j20 * rx + j21 * ry + j22 * rz,
@@ -428,14 +431,8 @@ class Multirotor:
 
         # Motor speeds: Omega_i(e) = T_i + D_i e with e = exp(-t/tau) from the call's start, so
         # the wrench is W0 + W1 e + W2 e^2 (linear in Omega^2).
-        om0 = self._omega
-        d = [o - t for o, t in zip(om0, target, strict=True)]
-        w0 = self._wrench(target)  # M T^2
-        w1 = self._linear_wrench([2.0 * t * di for t, di in zip(target, d, strict=True)])
-        w2 = self._wrench(d)  # M D^2
-        f0, x0, y0, z0 = w0
-        f1, x1, y1, z1 = w1
-        f2, x2, y2, z2 = w2
+        d = [o - t for o, t in zip(self._omega, target, strict=True)]
+        f0, x0, y0, z0, f1, x1, y1, z1, f2, x2, y2, z2 = self._wrench_polynomial(target, d)
         eh, ef = self._e_half, self._e_full
         e = 1.0
 
@@ -447,70 +444,80 @@ class Multirotor:
         h = self.dt
         h2 = 0.5 * h
         h6 = h / 6.0
+        h4, h12 = 0.5 * h2, 0.5 * h6  # the quaternion's stage factors (deriv gives 2 q_dot)
         deriv = self._deriv
         weight = self._weight
         on_ground = self.on_ground
+        # the wrench at the end of a substep is the wrench at the start of the next one
+        fc = f0 + (f1 + f2 * e) * e
+        txc = x0 + (x1 + x2 * e) * e
+        tyc = y0 + (y1 + y2 * e) * e
+        tzc = z0 + (z1 + z2 * e) * e
 
         for _ in range(steps):
             # the wrench at the stage times 0, h/2 and h of this substep
-            ea = e
+            fa, txa, tya, tza = fc, txc, tyc, tzc
             em = e * eh
-            ee = e * ef
-            e = ee
+            e = ee = e * ef
             fc = f0 + (f1 + f2 * ee) * ee
+            txc = x0 + (x1 + x2 * ee) * ee
+            tyc = y0 + (y1 + y2 * ee) * ee
+            tzc = z0 + (z1 + z2 * ee) * ee
             lifting = on_ground
             if on_ground:
                 # Resting on the ground (level, by construction): stay put unless thrust lifts.
                 if fc <= weight:
                     continue
                 on_ground = False
-            fa = f0 + (f1 + f2 * ea) * ea
             fb = f0 + (f1 + f2 * em) * em
-            txa = x0 + (x1 + x2 * ea) * ea
-            tya = y0 + (y1 + y2 * ea) * ea
-            tza = z0 + (z1 + z2 * ea) * ea
             txb = x0 + (x1 + x2 * em) * em
             tyb = y0 + (y1 + y2 * em) * em
             tzb = z0 + (z1 + z2 * em) * em
-            txc = x0 + (x1 + x2 * ee) * ee
-            tyc = y0 + (y1 + y2 * ee) * ee
-            tzc = z0 + (z1 + z2 * ee) * ee
 
-            k1 = deriv(vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, fa, txa, tya, tza)
-            v2x = vx + h2 * k1[0]
-            v2y = vy + h2 * k1[1]
-            v2z = vz + h2 * k1[2]
-            k2 = deriv(v2x, v2y, v2z,
-                       qw + h2 * k1[3], qx + h2 * k1[4], qy + h2 * k1[5], qz + h2 * k1[6],
-                       wx + h2 * k1[7], wy + h2 * k1[8], wz + h2 * k1[9],
-                       fb, txb, tyb, tzb)  # fmt: skip
-            v3x = vx + h2 * k2[0]
-            v3y = vy + h2 * k2[1]
-            v3z = vz + h2 * k2[2]
-            k3 = deriv(v3x, v3y, v3z,
-                       qw + h2 * k2[3], qx + h2 * k2[4], qy + h2 * k2[5], qz + h2 * k2[6],
-                       wx + h2 * k2[7], wy + h2 * k2[8], wz + h2 * k2[9],
-                       fb, txb, tyb, tzb)  # fmt: skip
-            v4x = vx + h * k3[0]
-            v4y = vy + h * k3[1]
-            v4z = vz + h * k3[2]
-            k4 = deriv(v4x, v4y, v4z,
-                       qw + h * k3[3], qx + h * k3[4], qy + h * k3[5], qz + h * k3[6],
-                       wx + h * k3[7], wy + h * k3[8], wz + h * k3[9],
-                       fc, txc, tyc, tzc)  # fmt: skip
+            # RK4; the stage derivatives are unpacked (cheaper than indexing tuples)
+            a1x, a1y, a1z, d1w, d1x, d1y, d1z, b1x, b1y, b1z = deriv(
+                vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, fa, txa, tya, tza
+            )
+            v2x = vx + h2 * a1x
+            v2y = vy + h2 * a1y
+            v2z = vz + h2 * a1z
+            a2x, a2y, a2z, d2w, d2x, d2y, d2z, b2x, b2y, b2z = deriv(
+                v2x, v2y, v2z,
+                qw + h4 * d1w, qx + h4 * d1x, qy + h4 * d1y, qz + h4 * d1z,
+                wx + h2 * b1x, wy + h2 * b1y, wz + h2 * b1z,
+                fb, txb, tyb, tzb,
+            )  # fmt: skip
+            v3x = vx + h2 * a2x
+            v3y = vy + h2 * a2y
+            v3z = vz + h2 * a2z
+            a3x, a3y, a3z, d3w, d3x, d3y, d3z, b3x, b3y, b3z = deriv(
+                v3x, v3y, v3z,
+                qw + h4 * d2w, qx + h4 * d2x, qy + h4 * d2y, qz + h4 * d2z,
+                wx + h2 * b2x, wy + h2 * b2y, wz + h2 * b2z,
+                fb, txb, tyb, tzb,
+            )  # fmt: skip
+            v4x = vx + h * a3x
+            v4y = vy + h * a3y
+            v4z = vz + h * a3z
+            a4x, a4y, a4z, d4w, d4x, d4y, d4z, b4x, b4y, b4z = deriv(
+                v4x, v4y, v4z,
+                qw + h2 * d3w, qx + h2 * d3x, qy + h2 * d3y, qz + h2 * d3z,
+                wx + h * b3x, wy + h * b3y, wz + h * b3z,
+                fc, txc, tyc, tzc,
+            )  # fmt: skip
             px += h6 * (vx + 2.0 * (v2x + v3x) + v4x)
             py += h6 * (vy + 2.0 * (v2y + v3y) + v4y)
             pz += h6 * (vz + 2.0 * (v2z + v3z) + v4z)
-            vx += h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
-            vy += h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
-            vz += h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
-            qw += h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
-            qx += h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
-            qy += h6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5])
-            qz += h6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6])
-            wx += h6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7])
-            wy += h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8])
-            wz += h6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9])
+            vx += h6 * (a1x + 2.0 * (a2x + a3x) + a4x)
+            vy += h6 * (a1y + 2.0 * (a2y + a3y) + a4y)
+            vz += h6 * (a1z + 2.0 * (a2z + a3z) + a4z)
+            qw += h12 * (d1w + 2.0 * (d2w + d3w) + d4w)
+            qx += h12 * (d1x + 2.0 * (d2x + d3x) + d4x)
+            qy += h12 * (d1y + 2.0 * (d2y + d3y) + d4y)
+            qz += h12 * (d1z + 2.0 * (d2z + d3z) + d4z)
+            wx += h6 * (b1x + 2.0 * (b2x + b3x) + b4x)
+            wy += h6 * (b1y + 2.0 * (b2y + b3y) + b4y)
+            wz += h6 * (b1z + 2.0 * (b2z + b3z) + b4z)
             inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
             qw *= inv
             qx *= inv
@@ -542,15 +549,32 @@ class Multirotor:
         self._omega = [t + di * e for t, di in zip(target, d, strict=True)]
         self.on_ground = on_ground
 
-    def _linear_wrench(self, u: Sequence[float]) -> tuple[float, float, float, float]:
-        """The wrench for per-rotor values ``u`` standing in for Omega^2 (may be negative)."""
-        f = tx = ty = tz = 0.0
-        for ui, kf, kx, ky, kb in zip(u, self._kf, self._kx, self._ky, self._kb, strict=True):
-            f += kf * ui
-            tx += kx * ui
-            ty += ky * ui
-            tz += kb * ui
-        return f, tx, ty, tz
+    def _wrench_polynomial(self, target: Sequence[float], d: Sequence[float]) -> tuple[float, ...]:
+        """(W0, W1, W2), 4 values each: the wrench of Omega_i = T_i + D_i e is W0 + W1 e + W2 e^2.
+
+        W0 = M T^2, W1 = M (2 T D), W2 = M D^2 with M the rotor mixing (k_i, k_i r_iy, -k_i r_ix,
+        spin_i b_i) -- one pass over the rotors.
+        """
+        f0 = x0 = y0 = z0 = f1 = x1 = y1 = z1 = f2 = x2 = y2 = z2 = 0.0
+        for t, di, kf, kx, ky, kb in zip(
+            target, d, self._kf, self._kx, self._ky, self._kb, strict=True
+        ):
+            t2 = t * t
+            td = 2.0 * t * di
+            d2 = di * di
+            f0 += kf * t2
+            x0 += kx * t2
+            y0 += ky * t2
+            z0 += kb * t2
+            f1 += kf * td
+            x1 += kx * td
+            y1 += ky * td
+            z1 += kb * td
+            f2 += kf * d2
+            x2 += kx * d2
+            y2 += ky * d2
+            z2 += kb * d2
+        return f0, x0, y0, z0, f1, x1, y1, z1, f2, x2, y2, z2
 
 
 def _parallel_axis(d: np.ndarray) -> np.ndarray:

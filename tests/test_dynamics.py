@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.constants import G
+from companion.dynamic_matrix import spin_sign
 from sitl.dynamics import Multirotor, euler_from_quat, quat_from_euler, rotate
 from sitl.vehicle import VehicleParams, load_vehicle, random_vehicle
 
@@ -39,6 +40,70 @@ def fd_jacobian(plant: Multirotor) -> np.ndarray:
 def assert_matrix_close(a: np.ndarray, b: np.ndarray, rel: float = 1e-4) -> None:
     scale = np.abs(b).max(axis=1, keepdims=True)  # per row: rows carry different units
     assert np.all(np.abs(a - b) <= rel * scale), (a, b)
+
+
+def _textbook_step(par: VehicleParams, y: np.ndarray, omega0: np.ndarray, c, h: float, n: int):
+    """Reference RK4 in numpy, straight from the equations: Omega(t) at every stage time,
+    q_dot = 1/2 q (0, w), I w_dot = tau - ang w - w x I w.  Returns (y, Omega)."""
+    r = par.positions_from_cm()
+    k, b = np.asarray(par.k), np.asarray(par.b)
+    sign = np.array([spin_sign(s) for s in par.spins])
+    inertia = par.inertia_matrix()
+    target = par.omega_max * np.clip(np.asarray(c, float), 0.0, 1.0)
+
+    def omega(t: float) -> np.ndarray:
+        return target + (omega0 - target) * math.exp(-t / par.motor_tau)
+
+    def deriv(t: float, y: np.ndarray) -> np.ndarray:
+        v, q, w = y[3:6], y[6:10], y[10:13]
+        o2 = omega(t) ** 2
+        f = float(k @ o2)
+        tau = np.array([k * r[:, 1] @ o2, -k * r[:, 0] @ o2, sign * b @ o2])
+        acc = np.array(rotate(q, (0.0, 0.0, f))) / par.mass - [0.0, 0.0, G]
+        acc -= par.linear_drag / par.mass * v
+        qw, qx, qy, qz = q
+        wx, wy, wz = w
+        q_dot = 0.5 * np.array(
+            [
+                -qx * wx - qy * wy - qz * wz,
+                qw * wx + qy * wz - qz * wy,
+                qw * wy - qx * wz + qz * wx,
+                qw * wz + qx * wy - qy * wx,
+            ]
+        )
+        w_dot = np.linalg.solve(inertia, tau - par.angular_drag * w - np.cross(w, inertia @ w))
+        return np.concatenate([v, acc, q_dot, w_dot])
+
+    for i in range(n):
+        t = i * h
+        k1 = deriv(t, y)
+        k2 = deriv(t + h / 2, y + h / 2 * k1)
+        k3 = deriv(t + h / 2, y + h / 2 * k2)
+        k4 = deriv(t + h, y + h * k3)
+        y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        y[6:10] /= np.linalg.norm(y[6:10])
+    return y, omega(n * h)
+
+
+@pytest.mark.parametrize("name", ["paper", "hexa"])
+def test_rk4_step_matches_a_textbook_integration(name: str) -> None:
+    """Multirotor.step's folded forms (wrench polynomial in e = exp(-t/tau), the stage-end
+    wrench carried to the next substep, q_dot's 1/2 in the stage factors) are the same RK4."""
+    par = load_vehicle(name)
+    plant = Multirotor(par, rate_hz=1000.0)
+    plant.set_state(position=(0.0, 0.0, 1.0), euler=(0.1, -0.2, 0.3), rates=(0.5, -0.4, 0.3),
+                    motor_speeds=[0.5 * par.omega_max] * par.n_rotors)  # fmt: skip
+    y = np.array([*plant.position, *plant.velocity, *plant.quaternion, *plant.rates])
+    omega = np.array(plant.motor_speeds)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        c = rng.uniform(0.3, 0.8, par.n_rotors).tolist()
+        plant.step(c, 0.01)
+        y, omega = _textbook_step(par, y, omega, c, 0.001, 10)
+        got = np.array([*plant.position, *plant.velocity, *plant.quaternion, *plant.rates])
+        assert np.allclose(got, y, rtol=1e-12, atol=1e-12)
+        assert np.allclose(plant.motor_speeds, omega, rtol=1e-12)
+    assert np.linalg.norm(y[10:13] - [0.5, -0.4, 0.3]) > 0.1  # the rates did change
 
 
 def test_exact_matrix_is_the_plant_jacobian_paper(paper: VehicleParams) -> None:
