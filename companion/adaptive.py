@@ -160,10 +160,26 @@ class ControlOutput:
 try:  # numpy's own inverse kernel without np.linalg.inv's ~4 us of Python-level checks
     from numpy.linalg import _umath_linalg
 
-    def fast_inv(m: np.ndarray) -> np.ndarray:
-        """Inverse of a small square matrix; NaN (not an exception) where it is singular."""
+    try:  # numpy >= 2 keeps the floating-point error state in a context variable: install
+        # np.errstate(all="ignore")'s state directly (np.errstate rebuilds it per entry, ~1 us)
+        from numpy._core._ufunc_config import _extobj_contextvar as _fp_state
+
         with np.errstate(all="ignore"):
-            return _umath_linalg.inv(m, signature="d->d")
+            _FP_IGNORE = _fp_state.get()
+
+        def fast_inv(m: np.ndarray) -> np.ndarray:
+            """Inverse of a small square matrix; NaN (no exception, no warning) where singular."""
+            token = _fp_state.set(_FP_IGNORE)
+            try:
+                return _umath_linalg.inv(m, signature="d->d")
+            finally:
+                _fp_state.reset(token)
+
+    except ImportError:  # pragma: no cover - numpy 1.x
+
+        def fast_inv(m: np.ndarray) -> np.ndarray:
+            with np.errstate(all="ignore"):
+                return _umath_linalg.inv(m, signature="d->d")
 
 except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
 
@@ -374,12 +390,12 @@ class AdaptiveController:
         if v_prime < r.dead_zone:
             self.stats.skipped_dead_zone += 1
             return False
-        lam_dt = self._lam_dt
-        step = np.multiply.outer(np.array([lam_dt[i] * s[i] for i in range(4)]), u)
+        l0, l1, l2, l3 = self._lam_dt
+        candidate = np.multiply.outer((l0 * s[0], l1 * s[1], l2 * s[2], l3 * s[3]), u)
         if r.leakage is not Leakage.NONE and r.sigma > 0.0:
             gain = r.sigma if r.leakage is Leakage.SIGMA else r.sigma * math.sqrt(2.0 * v_prime)
-            step -= (gain * self.dt) * (self.a_hat - self.a0)
-        candidate = self.a_hat + step
+            candidate -= (gain * self.dt) * (self.a_hat - self.a0)
+        candidate += self.a_hat  # A_hat + dt A_hat_dot
         if r.projection:
             clipped = np.minimum(np.maximum(candidate, self._lo), self._hi)  # np.clip, faster
             if clipped.tobytes() != candidate.tobytes():  # bitwise; cheaper than (!=).any()

@@ -1,6 +1,7 @@
 """The adaptive law (eq. 6) and each robustness part, on the pure controller."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from companion.adaptive import (
     AdaptiveGains,
     Leakage,
     Robustness,
+    fast_inv,
     unit_free_condition_sq,
 )
 from companion.config import PAPER_ESTIMATE
@@ -159,6 +161,19 @@ def test_guard_refuses_non_finite_singular_and_ill_conditioned_estimates():
     assert 50.0 < ctl.condition(near) < 1e4
     assert ctl._checked_inverse(near) is not None  # guard off
     assert AdaptiveController(A0)._checked_inverse(near) is None
+
+
+def test_fast_inv_is_nan_without_a_warning_when_singular_and_restores_the_error_state():
+    before = np.geterr()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.isnan(fast_inv(np.zeros((4, 4)))).all()
+        assert np.isnan(fast_inv(np.ones((4, 4)))).all()
+    assert np.geterr() == before
+    m = A0 @ A0.T
+    assert np.allclose(fast_inv(m) @ m, np.eye(4))
+    with pytest.warns(RuntimeWarning):  # the caller's error state is back in force
+        np.array([1.0]) / 0.0
 
 
 def test_saturated_command_is_limited_and_update_uses_applied():
