@@ -141,6 +141,7 @@ class Multirotor:
             spin_sign(s) * float(b) for s, b in zip(params.spins, params.b, strict=True)
         )
         self._omega_max = float(params.omega_max)
+        self._centre_from_cm = tuple(-float(o) for o in params.cm_offset)
         tau = float(params.motor_tau)
         self._tau = tau
         self._e_half = math.exp(-0.5 * self.dt / tau) if tau > 0 else 0.0
@@ -318,8 +319,7 @@ class Multirotor:
 
     def frame_position(self) -> Vec3:
         """World position of the geometric centre (Pixhawk / mocap body origin), not the CM."""
-        ox, oy, oz = self.params.cm_offset
-        dx, dy, dz = rotate(self._q, (-ox, -oy, -oz))
+        dx, dy, dz = rotate(self._q, self._centre_from_cm)
         return (self._p[0] + dx, self._p[1] + dy, self._p[2] + dz)
 
     # ---------------------------------------------------------------------------------------

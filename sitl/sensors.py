@@ -95,13 +95,17 @@ class _Normal:
         self._buf: list[float] = []
         self._i = 0
 
-    def draw(self) -> float:
-        if self._i >= len(self._buf):
-            self._buf = self._rng.standard_normal(self._block).tolist()
-            self._i = 0
-        x = self._buf[self._i]
-        self._i += 1
-        return x
+    def take(self, k: int) -> list[float]:
+        """The next ``k`` draws (k <= block), in the order k single draws would give them."""
+        i = self._i
+        j = i + k
+        if j <= len(self._buf):
+            self._i = j
+            return self._buf[i:j]
+        head = self._buf[i:]  # the rest of this block, then the start of the next
+        self._buf = self._rng.standard_normal(self._block).tolist()
+        self._i = k - len(head)
+        return head + self._buf[: self._i]
 
 
 class _Schedule:
@@ -141,35 +145,33 @@ class Sensors:
         c = self.config
         self._att = _Schedule(c.attitude_rate, c.attitude_latency)
         self._pos = _Schedule(c.mocap_rate, c.mocap_latency)
+        # the config is frozen: its numbers once, as plain floats (sample runs 200 times a second)
+        self._att_params = (c.attitude_noise, c.gyro_noise, *c.gyro_bias, c.attitude_latency)
+        self._pos_params = (c.mocap_noise, c.mocap_latency)
 
     def sample(self, t: float, plant: Plant) -> None:
         """Record the truth at time t if a sensor is due (call at least at the sensor rates)."""
-        c = self.config
         if self._att.due(t):
-            n = self._att_noise.draw
-            sa, sg = c.attitude_noise, c.gyro_noise
-            bp, bq, br = c.gyro_bias
+            sa, sg, bp, bq, br, latency = self._att_params
+            n0, n1, n2, n3, n4, n5 = self._att_noise.take(6)
             phi, theta, psi = plant.euler()
             p, q, r = plant.rates
             sample = AttitudeSample(
                 t=t,
-                phi=wrap_pi(phi + sa * n()),
-                theta=theta + sa * n(),
-                psi=wrap_pi(psi + sa * n()),
-                p=p + bp + sg * n(),
-                q=q + bq + sg * n(),
-                r=r + br + sg * n(),
+                phi=wrap_pi(phi + sa * n0),
+                theta=theta + sa * n1,
+                psi=wrap_pi(psi + sa * n2),
+                p=p + bp + sg * n3,
+                q=q + bq + sg * n4,
+                r=r + br + sg * n5,
             )
-            self._att.pending.append((t + c.attitude_latency, sample))
+            self._att.pending.append((t + latency, sample))
         if self._pos.due(t):
-            n = self._pos_noise.draw
-            s = c.mocap_noise
+            s, latency = self._pos_params
+            n0, n1, n2 = self._pos_noise.take(3)
             x, y, z = plant.frame_position()
             self._pos.pending.append(
-                (
-                    t + c.mocap_latency,
-                    PositionSample(t=t, x=x + s * n(), y=y + s * n(), z=z + s * n()),
-                )
+                (t + latency, PositionSample(t=t, x=x + s * n0, y=y + s * n1, z=z + s * n2))
             )
 
     def attitude(self, t: float) -> AttitudeSample | None:

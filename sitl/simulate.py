@@ -140,9 +140,4 @@ def _apply(action: Action, t: float, core: FlightCore, plant: Multirotor, mocap_
 
 
 def _truth(plant: Multirotor) -> dict:
-    st = plant.state
-    phi, theta, psi = plant.euler()
-    return {
-        "true_position": list(st.position),
-        "true_euler": [phi, theta, psi],
-    }
+    return {"true_position": list(plant.position), "true_euler": list(plant.euler())}

@@ -11,7 +11,7 @@ import pytest
 from companion.errors import ConfigError
 from companion.measurements import AttitudeSample, PositionSample
 from sitl.dynamics import Multirotor
-from sitl.sensors import SensorConfig, Sensors
+from sitl.sensors import SensorConfig, Sensors, _Normal
 from sitl.vehicle import load_vehicle
 
 QUIET = SensorConfig(attitude_noise=0.0, gyro_noise=0.0, gyro_bias=(0.0, 0.0, 0.0), mocap_noise=0.0)
@@ -160,3 +160,12 @@ def test_bad_config_names_the_field() -> None:
     with pytest.raises(ConfigError) as e:
         SensorConfig(gyro_bias=(0.0, 0.0)).validate()  # type: ignore[arg-type]
     assert e.value.field == "sensors.gyro_bias"
+
+
+def test_noise_taken_in_slices_is_the_seeded_stream_in_order() -> None:
+    """_Normal.take across block boundaries gives exactly the generator's sequence."""
+    normal = _Normal(np.random.default_rng(3), block=7)
+    taken = [x for k in [6, 3, 6, 6, 3, 1, 7, 2] * 5 for x in normal.take(k)]
+    stream = np.random.default_rng(3)
+    expected = np.concatenate([stream.standard_normal(7) for _ in range(30)]).tolist()
+    assert taken == expected[: len(taken)]
