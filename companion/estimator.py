@@ -44,11 +44,12 @@ class PositionFilter:
             self.t = sample.t
             return True
         dt = sample.t - self.t
+        alpha, beta, pos, vel = self.alpha, self.beta, self.pos, self.vel
         for i in range(3):
-            predicted = self.pos[i] + self.vel[i] * dt
+            predicted = pos[i] + vel[i] * dt
             residual = z[i] - predicted
-            self.pos[i] = predicted + self.alpha * residual
-            self.vel[i] += self.beta * residual / dt
+            pos[i] = predicted + alpha * residual
+            vel[i] += beta * residual / dt
         self.t = sample.t
         return True
 
@@ -56,9 +57,11 @@ class PositionFilter:
         """Position and velocity extrapolated to time ``t`` (at most ``max_gap`` ahead)."""
         if self.t is None:
             return (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
-        dt = min(max(t - self.t, 0.0), self.max_gap)
-        p = tuple(self.pos[i] + self.vel[i] * dt for i in range(3))
-        return p, tuple(self.vel)  # type: ignore[return-value]
+        dt = t - self.t
+        dt = 0.0 if dt < 0.0 else dt  # min(max(dt, 0), max_gap) without two calls (NaN alike)
+        dt = self.max_gap if dt > self.max_gap else dt
+        (x, y, z), (vx, vy, vz) = self.pos, self.vel
+        return (x + vx * dt, y + vy * dt, z + vz * dt), (vx, vy, vz)
 
     def age(self, t: float) -> float:
         """Seconds since the newest accepted sample (infinite before the first)."""
@@ -74,8 +77,10 @@ class YawIntegrator:
 
     def update(self, sample: AttitudeSample) -> float:
         if self.t is not None and sample.t > self.t:
-            dt = min(sample.t - self.t, 0.1)
-            c_theta = max(math.cos(sample.theta), 0.1)
+            dt = sample.t - self.t
+            dt = 0.1 if dt > 0.1 else dt  # min(dt, 0.1), max(cos, 0.1) without the calls
+            c_theta = math.cos(sample.theta)
+            c_theta = 0.1 if c_theta < 0.1 else c_theta
             psi_dot = (sample.q * math.sin(sample.phi) + sample.r * math.cos(sample.phi)) / c_theta
             self.psi += psi_dot * dt
         self.t = sample.t

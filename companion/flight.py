@@ -290,10 +290,8 @@ class FlightCore:
         if traj is None:
             m, zref = self.config.mission, self._ref[2]
             zref.v_max = m.climb_rate if self.target[2] >= zref.p else m.descent_rate
-            return [
-                axis.step(target, self.dt)
-                for axis, target in zip(self._ref, self.target, strict=True)
-            ]
+            (rx, ry, _), (tx, ty, tz), dt = self._ref, self.target, self.dt
+            return [rx.step(tx, dt), ry.step(ty, dt), zref.step(tz, dt)]
         t0, origin = self._traj_start
         tau = min(t - t0, traj.duration)
         p, v, a = traj.sample(tau)

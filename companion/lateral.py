@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from companion.constants import G
 from companion.errors import ConfigError
@@ -57,9 +58,12 @@ def check_gain_separation(
             )
 
 
-@dataclass(frozen=True)
-class LateralTarget:
-    """Position set-point with its feed-forward velocity and acceleration (world, m)."""
+class LateralTarget(NamedTuple):
+    """Position set-point with its feed-forward velocity and acceleration (world, m).
+
+    Immutable; a named tuple because one is built every control cycle (a frozen dataclass's
+    constructor costs ~1 us, this one a tenth of that).
+    """
 
     x: float = 0.0
     y: float = 0.0

@@ -26,11 +26,13 @@ class ReferenceAxis:
         self.p, self.v, self.a = p, 0.0, 0.0
 
     def step(self, target: float, dt: float) -> tuple[float, float, float]:
-        w = self.omega
+        w, a_max, v_max = self.omega, self.a_max, self.v_max
         a = w * w * (target - self.p) - 2.0 * w * self.v
-        a = max(-self.a_max, min(self.a_max, a))
+        a = a if a < a_max else a_max  # max(-a_max, min(a_max, a)), without two calls
+        a = a if a > -a_max else -a_max
         v = self.v + a * dt
-        v = max(-self.v_max, min(self.v_max, v))
+        v = v if v < v_max else v_max
+        v = v if v > -v_max else -v_max
         a = (v - self.v) / dt
         self.p += 0.5 * (self.v + v) * dt
         self.v, self.a = v, a
