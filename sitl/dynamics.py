@@ -19,7 +19,8 @@ piecewise constant, ``Omega_i(t) = T_i + (Omega_i(0) - T_i) e^(-t/tau)`` is inte
 and the body wrench, being linear in Omega^2, is ``W0 + W1 e + W2 e^2`` in ``e = e^(-t/tau)``: it
 is formed once per :meth:`Multirotor.step` call and evaluated at every RK4 stage time, so the
 rotor count does not enter the inner loop.  The rigid body is integrated with fixed-step RK4 in
-plain Python floats (numpy's per-call overhead would dominate at 13 states).
+plain Python floats (numpy's per-call overhead would dominate at 13 states), its rotation as the
+body angular momentum L = I w (the same ODE; cheaper to evaluate, see ``_make_deriv``).
 
 Ground contact at z = 0 (the CM's height when resting on the landing gear): the vehicle starts
 there, level, motors stopped; while the upward thrust does not exceed the weight it stays put
@@ -336,19 +337,22 @@ class Multirotor:
         return f, tx, ty, tz
 
     def _make_deriv(self) -> Callable[..., tuple[float, ...]]:
-        """(v_dot, 2 q_dot, w_dot) for a body thrust f along z and body torque (tx, ty, tz).
+        """(v_dot, 2 q_dot, L_dot) for the angular momentum L = I w (body), a body thrust f
+        along z and body torque (tx, ty, tz): Euler's equation as L_dot = tau - ang w - w x L
+        with w = I^-1 L.
 
-        A closure over the vehicle constants (plain floats): attribute look-ups and numpy calls
-        would cost more than the arithmetic itself.  The quaternion part is returned doubled
-        (without q_dot = 1/2 q (0, w)'s factor 1/2, four multiplications a call): :meth:`step`
-        folds the 1/2 into its stage factors, which is exact (a power of two), so the result
-        is bit for bit that of the textbook form.
+        Integrating L instead of w is the same ODE under a constant linear change of variables,
+        which RK4 commutes with (equal up to rounding), and it saves the products I w and
+        I^-1 (...) of every evaluation but one (w = I^-1 L).  The quaternion part is returned
+        doubled (without q_dot = 1/2 q (0, w)'s factor 1/2): :meth:`step` folds the 1/2 into
+        its stage factors, which is exact (a power of two).  A closure over the vehicle
+        constants (plain floats): attribute look-ups and numpy calls would cost more than the
+        arithmetic itself.
         """
         two_inv_m = 2.0 * self._inv_m
         lin = self._lin
         ang = self._ang
         g = G
-        i00, i01, i02, i10, i11, i12, i20, i21, i22 = self._I
         j00, j01, j02, j10, j11, j12, j20, j21, j22 = self._Iinv
 
         def deriv(
@@ -359,21 +363,18 @@ class Multirotor:
             qx: float,
             qy: float,
             qz: float,
-            wx: float,
-            wy: float,
-            wz: float,
+            lx: float,
+            ly: float,
+            lz: float,
             f: float,
             tx: float,
             ty: float,
             tz: float,
         ) -> tuple[float, ...]:
             a = f * two_inv_m
-            lx = i00 * wx + i01 * wy + i02 * wz
-            ly = i10 * wx + i11 * wy + i12 * wz
-            lz = i20 * wx + i21 * wy + i22 * wz
-            rx = tx - ang * wx - (wy * lz - wz * ly)
-            ry = ty - ang * wy - (wz * lx - wx * lz)
-            rz = tz - ang * wz - (wx * ly - wy * lx)
+            wx = j00 * lx + j01 * ly + j02 * lz
+            wy = j10 * lx + j11 * ly + j12 * lz
+            wz = j20 * lx + j21 * ly + j22 * lz
             return (
                 a * (qx * qz + qw * qy) - lin * vx,
                 a * (qy * qz - qw * qx) - lin * vy,
@@ -382,12 +383,31 @@ class Multirotor:
                 qw * wx + qy * wz - qz * wy,
                 qw * wy - qx * wz + qz * wx,
                 qw * wz + qx * wy - qy * wx,
-                j00 * rx + j01 * ry + j02 * rz,
-                j10 * rx + j11 * ry + j12 * rz,
-                j20 * rx + j21 * ry + j22 * rz,
+                tx - ang * wx - (wy * lz - wz * ly),
+                ty - ang * wy - (wz * lx - wx * lz),
+                tz - ang * wz - (wx * ly - wy * lx),
             )
 
         return deriv
+
+    def _momentum(self, w: Sequence[float]) -> Vec3:
+        """L = I w."""
+        i00, i01, i02, i10, i11, i12, i20, i21, i22 = self._I
+        wx, wy, wz = w
+        return (
+            i00 * wx + i01 * wy + i02 * wz,
+            i10 * wx + i11 * wy + i12 * wz,
+            i20 * wx + i21 * wy + i22 * wz,
+        )
+
+    def _rates(self, lx: float, ly: float, lz: float) -> list[float]:
+        """w = I^-1 L."""
+        j00, j01, j02, j10, j11, j12, j20, j21, j22 = self._Iinv
+        return [
+            j00 * lx + j01 * ly + j02 * lz,
+            j10 * lx + j11 * ly + j12 * lz,
+            j20 * lx + j21 * ly + j22 * lz,
+        ]
 
     def accelerations(self, motor_speeds: Sequence[float] | None = None) -> tuple[float, ...]:
         """[z_dd + g, wx_dot, wy_dot, wz_dot] at the current state for the given rotor speeds.
@@ -398,10 +418,10 @@ class Multirotor:
         om = self._omega if motor_speeds is None else [float(o) for o in motor_speeds]
         if len(om) != self.n_rotors:
             raise ValueError(f"need {self.n_rotors} motor speeds, got {len(om)}")
-        v, q, w = self._v, self._q, self._w
-        d = self._deriv(v[0], v[1], v[2], q[0], q[1], q[2], q[3], w[0], w[1], w[2],
+        v, q = self._v, self._q
+        d = self._deriv(v[0], v[1], v[2], q[0], q[1], q[2], q[3], *self._momentum(self._w),
                         *self._wrench(om))  # fmt: skip
-        return (d[2] + G, d[7], d[8], d[9])
+        return (d[2] + G, *self._rates(d[7], d[8], d[9]))  # w_dot = I^-1 L_dot
 
     def step(self, c: Sequence[float], duration: float) -> None:
         """Hold the motor commands ``c`` (each clipped to [0, 1]) for ``duration`` seconds.
@@ -436,11 +456,10 @@ class Multirotor:
         eh, ef = self._e_half, self._e_full
         e = 1.0
 
-        p, v, q, w = self._p, self._v, self._q, self._w
-        px, py, pz = p
-        vx, vy, vz = v
-        qw, qx, qy, qz = q
-        wx, wy, wz = w
+        px, py, pz = self._p
+        vx, vy, vz = self._v
+        qw, qx, qy, qz = self._q
+        lx, ly, lz = self._momentum(self._w)  # integrated as L = I w (see _make_deriv)
         h = self.dt
         h2 = 0.5 * h
         h6 = h / 6.0
@@ -476,7 +495,7 @@ class Multirotor:
 
             # RK4; the stage derivatives are unpacked (cheaper than indexing tuples)
             a1x, a1y, a1z, d1w, d1x, d1y, d1z, b1x, b1y, b1z = deriv(
-                vx, vy, vz, qw, qx, qy, qz, wx, wy, wz, fa, txa, tya, tza
+                vx, vy, vz, qw, qx, qy, qz, lx, ly, lz, fa, txa, tya, tza
             )
             v2x = vx + h2 * a1x
             v2y = vy + h2 * a1y
@@ -484,7 +503,7 @@ class Multirotor:
             a2x, a2y, a2z, d2w, d2x, d2y, d2z, b2x, b2y, b2z = deriv(
                 v2x, v2y, v2z,
                 qw + h4 * d1w, qx + h4 * d1x, qy + h4 * d1y, qz + h4 * d1z,
-                wx + h2 * b1x, wy + h2 * b1y, wz + h2 * b1z,
+                lx + h2 * b1x, ly + h2 * b1y, lz + h2 * b1z,
                 fb, txb, tyb, tzb,
             )  # fmt: skip
             v3x = vx + h2 * a2x
@@ -493,7 +512,7 @@ class Multirotor:
             a3x, a3y, a3z, d3w, d3x, d3y, d3z, b3x, b3y, b3z = deriv(
                 v3x, v3y, v3z,
                 qw + h4 * d2w, qx + h4 * d2x, qy + h4 * d2y, qz + h4 * d2z,
-                wx + h2 * b2x, wy + h2 * b2y, wz + h2 * b2z,
+                lx + h2 * b2x, ly + h2 * b2y, lz + h2 * b2z,
                 fb, txb, tyb, tzb,
             )  # fmt: skip
             v4x = vx + h * a3x
@@ -502,7 +521,7 @@ class Multirotor:
             a4x, a4y, a4z, d4w, d4x, d4y, d4z, b4x, b4y, b4z = deriv(
                 v4x, v4y, v4z,
                 qw + h2 * d3w, qx + h2 * d3x, qy + h2 * d3y, qz + h2 * d3z,
-                wx + h * b3x, wy + h * b3y, wz + h * b3z,
+                lx + h * b3x, ly + h * b3y, lz + h * b3z,
                 fc, txc, tyc, tzc,
             )  # fmt: skip
             px += h6 * (vx + 2.0 * (v2x + v3x) + v4x)
@@ -515,9 +534,9 @@ class Multirotor:
             qx += h12 * (d1x + 2.0 * (d2x + d3x) + d4x)
             qy += h12 * (d1y + 2.0 * (d2y + d3y) + d4y)
             qz += h12 * (d1z + 2.0 * (d2z + d3z) + d4z)
-            wx += h6 * (b1x + 2.0 * (b2x + b3x) + b4x)
-            wy += h6 * (b1y + 2.0 * (b2y + b3y) + b4y)
-            wz += h6 * (b1z + 2.0 * (b2z + b3z) + b4z)
+            lx += h6 * (b1x + 2.0 * (b2x + b3x) + b4x)
+            ly += h6 * (b1y + 2.0 * (b2y + b3y) + b4y)
+            lz += h6 * (b1z + 2.0 * (b2z + b3z) + b4z)
             inv = 1.0 / math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
             qw *= inv
             qx *= inv
@@ -538,14 +557,14 @@ class Multirotor:
                 psi = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
                 qw, qx, qy, qz = math.cos(0.5 * psi), 0.0, 0.0, math.sin(0.5 * psi)
                 pz = 0.0
-                vx = vy = vz = wx = wy = wz = 0.0
+                vx = vy = vz = lx = ly = lz = 0.0
                 on_ground = True
 
         self._steps += steps
         self._p = [px, py, pz]
         self._v = [vx, vy, vz]
         self._q = [qw, qx, qy, qz]
-        self._w = [wx, wy, wz]
+        self._w = self._rates(lx, ly, lz)
         self._omega = [t + di * e for t, di in zip(target, d, strict=True)]
         self.on_ground = on_ground
 
