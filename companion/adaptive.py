@@ -87,7 +87,13 @@ class AdaptiveGains:
 
 @dataclass(frozen=True)
 class Robustness:
-    """The parts beyond the paper, each switchable. Defaults are the flight-tested ones."""
+    """The parts beyond the paper, each switchable. Defaults are the flight-tested ones.
+
+    ``max_condition`` bounds the guard's measure, the Frobenius condition ||X||_F ||X^+||_F of
+    A_hat in the unit-free input space (X = R^-1 A_hat, :func:`unit_free_condition_sq`): 4 at
+    A_hat_0 and between cond_2 and 4 cond_2 of A_hat_0^+ A_hat, so 50 always refuses
+    cond_2 > 50 and never refuses cond_2 <= 12.5 (about 1.3-1.5 for a true A, DESIGN.md).
+    """
 
     c_min: float = 0.0
     c_max: float = 1.0
