@@ -141,6 +141,7 @@ class Multirotor:
         self._kb = tuple(
             spin_sign(s) * float(b) for s, b in zip(params.spins, params.b, strict=True)
         )
+        self._mixing = tuple(zip(self._kf, self._kx, self._ky, self._kb, strict=True))
         self._omega_max = float(params.omega_max)
         self._centre_from_cm = tuple(-float(o) for o in params.cm_offset)
         tau = float(params.motor_tau)
@@ -451,8 +452,7 @@ class Multirotor:
 
         # Motor speeds: Omega_i(e) = T_i + D_i e with e = exp(-t/tau) from the call's start, so
         # the wrench is W0 + W1 e + W2 e^2 (linear in Omega^2).
-        d = [o - t for o, t in zip(self._omega, target, strict=True)]
-        f0, x0, y0, z0, f1, x1, y1, z1, f2, x2, y2, z2 = self._wrench_polynomial(target, d)
+        d, (f0, x0, y0, z0, f1, x1, y1, z1, f2, x2, y2, z2) = self._wrench_polynomial(target)
         eh, ef = self._e_half, self._e_full
         e = 1.0
 
@@ -568,16 +568,18 @@ class Multirotor:
         self._omega = [t + di * e for t, di in zip(target, d, strict=True)]
         self.on_ground = on_ground
 
-    def _wrench_polynomial(self, target: Sequence[float], d: Sequence[float]) -> tuple[float, ...]:
-        """(W0, W1, W2), 4 values each: the wrench of Omega_i = T_i + D_i e is W0 + W1 e + W2 e^2.
+    def _wrench_polynomial(self, target: list[float]) -> tuple[list[float], tuple[float, ...]]:
+        """D = Omega(0) - T and (W0, W1, W2), 4 values each: the wrench of Omega_i = T_i + D_i e
+        is W0 + W1 e + W2 e^2.
 
         W0 = M T^2, W1 = M (2 T D), W2 = M D^2 with M the rotor mixing (k_i, k_i r_iy, -k_i r_ix,
         spin_i b_i) -- one pass over the rotors.
         """
         f0 = x0 = y0 = z0 = f1 = x1 = y1 = z1 = f2 = x2 = y2 = z2 = 0.0
-        for t, di, kf, kx, ky, kb in zip(
-            target, d, self._kf, self._kx, self._ky, self._kb, strict=True
-        ):
+        d = []
+        for t, o, (kf, kx, ky, kb) in zip(target, self._omega, self._mixing, strict=True):
+            di = o - t
+            d.append(di)
             t2 = t * t
             td = 2.0 * t * di
             d2 = di * di
@@ -593,7 +595,7 @@ class Multirotor:
             x2 += kx * d2
             y2 += ky * d2
             z2 += kb * d2
-        return f0, x0, y0, z0, f1, x1, y1, z1, f2, x2, y2, z2
+        return d, (f0, x0, y0, z0, f1, x1, y1, z1, f2, x2, y2, z2)
 
 
 def _parallel_axis(d: np.ndarray) -> np.ndarray:
