@@ -16,6 +16,8 @@ The lockstep clock advances only through :meth:`observe`, which the service call
 
 from __future__ import annotations
 
+import ctypes
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,15 +40,35 @@ class Clock(Protocol):
     def wait_until(self, deadline: float, poll: Poll, max_block: float = 0.1) -> bool: ...
 
 
+PR_SET_TIMERSLACK = 29  # prctl(2): the calling thread's timer slack, in nanoseconds
+TIMER_SLACK_NS = 1
+
+
+def precise_timers(slack_ns: int = TIMER_SLACK_NS) -> bool:
+    """Ask Linux to fire this thread's timeouts (select, sleep) without the default 50 us of
+    slack; threads started afterwards inherit it.  No privilege is needed; False elsewhere.
+
+    Measured on a 2-core VM: select's overshoot past a 5 ms timeout drops from ~100 us (p50)
+    to ~55 us, and varies less; the rest is the wake-up itself."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(PR_SET_TIMERSLACK, slack_ns, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 @dataclass
 class RealtimeClock:
-    """Monotonic wall time since construction; precise waits (sleep in poll, then spin).
+    """Monotonic wall time since construction; waits block in ``poll`` up to the deadline.
 
     ``spin`` is how long before a deadline the clock stops blocking in ``poll`` and busy-polls
-    instead (select's wake-up slack is tens of microseconds; a short spin removes it).
+    instead.  Off by default: with :func:`precise_timers` a blocking wait overshoots by a nearly
+    constant ~55 us, which shifts every cycle alike (no period jitter), while a 0.2 ms spin cost
+    about one point of CPU at 50 Hz.
     """
 
-    spin: float = 0.0002
+    spin: float = 0.0
     lockstep: bool = field(default=False, init=False)
     _t0: float = field(default_factory=time.monotonic, init=False)
 

@@ -44,7 +44,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from companion.clock import Clock, make_clock
+from companion.clock import Clock, make_clock, precise_timers
 from companion.commands import Command, CommandError, apply_command, parse_command
 from companion.fault_injection import FaultInjector
 from companion.flight import FLYING, CycleOutput, Event, FlightCore, Mode
@@ -396,6 +396,8 @@ class Service:
         for what, p in (("tlog", self.paths.tlog), ("state log", self.paths.state_log)):
             if p is not None:
                 log.info("%s: %s", what, p)
+        if not self.clock.lockstep and not precise_timers():
+            log.debug("timer slack unchanged (not Linux): waits may overshoot by ~0.1 ms")
         self.link.open()
         try:
             while self.exit_code is None:
