@@ -3,7 +3,9 @@
 The exchange is docs/mavlink.md's: MAVLink 2, the companion is (1, 191), the autopilot (1, 1).
 :class:`AutopilotLink` wraps a pymavlink ``mavutil.mavlink_connection`` but reads and parses the
 bytes itself, so that a receive never blocks, every message of a datagram is seen, and bad input
-is counted instead of raised:
+is counted instead of raised.  Valid unsigned ATTITUDE frames are decoded straight from the bytes
+by :mod:`companion.mavlink_fast` (unless signing is on), everything else by pymavlink, which
+rejects and counts:
 
 * BAD_DATA (random bytes, CRC errors) -> ``counters.bad_data``; a frame of an id pymavlink
   cannot decode (``UNKNOWN_<id>``, which random bytes produce now and then) -> ``unknown_id``;
@@ -29,12 +31,14 @@ import contextlib
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from companion.clock import Clock
 from companion.frames import frd_to_flu, ned_euler_to_ctrl
 from companion.mavlink_env import mavlink, mavutil  # sets MAVLINK20 before pymavlink
+from companion.mavlink_fast import decode_frames, pack_frame
 from companion.measurements import AttitudeSample
 from companion.service_config import LinkConfig
 
@@ -230,6 +234,13 @@ class AutopilotLink:
 
     def _parse(self, data: bytes, out: list[AttitudeSample]) -> None:
         mav = self._conn.mav
+        if mav.buf_len() == 0 and mav.signing.secret_key is None:
+            msgs, start = decode_frames(data)  # the hot frames (companion.mavlink_fast)
+            for msg in msgs:
+                self._handle(msg, out)
+            if start == len(data):
+                return
+            data = data[start:]  # the rest as ever: pymavlink decodes, rejects and counts
         try:
             msgs = mav.parse_buffer(data) or []
         except Exception:  # a decoder bug must not take the loop down
@@ -366,19 +377,31 @@ class AutopilotLink:
 
     # -- send ----------------------------------------------------------------------------------
     def _send(self, msg: Any) -> None:
-        if self._conn is None:
-            return
+        """Send a pymavlink message (pymavlink packs it, and signs it if signing is on)."""
+        if self._conn is not None:
+            self._write_frame(msg.pack, self._conn.mav)
+
+    def _write_frame(self, pack: Callable[[Any], bytes], arg: Any) -> None:
+        """``pack(arg)`` -> one frame, written with this link's sequence number, counted and
+        logged; what pymavlink's ``MAVLink.send`` does, shared with the pre-packed actuator
+        frames of :meth:`send_actuators`.  A failure drops the port."""
+        conn = self._conn
+        mav = conn.mav
         try:
-            self._conn.mav.send(msg)
+            buf = pack(arg)
+            conn.write(buf)
         except Exception as exc:
             self._drop_port(str(exc))
             return
-        if getattr(self._conn, "portdead", False):  # pymavlink's serial write swallows errors
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+        if getattr(conn, "portdead", False):  # pymavlink's serial write swallows errors
             self._drop_port("serial write failed")
             return
         self.counters.sent += 1
         if self._tlog is not None:
-            self._tlog.write(msg.get_msgbuf())
+            self._tlog.write(buf)
 
     def command_long(self, command: int, *params: float, retries: int = 3) -> None:
         """Send a COMMAND_LONG; resent every ACK_TIMEOUT until acknowledged (``retries`` times)."""
@@ -440,14 +463,25 @@ class AutopilotLink:
         return self.acks.get(command)
 
     def send_actuators(self, t: float, c: tuple[float, ...] | list[float]) -> None:
-        """SET_ACTUATOR_CONTROL_TARGET, group 0, controls[i] = c_i (pass-through mixer)."""
-        if self._conn is None:
+        """SET_ACTUATOR_CONTROL_TARGET, group 0, controls[i] = c_i (pass-through mixer).
+
+        Packed by :func:`companion.mavlink_fast.pack_frame` (the same bytes as pymavlink's),
+        or by pymavlink when signing is on."""
+        conn = self._conn
+        if conn is None:
             return
         controls = [float(x) for x in c[:8]] + [0.0] * (8 - min(len(c), 8))
-        msg = self._conn.mav.set_actuator_control_target_encode(
-            max(0, int(t * 1e6)), 0, self.cfg.target_system, self.cfg.target_component, controls
-        )
-        self._send(msg)
+        usec, ts, tc = max(0, int(t * 1e6)), self.cfg.target_system, self.cfg.target_component
+        mav = conn.mav
+        if mav.signing.sign_outgoing:
+            self._send(mav.set_actuator_control_target_encode(usec, 0, ts, tc, controls))
+            return
+        values = (usec, *controls, 0, ts, tc)
+        self._write_frame(self._pack_actuators, values)
+
+    def _pack_actuators(self, values: tuple) -> bytes:
+        mav = self._conn.mav
+        return pack_frame(_ACTUATOR_TARGET, values, mav.seq, mav.srcSystem, mav.srcComponent)
 
     def drain_events(self) -> list[LinkEvent]:
         ev, self.events = self.events, []
@@ -462,6 +496,8 @@ def _describe(msg: Any) -> str:
     )
     return st.describe()
 
+
+_ACTUATOR_TARGET = mavlink.MAVLink_set_actuator_control_target_message
 
 _HANDLERS = {
     "HEARTBEAT": AutopilotLink._on_heartbeat,

@@ -25,6 +25,7 @@ from typing import Any
 
 from companion.frames import ned_to_ctrl
 from companion.mavlink_env import mavlink  # sets MAVLINK20 before pymavlink
+from companion.mavlink_fast import decode_frames
 from companion.measurements import PositionSample
 from companion.service_config import MocapConfig, _host_port
 
@@ -58,17 +59,23 @@ class MocapCounters:
 
 
 def _decode(data: bytes) -> list[Any] | None:
-    """The frames of one datagram, or None if it is not entirely valid MAVLink."""
+    """The frames of one datagram, or None if it is not entirely valid MAVLink.
+
+    Position frames are decoded by :func:`companion.mavlink_fast.decode_frames`; whatever it
+    does not take (anything else, or anything invalid) goes to a fresh pymavlink parser."""
+    fast, start = decode_frames(data)
+    if fast and start == len(data):
+        return fast
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     try:
-        msgs = parser.parse_buffer(data) or []
+        msgs = parser.parse_buffer(data[start:]) or []
     except Exception:
         return None
     bad = any(m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN_") for m in msgs)
     if not msgs or parser.buf_len() > 0 or bad:
         return None
-    return msgs
+    return fast + msgs
 
 
 def _ned_position(msg: Any) -> tuple[int, tuple[float, float, float]]:

@@ -1,0 +1,170 @@
+"""The hot MAVLink 2 frames without pymavlink's per-byte parser: decode and pack with ``struct``.
+
+At 50 Hz the service receives ~100 ATTITUDE frames and ~100 mocap frames a second and sends 50
+SET_ACTUATOR_CONTROL_TARGET; pymavlink parses byte by byte and builds a message object per
+frame.  This module handles exactly those frames with the checks pymavlink makes, and nothing
+else -- everything it does not accept goes to pymavlink unchanged:
+
+* :func:`decode_frames` walks a datagram frame by frame and decodes a frame only if it is a
+  complete, unsigned MAVLink 2 frame (``0xFD``, no incompatibility flag set) of one of
+  :data:`HOT_MESSAGES` whose CRC (with the message's CRC_EXTRA) is right.  It stops at the first
+  frame it does not take and returns that offset, so the caller hands the rest of the datagram to
+  pymavlink, whose parser then starts exactly where it would have been after the frames before
+  (each of them valid): garbage, CRC errors, truncation, signed frames and all other messages
+  are decoded, rejected and counted by pymavlink as before.
+* The payload is zero-padded to the full length (MAVLink 2 truncates trailing zeros) and
+  unpacked with pymavlink's own ``struct`` layout of the message; arrays become lists and the
+  fields carry pymavlink's names, so a :class:`FastMessage` reads like the pymavlink message
+  (``msg.roll``, ``msg.get_type()``, ``msg.get_srcSystem()``, ``msg.get_msgbuf()``).
+* :func:`pack_frame` builds an unsigned MAVLink 2 frame byte for byte as pymavlink's
+  ``MAVLink_message._pack`` does (trailing zeros stripped, CRC_EXTRA); a signing link must
+  use pymavlink, which signs.
+
+Signing: a frame with the signed flag is never decoded here (pymavlink checks the signature);
+a link with a secret key must not use the fast path at all, since pymavlink also passes
+*unsigned* frames through its ``allow_unsigned_callback`` (see :mod:`companion.signing`).
+"""
+
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from companion.mavlink_env import mavlink
+
+STX = mavlink.PROTOCOL_MARKER_V2
+HEADER_LEN = mavlink.HEADER_LEN_V2  # STX .. msgid
+CRC_LEN = 2
+_HEADER = struct.Struct("<BBBBBBBHB")  # stx len incompat compat seq sysid compid msgid(lo, hi)
+_CRC = struct.Struct("<H")
+
+#: The messages decoded here: the attitude stream and the two mocap position messages.
+HOT_MESSAGES = (
+    mavlink.MAVLINK_MSG_ID_ATTITUDE,
+    mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP,
+    mavlink.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE,
+)
+
+
+def crc16(data: bytes | bytearray | memoryview, crc_extra: int) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` followed by the CRC_EXTRA byte (pymavlink's x25crc)."""
+    crc = mavlink.x25crc(bytes(data))
+    crc.accumulate(bytes((crc_extra,)))
+    return crc.crc
+
+
+class FastMessage:
+    """A decoded frame with the reading interface of a pymavlink message (fields by name)."""
+
+    __slots__ = ("_layout", "_frame", "_sysid", "_compid", "_seq", "__dict__")
+
+    def __init__(self, layout: _Layout, frame: bytes, seq: int, sysid: int, compid: int,
+                 fields: dict[str, Any]) -> None:  # fmt: skip
+        self._layout = layout
+        self._frame = frame
+        self._seq = seq
+        self._sysid = sysid
+        self._compid = compid
+        self.__dict__.update(fields)
+
+    def get_type(self) -> str:
+        return self._layout.name
+
+    def get_msgId(self) -> int:
+        return self._layout.msgid
+
+    def get_srcSystem(self) -> int:
+        return self._sysid
+
+    def get_srcComponent(self) -> int:
+        return self._compid
+
+    def get_seq(self) -> int:
+        return self._seq
+
+    def get_msgbuf(self) -> bytes:
+        return self._frame
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mavpackettype": self._layout.name, **self.__dict__}
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """One message's wire layout, taken from pymavlink's generated class."""
+
+    msgid: int
+    name: str
+    crc_extra: int
+    size: int  # full payload length, extensions included
+    unpacker: struct.Struct
+    #: (field name, first index in the unpacked tuple, array length or 0 for a scalar), in
+    #: the order of the message definition
+    fields: tuple[tuple[str, int, int], ...]
+
+    @classmethod
+    def of(cls, msg_class: Any) -> _Layout:
+        lengths = msg_class.lengths  # per wire-ordered field: 1 or the array length
+        starts = [sum(lengths[:i]) for i in range(len(lengths))]
+        fields = []
+        for name, order in zip(msg_class.fieldnames, msg_class.orders, strict=True):
+            n = lengths[order]
+            fields.append((name, starts[order], n if n > 1 else 0))
+        return cls(
+            msg_class.id, msg_class.msgname, msg_class.crc_extra, msg_class.unpacker.size,
+            msg_class.unpacker, tuple(fields),
+        )  # fmt: skip
+
+    def unpack(self, payload: bytes) -> dict[str, Any]:
+        if len(payload) < self.size:
+            payload = payload + bytes(self.size - len(payload))
+        t = self.unpacker.unpack_from(payload)
+        return {name: list(t[i : i + n]) if n else t[i] for name, i, n in self.fields}
+
+
+LAYOUTS: dict[int, _Layout] = {i: _Layout.of(mavlink.mavlink_map[i]) for i in HOT_MESSAGES}
+assert not any(
+    isinstance(v, bytes)
+    for layout in LAYOUTS.values()
+    for v in layout.unpacker.unpack(bytes(layout.size))
+), "a hot message with a char[] field would need pymavlink's string handling"
+
+
+def decode_frames(data: bytes, start: int = 0) -> tuple[list[FastMessage], int]:
+    """The hot frames at the start of ``data`` (from ``start``), and where pymavlink must go on.
+
+    Returns ``(messages, offset)``: every frame before ``offset`` was a valid unsigned MAVLink 2
+    frame of :data:`HOT_MESSAGES`; ``offset == len(data)`` when the datagram held nothing else.
+    """
+    out: list[FastMessage] = []
+    n = len(data)
+    i = start
+    while i + HEADER_LEN <= n and data[i] == STX:
+        _, plen, incompat, _, seq, sysid, compid, lo, hi = _HEADER.unpack_from(data, i)
+        layout = LAYOUTS.get(lo | hi << 16)
+        end = i + HEADER_LEN + plen + CRC_LEN
+        if layout is None or incompat or end > n or plen > layout.size:
+            break
+        body = data[i + 1 : end - CRC_LEN]
+        if _CRC.unpack_from(data, end - CRC_LEN)[0] != crc16(body, layout.crc_extra):
+            break
+        payload = body[HEADER_LEN - 1 :]
+        out.append(FastMessage(layout, data[i:end], seq, sysid, compid, layout.unpack(payload)))
+        i = end
+    return out, i
+
+
+def pack_frame(msg_class: Any, values: Sequence[Any], seq: int, sysid: int, compid: int) -> bytes:
+    """An unsigned MAVLink 2 frame of ``msg_class`` (a pymavlink message class) with the wire
+    values ``values`` (in ``msg_class.unpacker``'s order, arrays flattened), exactly as
+    pymavlink packs it."""
+    payload = msg_class.unpacker.pack(*values)
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    msgid = msg_class.id
+    head = _HEADER.pack(STX, plen, 0, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
+    frame = head + payload[:plen]
+    return frame + _CRC.pack(crc16(frame[1:], msg_class.crc_extra))

@@ -1,0 +1,222 @@
+"""The fast path for the hot MAVLink frames (companion.mavlink_fast) against pymavlink itself:
+equal decodes and packs on random messages, and the same rejections and counters in the link
+and the mocap receiver as with pymavlink alone."""
+
+from __future__ import annotations
+
+import os
+import random
+import struct
+from types import SimpleNamespace
+
+import pytest
+
+import companion.link as link_module
+import companion.mocap_receiver as mocap_module
+from companion.clock import RealtimeClock
+from companion.link import AutopilotLink
+from companion.mavlink_env import mavlink
+from companion.mavlink_fast import HOT_MESSAGES, decode_frames, pack_frame
+from companion.mocap_receiver import MocapReceiver
+from companion.service_config import LinkConfig, MocapConfig
+from companion.signing import apply_signing
+from tests.e2e_helpers import encoder, free_udp_port, pack
+
+KEY = bytes(range(1, 33))
+
+
+def f32(rng: random.Random) -> float:
+    """A random float32 value, zero now and then (MAVLink 2 truncates trailing zeros)."""
+    if rng.random() < 0.2:
+        return 0.0
+    return struct.unpack("<f", struct.pack("<f", rng.uniform(-1e3, 1e3)))[0]
+
+
+def random_hot(rng: random.Random, mav: mavlink.MAVLink):
+    kind = rng.choice(HOT_MESSAGES)
+    if kind == mavlink.MAVLINK_MSG_ID_ATTITUDE:
+        return mav.attitude_encode(rng.randrange(2**32), *(f32(rng) for _ in range(6)))
+    if kind == mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP:
+        cov = [f32(rng) for _ in range(21)] if rng.random() < 0.5 else [0.0] * 21
+        q = [f32(rng) for _ in range(4)]
+        return mav.att_pos_mocap_encode(rng.randrange(2**64), q, f32(rng), f32(rng), f32(rng), cov)
+    cov = [f32(rng) for _ in range(21)] if rng.random() < 0.5 else [0.0] * 21
+    return mav.vision_position_estimate_encode(
+        rng.randrange(2**64), *(f32(rng) for _ in range(6)), cov, rng.randrange(256)
+    )
+
+
+def pymavlink_decode(data: bytes) -> list:
+    parser = encoder(0, 0)
+    return parser.parse_buffer(data) or []
+
+
+def assert_same(fast, ref) -> None:
+    assert fast.get_type() == ref.get_type()
+    assert fast.get_msgId() == ref.get_msgId()
+    assert (fast.get_srcSystem(), fast.get_srcComponent()) == (
+        ref.get_srcSystem(),
+        ref.get_srcComponent(),
+    )
+    assert fast.get_seq() == ref.get_seq()
+    assert bytes(fast.get_msgbuf()) == bytes(ref.get_msgbuf())
+    for name in ref.fieldnames:
+        assert getattr(fast, name) == getattr(ref, name), name
+
+
+def test_decode_equals_pymavlink_on_random_valid_messages():
+    rng = random.Random(3)
+    for _ in range(600):
+        mav = encoder(rng.randrange(1, 256), rng.randrange(1, 256))
+        mav.seq = rng.randrange(256)
+        frames = [pack(mav, random_hot(rng, mav)) for _ in range(rng.randrange(1, 4))]
+        data = b"".join(frames)
+        fast, offset = decode_frames(data)
+        ref = pymavlink_decode(data)
+        assert offset == len(data) and len(fast) == len(ref) == len(frames)
+        for f, r in zip(fast, ref, strict=True):
+            assert_same(f, r)
+
+
+def test_decode_stops_where_pymavlink_must_go_on():
+    mav = encoder(1, 1)
+    att = pack(mav, mav.attitude_encode(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+    hb = pack(mav, mav.heartbeat_encode(2, 12, 0, 0, 3))
+    msgs, offset = decode_frames(att + hb + att)
+    assert len(msgs) == 1 and offset == len(att)  # HEARTBEAT is not a hot message
+    corrupt = bytearray(att)
+    corrupt[-1] ^= 0xFF
+    for bad in (bytes(corrupt), att[:-1], att[:9], b"\x00" + att, os.urandom(64)):
+        assert decode_frames(att + bad)[1] == len(att)
+    flagged = bytearray(att)
+    flagged[2] = 0x02  # an unknown incompatibility flag: pymavlink rejects it, so must we
+    assert decode_frames(bytes(flagged)) == ([], 0)
+
+
+def test_signed_frames_are_left_to_pymavlink():
+    mav = encoder(1, 1)
+    apply_signing(mav, KEY, 0)
+    signed = pack(mav, mav.attitude_encode(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+    assert signed[2] & mavlink.MAVLINK_IFLAG_SIGNED
+    assert decode_frames(signed) == ([], 0)
+
+
+def test_pack_equals_pymavlink_on_random_actuator_targets():
+    rng = random.Random(5)
+    cls = mavlink.MAVLink_set_actuator_control_target_message
+    for _ in range(300):
+        mav = encoder(rng.randrange(1, 256), rng.randrange(1, 256))
+        mav.seq = rng.randrange(256)
+        controls = [f32(rng) for _ in range(8)]
+        usec, group = rng.randrange(2**64), rng.choice((0, 0, 1))
+        ts, tc = rng.randrange(256), rng.choice((0, rng.randrange(256)))
+        values = (usec, *controls, group, ts, tc)
+        mine = pack_frame(cls, values, mav.seq, mav.srcSystem, mav.srcComponent)
+        ref = pack(mav, mav.set_actuator_control_target_encode(usec, group, ts, tc, controls))
+        assert mine == ref
+
+
+# -- the link and the mocap receiver: the same results and counters as pymavlink alone -----------
+def pymavlink_only(monkeypatch, module) -> None:
+    monkeypatch.setattr(module, "decode_frames", lambda data, start=0: ([], start))
+
+
+def offline_link(signing: bool = False) -> AutopilotLink:
+    """An AutopilotLink on a parser without a port: :meth:`_parse` is fed datagrams directly."""
+    link = AutopilotLink(LinkConfig(url="udpin:127.0.0.1:0"), RealtimeClock())
+    mav = encoder(1, 191)
+    if signing:
+        apply_signing(mav, KEY, 0, allow_unsigned=False)
+    link._conn = SimpleNamespace(mav=mav, write=lambda buf: None)  # (stream requests)
+    return link
+
+
+def mixed_datagrams(seed: int) -> list[bytes]:
+    """Valid, corrupt, truncated, foreign and signed frames, alone and bundled."""
+    rng = random.Random(seed)
+    ours, other_sys, other_comp = encoder(1, 1), encoder(42, 1), encoder(1, 99)
+    signer = encoder(1, 1)
+    apply_signing(signer, KEY, 0)
+    out = []
+    for i in range(400):
+        mav = rng.choice((ours, ours, ours, other_sys, other_comp, signer))
+        att = pack(mav, mav.attitude_encode(i + 1, *(f32(rng) for _ in range(6))))
+        hb = pack(mav, mav.heartbeat_encode(2, 12, 0, 0, 3))
+        corrupt = bytearray(att)
+        corrupt[rng.randrange(len(corrupt))] ^= 1 << rng.randrange(8)
+        cut = att[: rng.randrange(1, 40)]
+        junk = rng.randbytes(rng.randrange(1, 80))
+        choices = (att, att, att + att, hb + att, att + hb, bytes(corrupt), cut,
+                   att + bytes(corrupt), junk, b"\xfd" + att)  # fmt: skip
+        out.append(rng.choice(choices))
+    return out
+
+
+@pytest.mark.parametrize("signing", [False, True])
+def test_link_counts_and_samples_as_with_pymavlink_alone(monkeypatch, signing):
+    def run(link: AutopilotLink) -> tuple:
+        samples: list = []
+        for data in mixed_datagrams(11):
+            link._parse(data, samples)
+        values = [(s.phi, s.theta, s.psi, s.p, s.q, s.r) for s in samples]
+        return link.counters, values, link.status.heartbeats
+
+    fast = run(offline_link(signing))
+    pymavlink_only(monkeypatch, link_module)
+    slow = run(offline_link(signing))
+    assert fast == slow
+    c = fast[0]
+    assert c.received and c.bad_data and c.truncated and fast[1]  # every path was exercised
+    if not signing:  # (with signing on, only the signed frames are accepted)
+        assert c.other_system and c.other_component
+
+
+def test_mocap_counts_and_positions_as_with_pymavlink_alone(monkeypatch):
+    mav, other = encoder(255, 197), encoder(1, 1)
+    rng = random.Random(2)
+    datagrams = []
+    for i in range(300):
+        usec = 1000 * (i + 1) + rng.choice((0, 0, 0, -5000))  # some out of order
+        pos = [f32(rng) for _ in range(3)]
+        m = rng.choice(
+            (
+                mav.att_pos_mocap_encode(usec, [1.0, 0.0, 0.0, 0.0], *pos),
+                mav.vision_position_estimate_encode(usec, *pos, 0.0, 0.0, 0.0),
+                other.heartbeat_encode(2, 12, 0, 0, 3),
+            )
+        )
+        data = pack(mav, m)
+        corrupt = bytearray(data)
+        corrupt[rng.randrange(len(corrupt))] ^= 0x10
+        datagrams.append(rng.choice((data, data, data + data, bytes(corrupt), data[:-3])))
+
+    def run() -> tuple:
+        rx = MocapReceiver(MocapConfig(listen=f"127.0.0.1:{free_udp_port()}", max_position=500))
+        try:
+            got = [rx.accept(d, "127.0.0.1", 0.01 * i) for i, d in enumerate(datagrams)]
+        finally:
+            rx.close()
+        return rx.counters, got
+
+    fast = run()
+    pymavlink_only(monkeypatch, mocap_module)
+    assert fast == run()
+    c = fast[0]
+    assert c.accepted and c.undecodable and c.wrong_type and c.out_of_order and c.absurd
+
+
+def test_actuator_frames_and_sequence_numbers_as_pymavlink_sends_them(tmp_path):
+    link = AutopilotLink(LinkConfig(url="udpin:127.0.0.1:0"), RealtimeClock())
+    mav = encoder(1, 191)
+    sent: list[bytes] = []
+    link._conn = SimpleNamespace(mav=mav, write=sent.append)
+    ref = encoder(1, 191)
+    for i in range(5):
+        c = (0.1 * i, 0.5, 1.0, 0.0)
+        link.send_actuators(0.02 * i, c)
+        expected = ref.set_actuator_control_target_encode(
+            int(0.02 * i * 1e6), 0, 1, 1, [*c, 0.0, 0.0, 0.0, 0.0]
+        )
+        assert sent[-1] == pack(ref, expected)
+        ref.seq = (ref.seq + 1) % 256
+    assert mav.seq == 5 and link.counters.sent == 5
