@@ -68,11 +68,7 @@ MODE_REPEAT_S = 1.0
 TIMING_WINDOW = 500  # cycles in the period / compute statistics
 MAX_PENDING_COMMANDS = 16
 CONNECT_RETRY = {"period_init_ms": 200, "period_max_ms": 2000, "period_increase_factor": 1.5}
-EARLY = 0.0002  # s before the expected cycle time at which the publisher thread wakes
-FAST_POLL = 0.0001  # s between polls around the expected cycle time ...
-FAST_WINDOW = 0.003  # s ... for this long,
-POLL = 0.001  # s then between polls while the loop is late
-IDLE_POLL = 0.01  # s between polls when no cycle came for a second (commands still flow)
+IDLE_WAKE = 0.5  # s: the publisher thread also wakes this often with nothing queued
 
 ReplyFn = Callable[..., None]  # reply(ok, message) or reply({"ok": .., "message": ..})
 
@@ -409,6 +405,8 @@ class ZenohTelemetry:
         self._queue: deque = deque(maxlen=cfg.queue_size)
         self._period = 1.0 / rate_hz
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._wake = threading.Lock()  # a binary semaphore: released = something was queued
+        self._wake.acquire()
         self._status_every = max(1, round(rate_hz / cfg.status_rate_hz))
         self._cycle_n = 0
         self._last_cost = 0.0
@@ -442,14 +440,21 @@ class ZenohTelemetry:
 
     # -- on the control loop (must stay cheap) --------------------------------------------------
     def _put(self, item: tuple) -> None:
-        """Append for the publisher thread; a full queue drops (and counts) its oldest item.
+        """Append for the publisher thread and wake it; a full queue drops (and counts) its
+        oldest item.
 
-        No lock, no syscall: waking a thread costs ~15 us on a cold cache, so the publisher
-        thread polls instead (phase-locked to the loop, see :meth:`_Worker.run`)."""
+        The wake is a release of :attr:`_wake` (a futex wake when the thread sleeps; nothing
+        when it is awake already).  It replaced a publisher thread that polled around the
+        expected cycle time: several wake-ups per cycle cost more CPU than one release."""
         q = self._queue
         if len(q) >= self.cfg.queue_size:
             self.stats.queue_drops += 1
         q.append(item)
+        self._signal()
+
+    def _signal(self) -> None:
+        with contextlib.suppress(RuntimeError):  # released already: not woken up since
+            self._wake.release()
 
     def publish_cycle(
         self, out: CycleOutput, core: FlightCore, compute_s: float | None = None
@@ -475,12 +480,13 @@ class ZenohTelemetry:
     def poll_commands(self) -> list[tuple[Command, ReplyFn]]:
         """Commands received since the last call, each with its reply callback (non-blocking)."""
         got = []
-        while True:
+        while not self._commands.empty():  # (no exception raised on the common, empty path)
             try:
                 cmd, query = self._commands.get_nowait()
             except queue.Empty:
-                return got
+                break
             got.append((cmd, self._reply_fn(cmd, query)))
+        return got
 
     def _reply_fn(self, cmd: Command, query: Any) -> ReplyFn:
         """The reply callback: ``reply(ok, message)`` or ``reply({"ok": .., "message": .., ...})``
@@ -537,6 +543,7 @@ class ZenohTelemetry:
             return
         self._closed = True
         self._queue.append(("stop",))
+        self._signal()
         self._thread.join(timeout=2.0)
         while True:
             try:
@@ -568,9 +575,8 @@ class _Worker:
         self.link: dict[str, Any] = {}
 
     def run(self) -> None:
-        """Drain the queue; when empty, sleep until just after the next expected cycle (the
-        loop's period and phase are known from the stamps), then poll, backing off when idle."""
-        q = self.tm._queue
+        """Drain the queue, then sleep until :meth:`ZenohTelemetry._put` wakes the thread."""
+        q, wake = self.tm._queue, self.tm._wake
         while True:
             while q:
                 item = q.popleft()
@@ -580,18 +586,7 @@ class _Worker:
                     self.handle(item)
                 except Exception as exc:  # a bug here must not stop telemetry for good
                     log.exception("telemetry worker: %s", exc)
-            time.sleep(self.idle_wait(time.perf_counter()))
-
-    def idle_wait(self, now: float) -> float:
-        """How long to sleep with an empty queue: until ``EARLY`` before the next expected
-        cycle, then short polls for a few periods' worth of lateness, then backing off."""
-        last = self.timing.last
-        if last is None or now - last > 1.0:
-            return IDLE_POLL
-        due = last + self.tm._period - EARLY
-        if due > now:
-            return due - now
-        return FAST_POLL if now - due < FAST_WINDOW else POLL
+            wake.acquire(timeout=IDLE_WAKE)
 
     def put(self, topic: str, msg: dict) -> None:
         try:
