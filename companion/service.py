@@ -292,6 +292,7 @@ class Service:
         self._next_counter_log = 0.0
         self._last_rejected: dict[str, int] = {}
         self._stop_event = threading.Event()
+        self._commands_ready = False  # select saw the local command socket readable
 
     # -- setup / teardown ------------------------------------------------------------------
     def _make_link(self) -> AutopilotLink:
@@ -436,6 +437,8 @@ class Service:
                 self.core.on_attitude(sample)
         if self.mocap in ready:
             self._drain_mocap()
+        if self.commands is not None and self.commands in ready:
+            self._commands_ready = True  # read between cycles (housekeeping)
 
     def _drain_mocap(self) -> None:
         for sample in self.mocap.poll(self.clock.now()):
@@ -536,7 +539,10 @@ class Service:
 
     # -- commands --------------------------------------------------------------------------
     def _handle_commands(self, t: float) -> None:
-        pending = self.commands.poll() if self.commands else []
+        pending = []
+        if self.commands is not None and self._commands_ready:
+            self._commands_ready = False
+            pending = self.commands.poll()
         pending += self.telemetry.poll_commands()
         for cmd, reply in pending:
             self.stats.commands += 1
