@@ -154,9 +154,11 @@ def mixed_datagrams(seed: int) -> list[bytes]:
 
 @pytest.mark.parametrize("signing", [False, True])
 def test_link_counts_and_samples_as_with_pymavlink_alone(monkeypatch, signing):
+    datagrams = mixed_datagrams(11)  # once: signed frames carry a wall-clock timestamp
+
     def run(link: AutopilotLink) -> tuple:
         samples: list = []
-        for data in mixed_datagrams(11):
+        for data in datagrams:
             link._parse(data, samples)
         values = [(s.phi, s.theta, s.psi, s.p, s.q, s.r) for s in samples]
         return link.counters, values, link.status.heartbeats
