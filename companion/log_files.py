@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, TextIO
 
-from companion.state_log import SCHEMA, VERSION, json_line
+from companion.state_log import SCHEMA, VERSION, json_bytes
 
 MB = 1_000_000
 LOG_SUFFIXES = (".tlog", ".jsonl")
@@ -308,7 +308,7 @@ class RotatingStateLog:
 
 
 def _json_line(obj: dict) -> bytes:
-    return json_line(obj).encode()
+    return json_bytes(obj) + b"\n"
 
 
 # -- console / journald --------------------------------------------------------------------

@@ -16,7 +16,7 @@ What is published (docs/telemetry.md has the full, versioned schema) under
 
 Encoding: UTF-8 JSON objects, one per sample, each with ``"v"`` (schema version) and
 ``"vehicle"``.  JSON because every language reads it without a schema compiler, a recording is
-plain JSON Lines, and encoding costs ~12 us per message on the publisher thread (measured by
+plain JSON Lines, and encoding (orjson) costs a few us per message on the publisher thread (see
 :mod:`companion.bench_telemetry`), which never runs on the control loop.
 
 The control loop never waits on the network.  :meth:`ZenohTelemetry.publish_cycle` only puts a
@@ -56,7 +56,7 @@ import numpy as np
 from companion.commands import Command, CommandError, parse_command
 from companion.flight import CycleOutput, Event, FlightCore, Mode
 from companion.service_config import TelemetryConfig
-from companion.state_log import cycle_record
+from companion.state_log import cycle_record, json_bytes
 
 log = logging.getLogger("companion.telemetry")
 
@@ -90,22 +90,9 @@ def split_key(key: str) -> tuple[str, str, str] | None:
     return parts[0], parts[1], parts[2]
 
 
-def _clean(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    return x
-
-
 def encode(msg: dict) -> bytes:
     """Compact JSON; non-finite floats become null (JSON has no NaN)."""
-    try:
-        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
-    except ValueError:
-        return json.dumps(_clean(msg), separators=(",", ":")).encode()
+    return json_bytes(msg)
 
 
 def decode(payload: bytes | bytearray | memoryview | str) -> dict:
@@ -141,25 +128,27 @@ def command_message(vid: str, seq: int, out: CycleOutput) -> dict:
     }
 
 
-def relative_deviation(a_hat: np.ndarray, a0: np.ndarray) -> float:
-    """||A_hat - A_hat_0||_F / ||A_hat_0||_F."""
-    return float(np.linalg.norm(a_hat - a0) / max(np.linalg.norm(a0), 1e-12))
+def relative_deviation(a_hat: Sequence[float], a0: Sequence[float]) -> float:
+    """||A_hat - A_hat_0||_F / ||A_hat_0||_F of the flattened matrices (math.dist / hypot: no
+    numpy calls on the publisher thread for 16 or 24 numbers)."""
+    return math.dist(a_hat, a0) / max(math.hypot(*a0), 1e-12)
 
 
 def a_hat_message(
     vid: str, seq: int, t: float, a_hat: np.ndarray, a0: np.ndarray, with_a0: bool
 ) -> dict:
+    flat, flat0 = a_hat.ravel().tolist(), a0.ravel().tolist()
     msg = {
         "v": SCHEMA_VERSION,
         "vehicle": vid,
         "seq": seq,
         "t": t,
         "shape": list(a_hat.shape),
-        "a_hat": a_hat.ravel().tolist(),
-        "rel_dev": relative_deviation(a_hat, a0),
+        "a_hat": flat,
+        "rel_dev": relative_deviation(flat, flat0),
     }
     if with_a0:
-        msg["a_hat_0"] = a0.ravel().tolist()
+        msg["a_hat_0"] = flat0
     return msg
 
 
@@ -569,7 +558,7 @@ class _Worker:
         self.timing = _Timing()
         self.last_mode: tuple | None = None
         self.last_mode_t = -math.inf
-        self.last_a0: np.ndarray | None = None
+        self.last_a0: list[float] | None = None
         self.last_a0_t = -math.inf
         self.event_seq = 0
         self.link: dict[str, Any] = {}
@@ -637,13 +626,10 @@ class _Worker:
             self.link["autopilot_mode"] = ev.detail
 
     def a_hat(self, n: int, t: float, a_hat: np.ndarray, a0: np.ndarray) -> dict:
-        with_a0 = (
-            self.last_a0 is None
-            or not np.array_equal(a0, self.last_a0)
-            or t - self.last_a0_t >= A0_REPEAT_S
-        )
+        flat0 = a0.ravel().tolist()  # compared as a list: cheaper than np.array_equal
+        with_a0 = flat0 != self.last_a0 or t - self.last_a0_t >= A0_REPEAT_S
         if with_a0:
-            self.last_a0, self.last_a0_t = a0.copy(), t
+            self.last_a0, self.last_a0_t = flat0, t
         return a_hat_message(self.vid, n, t, a_hat, a0, with_a0)
 
     def mode_message(self, t: float, mode: tuple) -> dict:
