@@ -1,9 +1,9 @@
 """The hot MAVLink 2 frames without pymavlink's per-byte parser: decode and pack with ``struct``.
 
 At 50 Hz the service receives ~100 ATTITUDE frames and ~100 mocap frames a second and sends 50
-SET_ACTUATOR_CONTROL_TARGET; pymavlink parses byte by byte and builds a message object per
-frame.  This module handles exactly those frames with the checks pymavlink makes, and nothing
-else -- everything it does not accept goes to pymavlink unchanged:
+SET_ACTUATOR_CONTROL_TARGET (which ``sitl serve`` receives); pymavlink parses byte by byte and
+builds a message object per frame.  This module handles exactly those frames with the checks
+pymavlink makes, and nothing else -- everything it does not accept goes to pymavlink unchanged:
 
 * :func:`decode_frames` walks a datagram frame by frame and decodes a frame only if it is a
   complete, unsigned MAVLink 2 frame (``0xFD``, no incompatibility flag set) of one of
@@ -40,11 +40,13 @@ CRC_LEN = 2
 _HEADER = struct.Struct("<BBBBBBBHB")  # stx len incompat compat seq sysid compid msgid(lo, hi)
 _CRC = struct.Struct("<H")
 
-#: The messages decoded here: the attitude stream and the two mocap position messages.
+#: The messages decoded here: the attitude stream and the two mocap position messages (the
+#: companion's input), and SET_ACTUATOR_CONTROL_TARGET (``sitl serve``'s).
 HOT_MESSAGES = (
     mavlink.MAVLINK_MSG_ID_ATTITUDE,
     mavlink.MAVLINK_MSG_ID_ATT_POS_MOCAP,
     mavlink.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE,
+    mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET,
 )
 
 

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from companion.mavlink_env import mavlink as ml
+from companion.mavlink_fast import decode_frames
 from sitl.autopilot import (
     ALL_LINKS,
     MOCAP,
@@ -56,6 +57,9 @@ from sitl.vehicle import load_vehicle
 
 TICK = 0.002
 """s: the realtime loop's wake-up period (physics is integrated up to the wall clock then)."""
+MAX_BUNDLE = 1400
+"""bytes: frames sent together are bundled into writes (UDP datagrams) of at most this size
+(one frame may be longer; 1400 stays under an Ethernet MTU for the ground-station link)."""
 
 Address = tuple[str, int]
 
@@ -118,6 +122,7 @@ class _Link:
         self.mav = ml.MAVLink(None, system_id, component_id)
         self.mav.robust_parsing = True
         self.stats = LinkStats()
+        self._out: list[bytes] = []  # packed frames waiting for flush()
 
     def fileno(self) -> int:
         raise NotImplementedError
@@ -133,13 +138,30 @@ class _Link:
         raise NotImplementedError
 
     def send(self, msg: Any) -> None:
-        buf = msg.pack(self.mav)
+        """Send one message now (its own write)."""
+        self.queue(msg)
+        self.flush()
+
+    def queue(self, msg: Any) -> None:
+        """Pack ``msg`` (with the next sequence number) for the next :meth:`flush`."""
+        self._out.append(msg.pack(self.mav))
         self.mav.seq = (self.mav.seq + 1) % 256
-        try:
-            self.write(buf)
-            self.stats.tx_messages += 1
-        except (BlockingIOError, InterruptedError, OSError):
-            self.stats.tx_dropped += 1
+
+    def flush(self) -> None:
+        """Write what was queued: as few writes as :data:`MAX_BUNDLE` bytes allow, frames in
+        order (a UDP datagram may hold several MAVLink frames, as PX4 sends them)."""
+        out, self._out = self._out, []
+        while out:
+            n, size = 0, 0
+            while n < len(out) and (n == 0 or size + len(out[n]) <= MAX_BUNDLE):
+                size += len(out[n])
+                n += 1
+            try:
+                self.write(b"".join(out[:n]))
+                self.stats.tx_messages += n
+            except (BlockingIOError, InterruptedError, OSError):
+                self.stats.tx_dropped += n
+            out = out[n:]
 
     def _reset_parser(self) -> None:
         self.mav.buf = bytearray()
@@ -149,12 +171,19 @@ class _Link:
 
     def _parse(self, data: bytes) -> list[Any]:
         self.stats.rx_bytes += len(data)
+        fast: list[Any] = []
+        if self.mav.buf_len() == 0 and self.mav.signing.secret_key is None:
+            fast, start = decode_frames(data)  # valid actuator targets (companion.mavlink_fast)
+            self.stats.rx_messages += len(fast)
+            if start == len(data):
+                return fast
+            data = data[start:]  # the rest as ever: pymavlink decodes, rejects and counts
         try:
             msgs = self.mav.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 -- pymavlink raises many kinds on garbage
             self.stats.rx_bad += 1
             self._reset_parser()
-            return []
+            return fast
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN"):
@@ -162,7 +191,7 @@ class _Link:
             else:
                 good.append(m)
         self.stats.rx_messages += len(good)
-        return good
+        return fast + good
 
 
 class UdpLink(_Link):
@@ -374,18 +403,25 @@ class SitlServer:
     # sending
 
     def dispatch(self, outgoing: list[Outgoing], origin: str | None = None) -> None:
-        """Send each message to its link, every link, or the mocap emitter."""
+        """Send each message to its link, every link, or the mocap emitter.
+
+        Mocap datagrams go out one frame each, at once; a link's messages are bundled into as
+        few datagrams as :data:`MAX_BUNDLE` allows, in order, after them (so in lockstep one
+        datagram per step carries the periodic messages and the ATTITUDEs, the final ATTITUDE
+        last: one wake-up of the companion instead of one per message)."""
         for o in outgoing:
             if o.link == MOCAP:
                 if self.mocap is not None:
                     self.mocap.send(o.msg)
             elif o.link is ALL_LINKS:
                 for link in self.links:
-                    link.send(o.msg)
+                    link.queue(o.msg)
             else:
                 for link in self.links:
                     if link.name == o.link:
-                        link.send(o.msg)
+                        link.queue(o.msg)
+        for link in self.links:
+            link.flush()
 
     # ---------------------------------------------------------------------------------------
     # the loop

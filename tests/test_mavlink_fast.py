@@ -40,6 +40,10 @@ def random_hot(rng: random.Random, mav: mavlink.MAVLink):
         cov = [f32(rng) for _ in range(21)] if rng.random() < 0.5 else [0.0] * 21
         q = [f32(rng) for _ in range(4)]
         return mav.att_pos_mocap_encode(rng.randrange(2**64), q, f32(rng), f32(rng), f32(rng), cov)
+    if kind == mavlink.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET:
+        group, ts, tc = (rng.randrange(256) for _ in range(3))
+        controls = [f32(rng) for _ in range(8)]
+        return mav.set_actuator_control_target_encode(rng.randrange(2**64), group, ts, tc, controls)
     cov = [f32(rng) for _ in range(21)] if rng.random() < 0.5 else [0.0] * 21
     return mav.vision_position_estimate_encode(
         rng.randrange(2**64), *(f32(rng) for _ in range(6)), cov, rng.randrange(256)
