@@ -31,6 +31,7 @@ disarm, at most ``sequence.shutdown_timeout`` s, then exit 0; a second signal st
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -399,6 +400,10 @@ class Service:
                 log.info("%s: %s", what, p)
         if not self.clock.lockstep and not precise_timers():
             log.debug("timer slack unchanged (not Linux): waits may overshoot by ~0.1 ms")
+        # Start-up objects (pymavlink's ~400 message classes, numpy, Zenoh: ~45k) out of the
+        # collector's reach: a full collection over them took 8-16 ms, a missed cycle.
+        gc.collect()
+        gc.freeze()
         self.link.open()
         try:
             while self.exit_code is None:
