@@ -17,8 +17,9 @@ pymavlink makes, and nothing else -- everything it does not accept goes to pymav
   fields carry pymavlink's names, so a :class:`FastMessage` reads like the pymavlink message
   (``msg.roll``, ``msg.get_type()``, ``msg.get_srcSystem()``, ``msg.get_msgbuf()``).
 * :func:`pack_frame` builds an unsigned MAVLink 2 frame byte for byte as pymavlink's
-  ``MAVLink_message._pack`` does (trailing zeros stripped, CRC_EXTRA); a signing link must
-  use pymavlink, which signs.
+  ``MAVLink_message._pack`` does (trailing zeros stripped, CRC_EXTRA), :func:`pack_message` the
+  same from a pymavlink message object of a hot type; a signing link must use pymavlink, which
+  signs.
 
 Signing: a frame with the signed flag is never decoded here (pymavlink checks the signature);
 a link with a secret key must not use the fast path at all, since pymavlink also passes
@@ -105,6 +106,8 @@ class _Layout:
     #: (field name, first index in the unpacked tuple, array length or 0 for a scalar), in
     #: the order of the message definition
     fields: tuple[tuple[str, int, int], ...]
+    #: (field name, is an array) in wire order, for packing
+    wire: tuple[tuple[str, bool], ...]
 
     @classmethod
     def of(cls, msg_class: Any) -> _Layout:
@@ -114,9 +117,10 @@ class _Layout:
         for name, order in zip(msg_class.fieldnames, msg_class.orders, strict=True):
             n = lengths[order]
             fields.append((name, starts[order], n if n > 1 else 0))
+        wire = tuple((name, n > 0) for name, _, n in sorted(fields, key=lambda f: f[1]))
         return cls(
             msg_class.id, msg_class.msgname, msg_class.crc_extra, msg_class.unpacker.size,
-            msg_class.unpacker, tuple(fields),
+            msg_class.unpacker, tuple(fields), wire,
         )  # fmt: skip
 
     def unpack(self, payload: bytes) -> dict[str, Any]:
@@ -170,3 +174,18 @@ def pack_frame(msg_class: Any, values: Sequence[Any], seq: int, sysid: int, comp
     head = _HEADER.pack(STX, plen, 0, 0, seq, sysid, compid, msgid & 0xFFFF, msgid >> 16)
     frame = head + payload[:plen]
     return frame + _CRC.pack(crc16(frame[1:], msg_class.crc_extra))
+
+
+def pack_message(msg: Any, seq: int, sysid: int, compid: int) -> bytes | None:
+    """:func:`pack_frame` for a pymavlink message object of one of :data:`HOT_MESSAGES` (its
+    fields read in wire order); None for any other message (pack it with pymavlink)."""
+    layout = LAYOUTS.get(msg.id)
+    if layout is None:
+        return None
+    values: list[Any] = []
+    for name, array in layout.wire:
+        if array:
+            values.extend(getattr(msg, name))
+        else:
+            values.append(getattr(msg, name))
+    return pack_frame(type(msg), values, seq, sysid, compid)

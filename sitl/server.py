@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from companion.mavlink_env import mavlink as ml
-from companion.mavlink_fast import decode_frames
+from companion.mavlink_fast import decode_frames, pack_message
 from sitl.autopilot import (
     ALL_LINKS,
     MOCAP,
@@ -111,6 +111,17 @@ class LinkStats:
     tx_dropped: int = 0
 
 
+def _pack(msg: Any, mav: Any) -> bytes:
+    """``msg`` as a frame with ``mav``'s sequence number and ids: the hot messages (ATTITUDE,
+    mocap) by :func:`companion.mavlink_fast.pack_message`, the rest -- and everything when
+    signing -- by pymavlink (the same bytes either way)."""
+    if not mav.signing.sign_outgoing:
+        frame = pack_message(msg, mav.seq, mav.srcSystem, mav.srcComponent)
+        if frame is not None:
+            return frame
+    return msg.pack(mav)
+
+
 class _Link:
     """One MAVLink link: its own parser / encoder (sequence numbers) and transport."""
 
@@ -144,7 +155,7 @@ class _Link:
 
     def queue(self, msg: Any) -> None:
         """Pack ``msg`` (with the next sequence number) for the next :meth:`flush`."""
-        self._out.append(msg.pack(self.mav))
+        self._out.append(_pack(msg, self.mav))
         self.mav.seq = (self.mav.seq + 1) % 256
 
     def flush(self) -> None:
@@ -308,7 +319,7 @@ class MocapEmitter:
         self.dropped = 0
 
     def send(self, msg: Any) -> None:
-        buf = msg.pack(self.mav)
+        buf = _pack(msg, self.mav)
         self.mav.seq = (self.mav.seq + 1) % 256
         try:
             self.sock.sendto(buf, self.target)

@@ -16,7 +16,7 @@ import companion.mocap_receiver as mocap_module
 from companion.clock import RealtimeClock
 from companion.link import AutopilotLink
 from companion.mavlink_env import mavlink
-from companion.mavlink_fast import HOT_MESSAGES, decode_frames, pack_frame
+from companion.mavlink_fast import HOT_MESSAGES, decode_frames, pack_frame, pack_message
 from companion.mocap_receiver import MocapReceiver
 from companion.service_config import LinkConfig, MocapConfig
 from companion.signing import apply_signing
@@ -118,6 +118,17 @@ def test_pack_equals_pymavlink_on_random_actuator_targets():
         mine = pack_frame(cls, values, mav.seq, mav.srcSystem, mav.srcComponent)
         ref = pack(mav, mav.set_actuator_control_target_encode(usec, group, ts, tc, controls))
         assert mine == ref
+
+
+def test_pack_message_equals_pymavlink_on_random_hot_messages():
+    rng = random.Random(9)
+    for _ in range(300):
+        mav = encoder(rng.randrange(1, 256), rng.randrange(1, 256))
+        mav.seq = rng.randrange(256)
+        msg = random_hot(rng, mav)
+        mine = pack_message(msg, mav.seq, mav.srcSystem, mav.srcComponent)
+        assert mine == pack(mav, msg)
+    assert pack_message(mav.heartbeat_encode(2, 12, 0, 0, 3), 0, 1, 1) is None
 
 
 # -- the link and the mocap receiver: the same results and counters as pymavlink alone -----------
