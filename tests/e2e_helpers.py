@@ -167,7 +167,9 @@ class FakeAutopilot:
             wall = time.monotonic()
             free = not self.lockstep or wall - self._last_actuator_wall > self.lockstep_timeout
             if free and wall >= next_free:
-                next_free = wall + self.period
+                # on the wall clock's grid (a late pass catches up) so that HEARTBEATs stay
+                # 1 s apart on the wall clock: a drifting grid spaced them past a 1.2 s timeout
+                next_free = max(next_free + self.period, wall - 0.1)
                 self.t = round(self.t + self.period, 6)
                 self._emit()
 
