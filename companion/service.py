@@ -31,6 +31,7 @@ disarm, at most ``sequence.shutdown_timeout`` s, then exit 0; a second signal st
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import os
@@ -44,7 +45,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
-from companion.clock import Clock, make_clock
+from companion.clock import Clock, make_clock, precise_timers
 from companion.commands import Command, CommandError, apply_command, parse_command
 from companion.fault_injection import FaultInjector
 from companion.flight import FLYING, CycleOutput, Event, FlightCore, Mode
@@ -292,6 +293,7 @@ class Service:
         self._next_counter_log = 0.0
         self._last_rejected: dict[str, int] = {}
         self._stop_event = threading.Event()
+        self._commands_ready = False  # select saw the local command socket readable
 
     # -- setup / teardown ------------------------------------------------------------------
     def _make_link(self) -> AutopilotLink:
@@ -396,6 +398,12 @@ class Service:
         for what, p in (("tlog", self.paths.tlog), ("state log", self.paths.state_log)):
             if p is not None:
                 log.info("%s: %s", what, p)
+        if not self.clock.lockstep and not precise_timers():
+            log.debug("timer slack unchanged (not Linux): waits may overshoot by ~0.1 ms")
+        # Start-up objects (pymavlink's ~400 message classes, numpy, Zenoh: ~45k) out of the
+        # collector's reach: a full collection over them took 8-16 ms, a missed cycle.
+        gc.collect()
+        gc.freeze()
         self.link.open()
         try:
             while self.exit_code is None:
@@ -434,6 +442,8 @@ class Service:
                 self.core.on_attitude(sample)
         if self.mocap in ready:
             self._drain_mocap()
+        if self.commands is not None and self.commands in ready:
+            self._commands_ready = True  # read between cycles (housekeeping)
 
     def _drain_mocap(self) -> None:
         for sample in self.mocap.poll(self.clock.now()):
@@ -534,7 +544,10 @@ class Service:
 
     # -- commands --------------------------------------------------------------------------
     def _handle_commands(self, t: float) -> None:
-        pending = self.commands.poll() if self.commands else []
+        pending = []
+        if self.commands is not None and self._commands_ready:
+            self._commands_ready = False
+            pending = self.commands.poll()
         pending += self.telemetry.poll_commands()
         for cmd, reply in pending:
             self.stats.commands += 1

@@ -16,7 +16,7 @@ What is published (docs/telemetry.md has the full, versioned schema) under
 
 Encoding: UTF-8 JSON objects, one per sample, each with ``"v"`` (schema version) and
 ``"vehicle"``.  JSON because every language reads it without a schema compiler, a recording is
-plain JSON Lines, and encoding costs ~12 us per message on the publisher thread (measured by
+plain JSON Lines, and encoding (orjson) costs a few us per message on the publisher thread (see
 :mod:`companion.bench_telemetry`), which never runs on the control loop.
 
 The control loop never waits on the network.  :meth:`ZenohTelemetry.publish_cycle` only puts a
@@ -56,7 +56,7 @@ import numpy as np
 from companion.commands import Command, CommandError, parse_command
 from companion.flight import CycleOutput, Event, FlightCore, Mode
 from companion.service_config import TelemetryConfig
-from companion.state_log import cycle_record
+from companion.state_log import cycle_record, json_bytes
 
 log = logging.getLogger("companion.telemetry")
 
@@ -68,11 +68,7 @@ MODE_REPEAT_S = 1.0
 TIMING_WINDOW = 500  # cycles in the period / compute statistics
 MAX_PENDING_COMMANDS = 16
 CONNECT_RETRY = {"period_init_ms": 200, "period_max_ms": 2000, "period_increase_factor": 1.5}
-EARLY = 0.0002  # s before the expected cycle time at which the publisher thread wakes
-FAST_POLL = 0.0001  # s between polls around the expected cycle time ...
-FAST_WINDOW = 0.003  # s ... for this long,
-POLL = 0.001  # s then between polls while the loop is late
-IDLE_POLL = 0.01  # s between polls when no cycle came for a second (commands still flow)
+IDLE_WAKE = 0.5  # s: the publisher thread also wakes this often with nothing queued
 
 ReplyFn = Callable[..., None]  # reply(ok, message) or reply({"ok": .., "message": ..})
 
@@ -94,22 +90,9 @@ def split_key(key: str) -> tuple[str, str, str] | None:
     return parts[0], parts[1], parts[2]
 
 
-def _clean(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, list | tuple):
-        return [_clean(v) for v in x]
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    return x
-
-
 def encode(msg: dict) -> bytes:
     """Compact JSON; non-finite floats become null (JSON has no NaN)."""
-    try:
-        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
-    except ValueError:
-        return json.dumps(_clean(msg), separators=(",", ":")).encode()
+    return json_bytes(msg)
 
 
 def decode(payload: bytes | bytearray | memoryview | str) -> dict:
@@ -145,25 +128,27 @@ def command_message(vid: str, seq: int, out: CycleOutput) -> dict:
     }
 
 
-def relative_deviation(a_hat: np.ndarray, a0: np.ndarray) -> float:
-    """||A_hat - A_hat_0||_F / ||A_hat_0||_F."""
-    return float(np.linalg.norm(a_hat - a0) / max(np.linalg.norm(a0), 1e-12))
+def relative_deviation(a_hat: Sequence[float], a0: Sequence[float]) -> float:
+    """||A_hat - A_hat_0||_F / ||A_hat_0||_F of the flattened matrices (math.dist / hypot: no
+    numpy calls on the publisher thread for 16 or 24 numbers)."""
+    return math.dist(a_hat, a0) / max(math.hypot(*a0), 1e-12)
 
 
 def a_hat_message(
     vid: str, seq: int, t: float, a_hat: np.ndarray, a0: np.ndarray, with_a0: bool
 ) -> dict:
+    flat, flat0 = a_hat.ravel().tolist(), a0.ravel().tolist()
     msg = {
         "v": SCHEMA_VERSION,
         "vehicle": vid,
         "seq": seq,
         "t": t,
         "shape": list(a_hat.shape),
-        "a_hat": a_hat.ravel().tolist(),
-        "rel_dev": relative_deviation(a_hat, a0),
+        "a_hat": flat,
+        "rel_dev": relative_deviation(flat, flat0),
     }
     if with_a0:
-        msg["a_hat_0"] = a0.ravel().tolist()
+        msg["a_hat_0"] = flat0
     return msg
 
 
@@ -409,6 +394,8 @@ class ZenohTelemetry:
         self._queue: deque = deque(maxlen=cfg.queue_size)
         self._period = 1.0 / rate_hz
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
+        self._wake = threading.Lock()  # a binary semaphore: released = something was queued
+        self._wake.acquire()
         self._status_every = max(1, round(rate_hz / cfg.status_rate_hz))
         self._cycle_n = 0
         self._last_cost = 0.0
@@ -442,14 +429,21 @@ class ZenohTelemetry:
 
     # -- on the control loop (must stay cheap) --------------------------------------------------
     def _put(self, item: tuple) -> None:
-        """Append for the publisher thread; a full queue drops (and counts) its oldest item.
+        """Append for the publisher thread and wake it; a full queue drops (and counts) its
+        oldest item.
 
-        No lock, no syscall: waking a thread costs ~15 us on a cold cache, so the publisher
-        thread polls instead (phase-locked to the loop, see :meth:`_Worker.run`)."""
+        The wake is a release of :attr:`_wake` (a futex wake when the thread sleeps; nothing
+        when it is awake already).  It replaced a publisher thread that polled around the
+        expected cycle time: several wake-ups per cycle cost more CPU than one release."""
         q = self._queue
         if len(q) >= self.cfg.queue_size:
             self.stats.queue_drops += 1
         q.append(item)
+        self._signal()
+
+    def _signal(self) -> None:
+        with contextlib.suppress(RuntimeError):  # released already: not woken up since
+            self._wake.release()
 
     def publish_cycle(
         self, out: CycleOutput, core: FlightCore, compute_s: float | None = None
@@ -475,12 +469,13 @@ class ZenohTelemetry:
     def poll_commands(self) -> list[tuple[Command, ReplyFn]]:
         """Commands received since the last call, each with its reply callback (non-blocking)."""
         got = []
-        while True:
+        while not self._commands.empty():  # (no exception raised on the common, empty path)
             try:
                 cmd, query = self._commands.get_nowait()
             except queue.Empty:
-                return got
+                break
             got.append((cmd, self._reply_fn(cmd, query)))
+        return got
 
     def _reply_fn(self, cmd: Command, query: Any) -> ReplyFn:
         """The reply callback: ``reply(ok, message)`` or ``reply({"ok": .., "message": .., ...})``
@@ -537,6 +532,7 @@ class ZenohTelemetry:
             return
         self._closed = True
         self._queue.append(("stop",))
+        self._signal()
         self._thread.join(timeout=2.0)
         while True:
             try:
@@ -562,15 +558,14 @@ class _Worker:
         self.timing = _Timing()
         self.last_mode: tuple | None = None
         self.last_mode_t = -math.inf
-        self.last_a0: np.ndarray | None = None
+        self.last_a0: list[float] | None = None
         self.last_a0_t = -math.inf
         self.event_seq = 0
         self.link: dict[str, Any] = {}
 
     def run(self) -> None:
-        """Drain the queue; when empty, sleep until just after the next expected cycle (the
-        loop's period and phase are known from the stamps), then poll, backing off when idle."""
-        q = self.tm._queue
+        """Drain the queue, then sleep until :meth:`ZenohTelemetry._put` wakes the thread."""
+        q, wake = self.tm._queue, self.tm._wake
         while True:
             while q:
                 item = q.popleft()
@@ -580,18 +575,7 @@ class _Worker:
                     self.handle(item)
                 except Exception as exc:  # a bug here must not stop telemetry for good
                     log.exception("telemetry worker: %s", exc)
-            time.sleep(self.idle_wait(time.perf_counter()))
-
-    def idle_wait(self, now: float) -> float:
-        """How long to sleep with an empty queue: until ``EARLY`` before the next expected
-        cycle, then short polls for a few periods' worth of lateness, then backing off."""
-        last = self.timing.last
-        if last is None or now - last > 1.0:
-            return IDLE_POLL
-        due = last + self.tm._period - EARLY
-        if due > now:
-            return due - now
-        return FAST_POLL if now - due < FAST_WINDOW else POLL
+            wake.acquire(timeout=IDLE_WAKE)
 
     def put(self, topic: str, msg: dict) -> None:
         try:
@@ -642,13 +626,10 @@ class _Worker:
             self.link["autopilot_mode"] = ev.detail
 
     def a_hat(self, n: int, t: float, a_hat: np.ndarray, a0: np.ndarray) -> dict:
-        with_a0 = (
-            self.last_a0 is None
-            or not np.array_equal(a0, self.last_a0)
-            or t - self.last_a0_t >= A0_REPEAT_S
-        )
+        flat0 = a0.ravel().tolist()  # compared as a list: cheaper than np.array_equal
+        with_a0 = flat0 != self.last_a0 or t - self.last_a0_t >= A0_REPEAT_S
         if with_a0:
-            self.last_a0, self.last_a0_t = a0.copy(), t
+            self.last_a0, self.last_a0_t = flat0, t
         return a_hat_message(self.vid, n, t, a_hat, a0, with_a0)
 
     def mode_message(self, t: float, mode: tuple) -> dict:
