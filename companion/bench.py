@@ -252,6 +252,14 @@ def bench_rows(r: dict) -> list[str]:
         )
         rows.append(
             _row(
+                "telemetry wake as the loop goes idle (us)",
+                f"{tm['wake_us']['p50']:.1f}",
+                f"{tm['wake_us']['p99']:.1f}",
+                "(off the cycle's path)",
+            )
+        )
+        rows.append(
+            _row(
                 "telemetry delivery latency, loopback (ms)",
                 f"{tm['latency_ms']['p50']:.2f}",
                 f"{tm['latency_ms']['p99']:.2f}",

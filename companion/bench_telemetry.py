@@ -6,6 +6,8 @@
 (connected over TCP on 127.0.0.1, as the ground would be) subscribes to the ``state`` key.
 
 * ``publish_us`` -- wall time of each ``publish_cycle`` call on the loop thread (target <= 20 us).
+* ``wake_us`` -- wall time of the publisher thread's wake, which the service issues when its loop
+  goes idle (after the actuator command and the housekeeping, off the cycle's path).
 * ``latency_ms`` -- from the ``publish_cycle`` call to the subscriber's callback, per ``state``
   sample, matched by ``seq`` (target p99 <= 2 ms); one clock, so no synchronisation error.
 * ``delivered`` -- fraction of the state samples that arrived; ``encode_us`` -- JSON encoding of
@@ -95,7 +97,7 @@ def bench_telemetry(cycles: int = 500, rate_hz: float = 50.0, quick: bool = Fals
     try:
         _wait_connected(ground, 5.0)
         core = _hovering_core()
-        publish = _paced_loop(telemetry, core, cycles, rate_hz, sent_at, lock)
+        publish, wakes = _paced_loop(telemetry, core, cycles, rate_hz, sent_at, lock)
         time.sleep(0.3)
     finally:
         sub.undeclare()
@@ -111,6 +113,7 @@ def bench_telemetry(cycles: int = 500, rate_hz: float = 50.0, quick: bool = Fals
         "cycles": cycles,
         "rate_hz": rate_hz,
         "publish_us": _stats(publish, 1e6),
+        "wake_us": _stats(wakes, 1e6),
         "latency_ms": _stats(latency, 1e3),
         "delivered": len(latency) / cycles,
         "queue_drops": telemetry.stats.queue_drops,
@@ -119,10 +122,12 @@ def bench_telemetry(cycles: int = 500, rate_hz: float = 50.0, quick: bool = Fals
     }
 
 
-def _paced_loop(telemetry, core, cycles, rate_hz, sent_at, lock) -> list[float]:
-    """A loop like the service's: sensors in, step, publish; returns publish_cycle costs (s)."""
+def _paced_loop(telemetry, core, cycles, rate_hz, sent_at, lock) -> tuple[list, list]:
+    """A loop like the service's: sensors in, step, publish, wake the publisher before idling;
+    returns the costs (s) of publish_cycle and of the wake."""
     dt = 1.0 / rate_hz
-    costs = []
+    costs: list[float] = []
+    wakes: list[float] = []
     next_t = time.perf_counter()
     for k in range(1, cycles + 1):
         t = k * core.dt
@@ -132,8 +137,11 @@ def _paced_loop(telemetry, core, cycles, rate_hz, sent_at, lock) -> list[float]:
         with lock:
             sent_at[k] = time.perf_counter()
         t0 = time.perf_counter()
-        telemetry.publish_cycle(out, core)
+        telemetry.publish_cycle(out, core, wake=False)
         costs.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        telemetry.wake_if_queued()  # as the service does when its loop goes idle
+        wakes.append(time.perf_counter() - t0)
         next_t += dt
         time.sleep(max(next_t - time.perf_counter(), 0.0))
-    return costs
+    return costs, wakes

@@ -77,11 +77,20 @@ Reply = Callable[[dict], None]
 
 # -- hook points -------------------------------------------------------------------------------
 class TelemetryPublisher(Protocol):
-    """Zenoh telemetry (companion.telemetry).  Must never block the loop."""
+    """Zenoh telemetry (companion.telemetry).  Must never block the loop.
+
+    The service queues each cycle with ``wake=False`` and calls :meth:`wake_if_queued` when its
+    loop is about to go idle, so waking the publisher thread stays off the cycle's path."""
 
     def publish_cycle(
-        self, out: CycleOutput, core: FlightCore, compute_s: float | None = None
+        self,
+        out: CycleOutput,
+        core: FlightCore,
+        compute_s: float | None = None,
+        wake: bool = True,
     ) -> None: ...
+
+    def wake_if_queued(self) -> None: ...
 
     def publish_event(self, event: Event) -> None: ...
 
@@ -104,8 +113,15 @@ class Watchdog(Protocol):
 
 class NullTelemetry:
     def publish_cycle(
-        self, out: CycleOutput, core: FlightCore, compute_s: float | None = None
+        self,
+        out: CycleOutput,
+        core: FlightCore,
+        compute_s: float | None = None,
+        wake: bool = True,
     ) -> None:
+        pass
+
+    def wake_if_queued(self) -> None:
         pass
 
     def set_link_status(self, **fields: Any) -> None:
@@ -425,6 +441,7 @@ class Service:
         if reached:  # the cycle first: housekeeping would add to the sensor-to-actuator latency
             self._cycle()
         self._housekeeping()
+        self.telemetry.wake_if_queued()  # the loop goes idle next
 
     def _poll(self, timeout: float) -> None:
         fds = [self.commands] if self.commands else []
@@ -735,7 +752,7 @@ class Service:
         self.stats.cycles += 1
         self._save_model(t)
         self._record(out, send, latency_us, late_us)
-        self.telemetry.publish_cycle(out, self.core, compute_s)
+        self.telemetry.publish_cycle(out, self.core, compute_s, wake=False)
         if send:
             self.watchdog.watchdog()
 

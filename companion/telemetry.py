@@ -395,6 +395,7 @@ class ZenohTelemetry:
         self._period = 1.0 / rate_hz
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._wake = threading.Lock()  # a binary semaphore: released = something was queued
+        self._unsignalled = False  # queued by publish_cycle(wake=False), not woken for yet
         self._wake.acquire()
         self._status_every = max(1, round(rate_hz / cfg.status_rate_hz))
         self._cycle_n = 0
@@ -428,34 +429,54 @@ class ZenohTelemetry:
             self._queryable = self.session.declare_queryable(self._command_key, self._on_query)
 
     # -- on the control loop (must stay cheap) --------------------------------------------------
-    def _put(self, item: tuple) -> None:
-        """Append for the publisher thread and wake it; a full queue drops (and counts) its
-        oldest item.
+    def _put(self, item: tuple, wake: bool = True) -> None:
+        """Append for the publisher thread and (``wake``) wake it; a full queue drops (and
+        counts) its oldest item.
 
         The wake is a release of :attr:`_wake` (a futex wake when the thread sleeps; nothing
         when it is awake already).  It replaced a publisher thread that polled around the
-        expected cycle time: several wake-ups per cycle cost more CPU than one release."""
+        expected cycle time: several wake-ups per cycle cost more CPU than one release.  But
+        the woken thread tends to be scheduled at once on the waking core, which costs the
+        waker ~20 us, so a cycle is queued without a wake and the service calls :meth:`wake`
+        when its loop is about to go idle (off the sensor-to-actuator path)."""
         q = self._queue
         if len(q) >= self.cfg.queue_size:
             self.stats.queue_drops += 1
         q.append(item)
-        self._signal()
+        if wake:
+            self.wake()
+        else:
+            self._unsignalled = True
 
-    def _signal(self) -> None:
+    def wake(self) -> None:
+        """Wake the publisher thread (cheap when nothing is queued since the last wake)."""
+        self._unsignalled = False
         with contextlib.suppress(RuntimeError):  # released already: not woken up since
             self._wake.release()
 
+    def wake_if_queued(self) -> None:
+        """The loop is going idle: wake the publisher for what :meth:`publish_cycle` queued."""
+        if self._unsignalled:
+            self.wake()
+
     def publish_cycle(
-        self, out: CycleOutput, core: FlightCore, compute_s: float | None = None
+        self,
+        out: CycleOutput,
+        core: FlightCore,
+        compute_s: float | None = None,
+        wake: bool = True,
     ) -> None:
         """Hand one cycle to the publisher thread (a few microseconds; never blocks).
 
-        Only references are queued: ``out`` is a fresh object per cycle and the adaptive law
-        rebinds ``controller.a_hat`` to a new array at every update (never writes in place)."""
+        ``wake=False`` leaves the wake to :meth:`wake_if_queued` (the service calls it when its
+        loop goes idle).  Only references are queued: ``out`` is a fresh object per cycle and
+        the adaptive law rebinds ``controller.a_hat`` to a new array at every update (never
+        writes in place)."""
         t0 = time.perf_counter()
         self._cycle_n += 1
         self._put(
-            ("c", t0, self._cycle_n, out, core.controller.a_hat, core, compute_s, self._last_cost)
+            ("c", t0, self._cycle_n, out, core.controller.a_hat, core, compute_s, self._last_cost),
+            wake,
         )
         self._last_cost = time.perf_counter() - t0
 
@@ -532,7 +553,7 @@ class ZenohTelemetry:
             return
         self._closed = True
         self._queue.append(("stop",))
-        self._signal()
+        self.wake()
         self._thread.join(timeout=2.0)
         while True:
             try:

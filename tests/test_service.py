@@ -130,6 +130,7 @@ class Recorder:
         self.calls: list[str] = []
         self.cycles = 0
         self.computed = 0
+        self.unwoken = 0  # cycles queued since the last wake_if_queued
         self.events: list = []
         self.link_status: list[dict] = []
 
@@ -145,9 +146,14 @@ class Recorder:
     def stopping(self) -> None:
         self.calls.append("stopping")
 
-    def publish_cycle(self, out, core, compute_s=None) -> None:
+    def publish_cycle(self, out, core, compute_s=None, wake=True) -> None:
         assert compute_s is None or 0.0 < compute_s < 1.0
+        assert not wake  # the service wakes the publisher when its loop goes idle
         self.computed += 1
+        self.unwoken += 1
+
+    def wake_if_queued(self) -> None:
+        self.unwoken = 0
 
     def set_link_status(self, **fields) -> None:
         self.link_status.append(fields)
@@ -175,6 +181,7 @@ def test_sequence_offboard_arm_takeoff_and_hooks(tmp_path):
     assert hooks.calls[0] == "ready" and hooks.calls[-1] == "stopping"
     assert hooks.cycles > 50 and any(e.kind == "mode" for e in hooks.events)
     assert hooks.computed >= hooks.cycles  # every cycle published, with its compute time
+    assert hooks.unwoken == 0  # every queued cycle was followed by a wake before the loop idled
     assert hooks.link_status and hooks.link_status[0]["connected"] is True
     log = read_state_log(tmp_path / "latest.state.jsonl")
     assert log.header["clock"] == "lockstep" and log.records[0]["t"] >= t_first
