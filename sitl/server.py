@@ -18,7 +18,9 @@ Clocks (:class:`ServerConfig` ``clock``):
 * ``realtime`` -- the physics follows the wall clock; the loop wakes every :data:`TICK` s (and on
   every incoming datagram), integrates up to "now" and sends what became due;
 * ``lockstep`` -- each SET_ACTUATOR_CONTROL_TARGET group 0 received on the offboard or serial
-  link advances the simulated time by exactly one control period; right after, the server sends
+  link advances the simulated time by exactly one control period, on the grid of whole periods
+  since boot (:func:`next_step_end`: the first tick after a free run first completes the period
+  the free run was in); right after, the server sends
   the mocap datagrams, the periodic messages and, last, the ATTITUDE stamped with the new time.
   While no actuator message has arrived for ``lockstep_timeout`` s of wall time, the simulation
   free-runs on the wall clock (discovery, failsafes).
@@ -516,7 +518,7 @@ class SitlServer:
             self._free_running = False
             self._last_tick_wall = time.monotonic()
             self.ticks += 1
-            target = (ap.steps + self._period_steps) / ap.config.physics_hz
+            target = next_step_end(ap.steps, self._period_steps) / ap.config.physics_hz
             self.dispatch(ap.advance_to(target, sync_links=(link.name,)))
 
     def _free_run(self, now: float) -> None:
@@ -549,6 +551,18 @@ class SitlServer:
         )
 
 
+def next_step_end(steps: int, period_steps: int) -> int:
+    """Where a lockstep tick at ``steps`` (physics steps since boot) ends: one control period
+    on, at a multiple of the period.
+
+    The steps of lockstep thus lie on the grid k * period of simulated time, as the message
+    streams (due at multiples of their intervals) and the sensors do: at 100 Hz a 20 ms step
+    holds exactly two ATTITUDE, the second stamped at its end.  A tick that arrives off the grid
+    -- the first after a free run on the wall clock -- first completes the free run's period,
+    then advances one more (so its final ATTITUDE still reaches the companion's next cycle)."""
+    return (-(-steps // period_steps) + 1) * period_steps
+
+
 def _write_atomic(path: str, text: str) -> None:
     p = Path(path)
     tmp = p.with_name(p.name + ".tmp")
@@ -570,6 +584,7 @@ __all__ = [
     "SitlServer",
     "TICK",
     "UdpLink",
+    "next_step_end",
     "parse_address",
     "serve",
 ]

@@ -284,6 +284,40 @@ def test_lockstep_steps_one_period_per_actuator_message_then_free_runs():
             assert any(m.get_type() == "HEARTBEAT" for m in msgs)
 
 
+def _step(p: Peer, t_end: int) -> list:
+    """One lockstep step: an actuator message, then the messages up to the ATTITUDE stamped
+    ``t_end``."""
+    p.actuator(0.0)
+    burst = []
+    while True:
+        m = p.conn.recv_match(blocking=True, timeout=2.0)
+        assert m is not None, "no reply to an actuator message"
+        burst.append(m)
+        if m.get_type() == "ATTITUDE" and m.time_boot_ms >= t_end:
+            return burst
+
+
+@pytest.mark.parametrize("free_run_first", [False, True])
+def test_lockstep_steps_on_the_period_grid_two_attitudes_each(free_run_first: bool):
+    """At 100 Hz a 20 ms step sends exactly two ATTITUDE, the second one ending the step at
+    the new time -- also after a free run left the simulated time off the 20 ms grid."""
+    with Peer("--clock", "lockstep", "--no-gcs", "--lockstep-timeout", "0.3") as p:
+        if free_run_first:
+            time.sleep(0.5)  # free-runs on the wall clock: the time is anywhere on the ms grid
+        p.actuator(0.0)  # ends the free run; may complete the free run's period first
+        msgs = drain(p.conn, 0.2)  # the free run's messages, then the step's
+        t = max(m.time_boot_ms for m in msgs if m.get_type() == "ATTITUDE")
+        assert t % 20 == 0
+        for k in range(40):
+            burst = _step(p, t + 20)
+            t += 20
+            atts = [m.time_boot_ms for m in burst if m.get_type() == "ATTITUDE"]
+            assert atts == [t - 10, t], burst
+            assert burst[-1].get_type() == "ATTITUDE"
+            if k % 10 == 0:
+                assert drain(p.conn, 0.02) == []  # nothing after the step's final ATTITUDE
+
+
 def test_serial_pty_link():
     conn = udpin()
     server = ServerProcess(["--offboard-bind", "0", "--gcs-bind", "0", "--offboard-target",
