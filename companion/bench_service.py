@@ -8,8 +8,9 @@ Each function starts the two processes on free loopback ports, flies, and return
   its SET_ACTUATOR_CONTROL_TARGET sent: the companion's whole reaction time), p50 / p99;
 * :func:`bench_realtime_hover` -- a realtime hover at 50 Hz: period jitter (|send-to-send
   period - 20 ms|) p50 / p99, the service's CPU (% of one core, from /proc over the hover), its
-  resident memory, and the age of the newest ATTITUDE when the setpoint goes out (p50 / p99; with
-  a 100 Hz stream and a timer-driven loop that is up to 10 ms by construction).
+  resident memory, and the age of the newest ATTITUDE when the setpoint goes out, from its kernel
+  receive stamp (p50 / p99; the loop reads its sockets at the cycle's deadline, so with a 100 Hz
+  stream and a timer-driven loop that is up to 10 ms plus the cycle's time by construction).
 
 Targets (issue 3): latency p99 <= 1 ms, jitter p99 <= 0.5 ms, CPU <= 3 %, RSS <= 100 MB,
 lockstep >= 30x real time.

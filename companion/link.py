@@ -22,12 +22,17 @@ requested again.  A serial port that fails is closed and reopened every
 microseconds since the epoch + the raw frame, as pymavlink and MAVProxy write it).
 
 ATTITUDE becomes an :class:`~companion.measurements.AttitudeSample` through
-:mod:`companion.frames`, stamped by the injected clock.
+:mod:`companion.frames`, stamped by the injected clock.  On a UDP link with the realtime clock the
+socket carries kernel receive stamps (:mod:`companion.rx_stamps`; :attr:`AutopilotLink.
+reads_late`): the service then reads it once per cycle, at the deadline, and a message's arrival
+time (its sample's ``t``, the heartbeat and receive times, :attr:`AutopilotLink.last_attitude_ns`)
+is the kernel's stamp, not the time of the read.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import math
 import time
@@ -35,6 +40,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
+from companion import rx_stamps
 from companion.clock import Clock
 from companion.frames import frd_to_flu, ned_euler_to_ctrl
 from companion.mavlink_env import mavlink, mavutil  # sets MAVLINK20 before pymavlink
@@ -155,6 +161,9 @@ class AutopilotLink:
         self.acks: dict[int, tuple[int, float]] = {}  # command -> (MAV_RESULT, service time)
         self.autopilot_version: Any = None
         self.last_attitude_ns: int = 0  # perf_counter_ns() when the newest ATTITUDE arrived
+        #: kernel receive stamps on (realtime UDP): the service may read the link late
+        self.reads_late = False
+        self._rx_age_ns = 0  # age of the datagram being handled (kernel stamps), else 0
         self._pending: dict[int, PendingCommand] = {}
         self._requested: dict[int, list[float]] = {}  # command -> its params, for the ACK
         self._conn: Any = None
@@ -186,6 +195,10 @@ class AutopilotLink:
             self._conn = None
             return False
         self._conn.mav.robust_parsing = True
+        port = getattr(self._conn, "port", None)
+        self.reads_late = (
+            self._udp and not self.clock.lockstep and port is not None and rx_stamps.enable(port)
+        )
         log.info("link open: %s", self.cfg.url)
         return True
 
@@ -220,6 +233,8 @@ class AutopilotLink:
         out: list[AttitudeSample] = []
         if self._conn is None:
             return out
+        if self.reads_late:
+            return self._poll_stamped(out)
         for _ in range(MAX_READS_PER_POLL):
             try:
                 data = self._conn.recv(4096)
@@ -231,6 +246,39 @@ class AutopilotLink:
             self.status.last_rx_wall = time.monotonic()
             self._parse(data, out)
         return out
+
+    def _poll_stamped(self, out: list[AttitudeSample]) -> list[AttitudeSample]:
+        """:meth:`poll` on a UDP link with kernel receive stamps: pymavlink's ``mavudp.recv``
+        (the same peer bookkeeping) through ``recvmsg``, each datagram handled at its arrival
+        time."""
+        conn = self._conn
+        try:
+            for _ in range(MAX_READS_PER_POLL):
+                try:
+                    data, addr, age_ns = rx_stamps.recv_stamped(conn.port, 65535)
+                except OSError as exc:
+                    if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                        break
+                    raise
+                if conn.udp_server:
+                    conn.clients.add(addr)
+                    conn.clients_last_alive[addr] = time.time()
+                elif conn.broadcast:
+                    conn.last_address = addr
+                if not data:
+                    continue
+                self._rx_age_ns = age_ns
+                self.status.last_rx_wall = time.monotonic() - age_ns * 1e-9
+                self._parse(data, out)
+        except Exception as exc:
+            self._drop_port(str(exc))
+        finally:
+            self._rx_age_ns = 0
+        return out
+
+    def _arrival(self) -> float:
+        """The service time at which the message being handled arrived."""
+        return self.clock.now() - self._rx_age_ns * 1e-9
 
     def _parse(self, data: bytes, out: list[AttitudeSample]) -> None:
         mav = self._conn.mav
@@ -290,8 +338,8 @@ class AutopilotLink:
         st.base_mode = msg.base_mode
         st.custom_mode = msg.custom_mode
         st.system_status = msg.system_status
-        st.last_heartbeat_t = self.clock.now()
-        st.last_heartbeat_wall = time.monotonic()
+        st.last_heartbeat_t = self._arrival()
+        st.last_heartbeat_wall = time.monotonic() - self._rx_age_ns * 1e-9
         if not st.connected:
             st.connected = True
             if st.heartbeats > 1 or self.counters.heartbeat_losses:
@@ -306,8 +354,10 @@ class AutopilotLink:
             return
         t_msg = msg.time_boot_ms * 1e-3
         self.clock.observe(t_msg)
-        self.last_attitude_ns = time.perf_counter_ns()
-        out.append(attitude_sample(msg, self.clock.stamp(t_msg)))
+        age_ns = self._rx_age_ns
+        self.last_attitude_ns = time.perf_counter_ns() - age_ns
+        t = self.clock.stamp(t_msg) if not age_ns else self._arrival()
+        out.append(attitude_sample(msg, t))
 
     def _on_ack(self, msg: Any, out: list[AttitudeSample]) -> None:
         self.acks[msg.command] = (msg.result, self.clock.now())

@@ -12,6 +12,10 @@ error, or bytes left over), a message type that is not a position, NaN/inf, absu
 increasing; after 50 in a row the sender is taken to have restarted and its clock is followed).
 Datagrams that arrive in the same drain get the same arrival time on the lockstep clock; of
 those only the newest position is returned (``superseded`` counts the others).
+
+With ``kernel_stamps`` (the realtime service, which drains this socket once per cycle, at the
+deadline) each datagram's arrival time is the kernel's receive stamp (:mod:`companion.rx_stamps`):
+``now`` minus the datagram's age, not the time of the read.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import socket
 from dataclasses import dataclass, fields
 from typing import Any
 
+from companion import rx_stamps
 from companion.frames import ned_to_ctrl
 from companion.mavlink_env import mavlink  # sets MAVLINK20 before pymavlink
 from companion.mavlink_fast import decode_frames
@@ -87,7 +92,7 @@ def _ned_position(msg: Any) -> tuple[int, tuple[float, float, float]]:
 class MocapReceiver:
     """A non-blocking UDP receiver of mocap positions; see the module docstring."""
 
-    def __init__(self, cfg: MocapConfig) -> None:
+    def __init__(self, cfg: MocapConfig, kernel_stamps: bool = False) -> None:
         self.cfg = cfg
         self.counters = MocapCounters()
         self._allowed = {socket.gethostbyname(h) for h in cfg.allowed_sources}
@@ -99,6 +104,8 @@ class MocapReceiver:
         self.sock.bind((host, port))
         self.sock.setblocking(False)
         self.address = self.sock.getsockname()
+        #: arrival times from the kernel's receive stamps (False: the time of the read)
+        self.kernel_stamps = kernel_stamps and rx_stamps.enable(self.sock)
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -107,18 +114,25 @@ class MocapReceiver:
         self.sock.close()
 
     def poll(self, now: float) -> list[PositionSample]:
-        """Drain the socket; ``now`` is the arrival time on the service clock."""
+        """Drain the socket; ``now`` is the arrival time on the service clock (with
+        ``kernel_stamps``: the time now, each datagram arrived its kernel-measured age before)."""
         out: list[PositionSample] = []
+        stamped = self.kernel_stamps
+        arrival = now
         for _ in range(MAX_DATAGRAMS_PER_POLL):
             try:
-                data, addr = self.sock.recvfrom(RECV_BUFFER)
+                if stamped:
+                    data, addr, age_ns = rx_stamps.recv_stamped(self.sock, RECV_BUFFER)
+                    arrival = now - age_ns * 1e-9
+                else:
+                    data, addr = self.sock.recvfrom(RECV_BUFFER)
             except OSError as exc:
                 if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
                     break
                 if exc.errno == errno.ECONNREFUSED:
                     continue
                 raise
-            sample = self.accept(data, addr[0], now)
+            sample = self.accept(data, addr[0], arrival)
             if sample is None:
                 continue
             if out and out[-1].t == sample.t:

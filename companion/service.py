@@ -5,12 +5,16 @@ The thin I/O shell (DESIGN.md): the MAVLink link (:mod:`companion.link`), the mo
 the systemd watchdog.  All of it runs in one thread; the core is called between I/O, never raced.
 
 **Loop.**  ``clock.wait_until(next cycle, poll)`` blocks on the sockets (attitude samples go to
-the core as they arrive; in realtime mocap too), then one control cycle: commands, the sequence,
-``core.step(t)``, one SET_ACTUATOR_CONTROL_TARGET, the state-log record.  Realtime: the cycle
-times are deadlines on ``time.monotonic`` (``t_k+1 = t_k + dt``, no drift; an overrun of more
-than a period re-anchors the schedule).  Lockstep (docs/mavlink.md): the clock is the newest
-ATTITUDE's ``time_boot_ms``; a cycle runs on the ATTITUDE that reaches the next cycle time, after
-draining the mocap socket, and its setpoint is what advances the SITL by one period.
+the core as they arrive), then one control cycle: commands, the sequence, ``core.step(t)``, one
+SET_ACTUATOR_CONTROL_TARGET, the state-log record.  Realtime: the cycle times are deadlines on
+``time.monotonic`` (``t_k+1 = t_k + dt``, no drift; an overrun of more than a period re-anchors
+the schedule); the UDP link and the mocap socket carry kernel receive stamps and are read once
+per cycle, at its deadline, so the loop wakes 50 times a second instead of for every datagram
+(~200/s), each sample keeping its arrival time (:mod:`companion.rx_stamps`; a serial link, or a
+system without the stamps, still wakes the loop per datagram).  Lockstep (docs/mavlink.md): the
+clock is the newest ATTITUDE's ``time_boot_ms``; a cycle runs on the ATTITUDE that reaches the
+next cycle time, after draining the mocap socket, and its setpoint is what advances the SITL by
+one period.
 
 **Sequence** (:class:`SequenceConfig`).  Wait for the autopilot's HEARTBEAT -> request message
 intervals -> stream idle setpoints (c = 0) -> after ``OFFBOARD_WARMUP`` s, DO_SET_MODE OFFBOARD,
@@ -298,7 +302,7 @@ class Service:
         self.faults = FaultInjector.from_config(cfg.debug)
         self.model_saver = self._start_model()
         self._was_flying = False
-        self.mocap = MocapReceiver(cfg.mocap)
+        self.mocap = MocapReceiver(cfg.mocap, kernel_stamps=not self.clock.lockstep)
         self.commands = LocalCommands(cfg.commands.listen) if cfg.commands.enabled else None
         self.seq = SequenceState(takeoff_pending=cfg.sequence.auto_takeoff)
         self.stats = ServiceStats()
@@ -438,15 +442,26 @@ class Service:
         else:
             eps = LOCKSTEP_EPS if self.clock.lockstep else 0.0
             reached = self.clock.wait_until(self._next_t - eps, self._poll, 0.05)
+        self._read_late()
         if reached:  # the cycle first: housekeeping would add to the sensor-to-actuator latency
             self._cycle()
         self._housekeeping()
         self.telemetry.wake_if_queued()  # the loop goes idle next
 
+    def _read_late(self) -> None:
+        """Realtime: the sockets with kernel receive stamps, read once per pass of the loop (at
+        the cycle's deadline) instead of a wake-up per datagram; samples keep their arrival
+        times (:mod:`companion.rx_stamps`)."""
+        if self.link.reads_late:
+            for sample in self.link.poll():
+                self.core.on_attitude(sample)
+        if self.mocap.kernel_stamps:
+            self._drain_mocap()
+
     def _poll(self, timeout: float) -> None:
         fds = [self.commands] if self.commands else []
-        link_fd = self.link.fileno()
-        if not self.clock.lockstep:
+        link_fd = None if self.link.reads_late else self.link.fileno()
+        if not self.clock.lockstep and not self.mocap.kernel_stamps:
             fds.append(self.mocap)
         try:
             if link_fd is not None:

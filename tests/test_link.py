@@ -230,3 +230,30 @@ def test_serial_link_through_a_pty():
         link.close()
         os.close(master)
         os.close(slave)
+
+
+def test_realtime_udp_link_read_late_keeps_the_kernel_arrival_time(udp_link):
+    """The realtime service reads the link once per cycle: a message read late is stamped when
+    it arrived (kernel receive stamp), not when it was read."""
+    link, peer = udp_link
+    assert link.reads_late
+    time.sleep(0.05)  # the kernel turns receive stamping on shortly after the first request
+    peer.send(peer.heartbeat())
+    peer.send(peer.mav.attitude_encode(5000, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0))
+    time.sleep(0.1)
+    before_read = link.clock.now()
+    samples = link.poll()
+    assert len(samples) == 1 and samples[0].phi == pytest.approx(0.1)
+    assert samples[0].t <= before_read - 0.1 + 0.005  # arrived before the sleep
+    assert link.status.last_heartbeat_t <= before_read - 0.1 + 0.005
+    assert time.perf_counter_ns() - link.last_attitude_ns >= 95_000_000
+    assert link.status.connected
+
+
+def test_lockstep_link_is_read_on_arrival(tmp_path):
+    port = free_udp_port()
+    link = AutopilotLink(LinkConfig(url=f"udpin:127.0.0.1:{port}"), LockstepClock())
+    try:
+        assert link.open() and not link.reads_late
+    finally:
+        link.close()

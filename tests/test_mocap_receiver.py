@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import socket
+import time
 
 import pytest
 
@@ -105,3 +106,28 @@ def test_same_arrival_time_keeps_the_newest(rx):
         assert len(got) + rx.counters.superseded == 3
     finally:
         sender.close()
+
+
+def test_kernel_stamps_give_each_datagram_its_arrival_time():
+    """Read late (the realtime service drains once per cycle), each datagram keeps the time it
+    arrived: the kernel's receive stamp, minus the configured latency."""
+    port = free_udp_port()
+    rx = MocapReceiver(MocapConfig(listen=f"127.0.0.1:{port}", latency=0.01), kernel_stamps=True)
+    try:
+        if not rx.kernel_stamps:
+            pytest.skip("no SO_TIMESTAMPNS here")
+        time.sleep(0.05)  # the kernel turns receive stamping on shortly after the first request
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            tx.sendto(mocap(1000, 1.0, 0.0, 0.0), ("127.0.0.1", port))
+            time.sleep(0.05)
+            tx.sendto(mocap(2000, 2.0, 0.0, 0.0), ("127.0.0.1", port))
+            time.sleep(0.05)
+            now = 100.0
+            samples = rx.poll(now)
+        assert [s.x for s in samples] == [1.0, 2.0]  # not merged: different arrival times
+        first, second = samples
+        assert first.t <= now - 0.01 - 0.1 + 0.005
+        assert second.t - first.t >= 0.045
+        assert second.t <= now - 0.01 - 0.05 + 0.005
+    finally:
+        rx.close()
