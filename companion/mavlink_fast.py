@@ -51,8 +51,15 @@ HOT_MESSAGES = (
 )
 
 
+_MCRF4XX = getattr(mavlink, "mcrf4xx", None)  # fastcrc's C function, as pymavlink uses it
+_EXTRA = [bytes((i,)) for i in range(256)]
+
+
 def crc16(data: bytes | bytearray | memoryview, crc_extra: int) -> int:
-    """MAVLink's CRC-16/MCRF4XX of ``data`` followed by the CRC_EXTRA byte (pymavlink's x25crc)."""
+    """MAVLink's CRC-16/MCRF4XX of ``data`` followed by the CRC_EXTRA byte (pymavlink's x25crc;
+    fastcrc's function called directly when pymavlink has it, without x25crc's object)."""
+    if _MCRF4XX is not None:
+        return _MCRF4XX(_EXTRA[crc_extra], _MCRF4XX(bytes(data), 0xFFFF))
     crc = mavlink.x25crc(bytes(data))
     crc.accumulate(bytes((crc_extra,)))
     return crc.crc

@@ -16,7 +16,7 @@ import companion.mocap_receiver as mocap_module
 from companion.clock import RealtimeClock
 from companion.link import AutopilotLink
 from companion.mavlink_env import mavlink
-from companion.mavlink_fast import HOT_MESSAGES, decode_frames, pack_frame, pack_message
+from companion.mavlink_fast import HOT_MESSAGES, crc16, decode_frames, pack_frame, pack_message
 from companion.mocap_receiver import MocapReceiver
 from companion.service_config import LinkConfig, MocapConfig
 from companion.signing import apply_signing
@@ -237,3 +237,13 @@ def test_actuator_frames_and_sequence_numbers_as_pymavlink_sends_them(tmp_path):
         assert sent[-1] == pack(ref, expected)
         ref.seq = (ref.seq + 1) % 256
     assert mav.seq == 5 and link.counters.sent == 5
+
+
+def test_crc16_is_pymavlinks_x25crc():
+    rng = random.Random(3)
+    for n in (0, 1, 17, 40, 255):
+        data = bytes(rng.randrange(256) for _ in range(n))
+        for extra in (0, 39, 255):
+            ref = mavlink.x25crc(data)
+            ref.accumulate(bytes((extra,)))
+            assert crc16(data, extra) == ref.crc
