@@ -82,6 +82,7 @@ def _serve(args: argparse.Namespace) -> int:
             serial_path_file=args.serial_path_file,
             baud=args.baud,
             lockstep_timeout=args.lockstep_timeout,
+            lockstep_spin=args.lockstep_spin,
             duration=args.duration,
             exit_after_landed=args.exit_after_landed,
             quiet=args.quiet,
@@ -128,6 +129,13 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=0.5,
         help="free-run on the wall clock after this long without actuator targets",
+    )
+    s.add_argument(
+        "--lockstep-spin",
+        type=float,
+        default=0.001,
+        help="lockstep: busy-poll this many wall s for the next actuator target after a step "
+        "before sleeping (0: always sleep; spares a wake-up per step on each side)",
     )
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--sensor-noise", default="on", help="on, off or a scale factor")

@@ -23,7 +23,8 @@ Clocks (:class:`ServerConfig` ``clock``):
   the free run was in); right after, the server sends
   the mocap datagrams, the periodic messages and, last, the ATTITUDE stamped with the new time.
   While no actuator message has arrived for ``lockstep_timeout`` s of wall time, the simulation
-  free-runs on the wall clock (discovery, failsafes).
+  free-runs on the wall clock (discovery, failsafes).  For ``lockstep_spin`` s after sending a
+  step the loop busy-polls its sockets instead of sleeping (the reply usually comes sooner).
 
 SIGINT / SIGTERM end :meth:`SitlServer.run` cleanly (exit status 0).
 """
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import selectors
 import signal
@@ -93,6 +95,12 @@ class ServerConfig:
     serial_path_file: str | None = None
     baud: int = 921600
     lockstep_timeout: float = 0.5
+    #: s of wall time after sending a lockstep step during which the server busy-polls its
+    #: sockets for the next actuator message instead of sleeping in select (0: never): the
+    #: companion's reply usually comes sooner, and then its send need not wake a sleeping process
+    #: nor this one be woken -- on a 2-core VM that took the paper flight from ~28x to ~38x real
+    #: time.  It costs up to this much CPU per step while the peer computes.
+    lockstep_spin: float = 0.001
     duration: float | None = None  # wall-clock seconds, then exit
     exit_after_landed: bool = False
     quiet: bool = False
@@ -452,6 +460,7 @@ class SitlServer:
         self._wall0 = start
         self._sim0 = 0.0
         self._last_tick_wall = start
+        self._spin_from = -math.inf
         self._free_running = c.clock == "realtime"
         self.dispatch(self.autopilot.advance_to(0.0))
         self._announce()
@@ -492,7 +501,16 @@ class SitlServer:
             timeout = TICK - ((now - self._wall0) % TICK)
         else:
             timeout = max(0.0, min(0.05, self._last_tick_wall + self.config.lockstep_timeout - now))
-        for key, _ in self._selector.select(timeout):
+        ready = None
+        spin = self.config.lockstep_spin
+        if not self._free_running and now - self._spin_from < spin:
+            spin_until = self._spin_from + spin
+            ready = self._selector.select(0)
+            while not ready and time.monotonic() < spin_until:
+                ready = self._selector.select(0)
+        if not ready:
+            ready = self._selector.select(timeout)
+        for key, _ in ready:
             link: _Link = key.data
             for msg in link.read():
                 self._on_message(msg, link)
@@ -520,6 +538,7 @@ class SitlServer:
             self.ticks += 1
             target = next_step_end(ap.steps, self._period_steps) / ap.config.physics_hz
             self.dispatch(ap.advance_to(target, sync_links=(link.name,)))
+            self._spin_from = time.monotonic()
 
     def _free_run(self, now: float) -> None:
         """Advance on the wall clock (realtime; lockstep after the timeout)."""

@@ -297,11 +297,15 @@ def _step(p: Peer, t_end: int) -> list:
             return burst
 
 
-@pytest.mark.parametrize("free_run_first", [False, True])
-def test_lockstep_steps_on_the_period_grid_two_attitudes_each(free_run_first: bool):
+@pytest.mark.parametrize(
+    ("free_run_first", "spin"), [(False, "0.001"), (True, "0.001"), (True, "0")]
+)
+def test_lockstep_steps_on_the_period_grid_two_attitudes_each(free_run_first: bool, spin: str):
     """At 100 Hz a 20 ms step sends exactly two ATTITUDE, the second one ending the step at
-    the new time -- also after a free run left the simulated time off the 20 ms grid."""
-    with Peer("--clock", "lockstep", "--no-gcs", "--lockstep-timeout", "0.3") as p:
+    the new time -- also after a free run left the simulated time off the 20 ms grid; the same
+    whether the server busy-polls for the next actuator message or sleeps."""
+    with Peer("--clock", "lockstep", "--no-gcs", "--lockstep-timeout", "0.3",
+              "--lockstep-spin", spin) as p:  # fmt: skip
         if free_run_first:
             time.sleep(0.5)  # free-runs on the wall clock: the time is anywhere on the ms grid
         p.actuator(0.0)  # ends the free run; may complete the free run's period first
