@@ -38,6 +38,7 @@ import contextlib
 import gc
 import json
 import logging
+import math
 import os
 import select
 import signal
@@ -505,7 +506,7 @@ class Service:
             self.seq.stream_since = None
             if not self._started:
                 self._started = True
-                self._next_t = self.clock.now()
+                self._next_t = self._first_cycle_time()
                 self.watchdog.ready()
             if reconnect:
                 self.seq.want_flight = self.seq.takeoff_pending = False
@@ -529,6 +530,17 @@ class Service:
             self._event(t, "autopilot", ev.detail)
         else:
             log.debug("%s: %s", ev.kind, ev.detail)
+
+    def _first_cycle_time(self) -> float:
+        """Now, in lockstep; in realtime the next time on the grid ``dt`` from the HEARTBEAT's
+        arrival (kernel stamp), which was read up to a wait (50 ms) late: the cycles keep the
+        phase they had when the loop woke for every datagram (just after the autopilot's
+        messages arrive, since PX4 and the SITL send HEARTBEAT with an ATTITUDE)."""
+        now = self.clock.now()
+        if self.clock.lockstep or not self.link.reads_late:
+            return now
+        t0 = min(self.link.status.last_heartbeat_t, now)
+        return t0 + math.ceil((now - t0) / self.dt - 1e-9) * self.dt
 
     def _set_phase(self, text: str) -> None:
         if text != self.seq.phase:

@@ -7,6 +7,7 @@ import json
 import socket
 import threading
 import time
+from dataclasses import replace
 
 import pytest
 
@@ -254,3 +255,21 @@ def test_command_cli_without_a_service_fails_cleanly(capsys):
     (port,) = free_udp_ports(1)
     assert main(["command", "status", "--to", f"127.0.0.1:{port}", "--timeout", "0.2"]) == 1
     assert main(["command", "adapt", "maybe"]) == 2
+
+
+def test_realtime_cycles_keep_the_phase_of_the_heartbeats_arrival(tmp_path):
+    """Realtime reads the link late (kernel stamps): the first cycle time lies on the dt grid
+    from the HEARTBEAT's arrival, not wherever the late read happened to be."""
+    cfg = service_config(tmp_path, free_udp_ports(3))
+    cfg = replace(cfg, link=replace(cfg.link, clock="realtime"))
+    service = Service(cfg)
+    try:
+        assert service.link.open() and service.link.reads_late
+        now = service.clock.now()
+        hb = now - 0.047
+        service.link.status.last_heartbeat_t = hb
+        t = service._first_cycle_time()
+        k = (t - hb) / service.dt
+        assert t >= now and abs(k - round(k)) < 1e-6 and t - now < service.dt
+    finally:
+        service.close()
