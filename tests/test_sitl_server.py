@@ -344,8 +344,9 @@ def test_serial_pty_link():
         assert v is not None and v.flight_sw_version == PX4_SW_VERSION
         serial_conn.write(os.urandom(500))  # garbage on the serial line
         # A stream parser may swallow the next frame into a garbage frame's claimed length
-        # (PX4's does too): a client retries, as MAVSDK and the companion do.
-        for _ in range(5):
+        # (PX4's does too): a client retries, as MAVSDK and the companion do.  A garbage header
+        # can claim up to 280 bytes (255 + header + signature): 10 tries of 41 bytes get past it.
+        for _ in range(10):
             serial_conn.mav.command_long_send(1, 1, 31000, 0, 0, 0, 0, 0, 0, 0, 0)
             ack = serial_conn.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.5)
             if ack is not None:
