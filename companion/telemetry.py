@@ -392,7 +392,6 @@ class ZenohTelemetry:
         self._own_session = session is None
         self.session = open_session(vehicle_session_config(cfg)) if session is None else session
         self._queue: deque = deque(maxlen=cfg.queue_size)
-        self._period = 1.0 / rate_hz
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._wake = threading.Lock()  # a binary semaphore: released = something was queued
         self._unsignalled = False  # queued by publish_cycle(wake=False), not woken for yet
