@@ -44,7 +44,7 @@ from companion import rx_stamps
 from companion.clock import Clock
 from companion.frames import frd_to_flu, ned_euler_to_ctrl
 from companion.mavlink_env import mavlink, mavutil  # sets MAVLINK20 before pymavlink
-from companion.mavlink_fast import decode_frames, pack_frame
+from companion.mavlink_fast import decode_hot_prefix, pack_frame
 from companion.measurements import AttitudeSample
 from companion.service_config import LinkConfig
 
@@ -282,13 +282,12 @@ class AutopilotLink:
 
     def _parse(self, data: bytes, out: list[AttitudeSample]) -> None:
         mav = self._conn.mav
-        if mav.buf_len() == 0 and mav.signing.secret_key is None:
-            msgs, start = decode_frames(data)  # the hot frames (companion.mavlink_fast)
-            for msg in msgs:
-                self._handle(msg, out)
-            if start == len(data):
-                return
-            data = data[start:]  # the rest as ever: pymavlink decodes, rejects and counts
+        hot, rest = decode_hot_prefix(mav, data)  # the hot frames (companion.mavlink_fast)
+        for msg in hot:
+            self._handle(msg, out)
+        if rest is None:
+            return
+        data = rest  # the rest as ever: pymavlink decodes, rejects and counts
         try:
             msgs = mav.parse_buffer(data) or []
         except Exception:  # a decoder bug must not take the loop down

@@ -169,6 +169,19 @@ def decode_frames(data: bytes, start: int = 0) -> tuple[list[FastMessage], int]:
     return out, i
 
 
+def decode_hot_prefix(mav: Any, data: bytes) -> tuple[list[FastMessage], bytes | None]:
+    """:func:`decode_frames` for a datagram that pymavlink parser ``mav`` would parse next:
+    ``(messages, rest)``, ``rest`` the bytes ``mav`` must still parse, or None when the hot
+    frames were the whole datagram.
+
+    Nothing is taken (``([], data)``) while ``mav`` holds part of a frame (the datagram goes on
+    with it) or has a signing key (pymavlink checks signatures and its unsigned-frame policy)."""
+    if mav.buf_len() != 0 or mav.signing.secret_key is not None:
+        return [], data
+    msgs, start = decode_frames(data)
+    return msgs, (None if start == len(data) else data[start:])
+
+
 def pack_frame(msg_class: Any, values: Sequence[Any], seq: int, sysid: int, compid: int) -> bytes:
     """An unsigned MAVLink 2 frame of ``msg_class`` (a pymavlink message class) with the wire
     values ``values`` (in ``msg_class.unpacker``'s order, arrays flattened), exactly as

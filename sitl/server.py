@@ -47,7 +47,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from companion.mavlink_env import mavlink as ml
-from companion.mavlink_fast import decode_frames, pack_message
+from companion.mavlink_fast import decode_hot_prefix, pack_message
 from sitl.autopilot import (
     ALL_LINKS,
     MOCAP,
@@ -192,13 +192,11 @@ class _Link:
 
     def _parse(self, data: bytes) -> list[Any]:
         self.stats.rx_bytes += len(data)
-        fast: list[Any] = []
-        if self.mav.buf_len() == 0 and self.mav.signing.secret_key is None:
-            fast, start = decode_frames(data)  # valid actuator targets (companion.mavlink_fast)
-            self.stats.rx_messages += len(fast)
-            if start == len(data):
-                return fast
-            data = data[start:]  # the rest as ever: pymavlink decodes, rejects and counts
+        fast, rest = decode_hot_prefix(self.mav, data)  # valid actuator targets
+        self.stats.rx_messages += len(fast)
+        if rest is None:
+            return fast
+        data = rest  # the rest as ever: pymavlink decodes, rejects and counts
         try:
             msgs = self.mav.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 -- pymavlink raises many kinds on garbage

@@ -16,7 +16,14 @@ import companion.mocap_receiver as mocap_module
 from companion.clock import RealtimeClock
 from companion.link import AutopilotLink
 from companion.mavlink_env import mavlink
-from companion.mavlink_fast import HOT_MESSAGES, crc16, decode_frames, pack_frame, pack_message
+from companion.mavlink_fast import (
+    HOT_MESSAGES,
+    crc16,
+    decode_frames,
+    decode_hot_prefix,
+    pack_frame,
+    pack_message,
+)
 from companion.mocap_receiver import MocapReceiver
 from companion.service_config import LinkConfig, MocapConfig
 from companion.signing import apply_signing
@@ -105,6 +112,22 @@ def test_signed_frames_are_left_to_pymavlink():
     assert decode_frames(signed) == ([], 0)
 
 
+def test_hot_prefix_leaves_a_parser_mid_frame_or_with_a_key_to_pymavlink():
+    mav = encoder(1, 1)
+    att = pack(mav, mav.attitude_encode(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+    hb = pack(mav, mav.heartbeat_encode(2, 12, 0, 0, 3))
+    parser = mavlink.MAVLink(None)
+    msgs, rest = decode_hot_prefix(parser, att + att)
+    assert len(msgs) == 2 and rest is None  # the whole datagram
+    msgs, rest = decode_hot_prefix(parser, att + hb)
+    assert len(msgs) == 1 and rest == hb  # HEARTBEAT stays for pymavlink
+    parser.parse_buffer(att[:5])  # part of a frame held: the next datagram continues it
+    assert decode_hot_prefix(parser, att) == ([], att)
+    keyed = mavlink.MAVLink(None)
+    apply_signing(keyed, KEY, 0)
+    assert decode_hot_prefix(keyed, att) == ([], att)  # signature policy is pymavlink's
+
+
 def test_pack_equals_pymavlink_on_random_actuator_targets():
     rng = random.Random(5)
     cls = mavlink.MAVLink_set_actuator_control_target_message
@@ -133,7 +156,10 @@ def test_pack_message_equals_pymavlink_on_random_hot_messages():
 
 # -- the link and the mocap receiver: the same results and counters as pymavlink alone -----------
 def pymavlink_only(monkeypatch, module) -> None:
-    monkeypatch.setattr(module, "decode_frames", lambda data, start=0: ([], start))
+    if hasattr(module, "decode_hot_prefix"):  # the link (and the SITL)
+        monkeypatch.setattr(module, "decode_hot_prefix", lambda mav, data: ([], data))
+    else:  # the mocap receiver's fresh parser per datagram
+        monkeypatch.setattr(module, "decode_frames", lambda data, start=0: ([], start))
 
 
 def offline_link(signing: bool = False) -> AutopilotLink:
