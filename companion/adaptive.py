@@ -206,6 +206,19 @@ except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
             return np.full_like(m, np.nan)
 
 
+def projection_box(a0: np.ndarray, robust: Robustness) -> tuple[np.ndarray, np.ndarray]:
+    """The projection's bounds (lo, hi) around A_hat_0 (4 x N, or a stack (M, 4, N)): each entry
+    within ``projection_ratio`` of its nominal value with its sign kept; entries that are zero
+    in A_hat_0 (below 1e-6 of their row's largest) within +-``projection_zero_band`` x that."""
+    lo_r, hi_r = robust.projection_ratio
+    row_scale = np.abs(a0).max(axis=-1, keepdims=True)
+    band = robust.projection_zero_band * row_scale * np.ones_like(a0)
+    small = np.abs(a0) < 1e-6 * row_scale
+    lo = np.where(a0 > 0, lo_r * a0, hi_r * a0)
+    hi = np.where(a0 > 0, hi_r * a0, lo_r * a0)
+    return np.where(small, -band, lo), np.where(small, band, hi)
+
+
 def unit_free_condition_sq(
     gram: np.ndarray, gram_inv: np.ndarray, gram0: np.ndarray, gram0_inv: np.ndarray
 ) -> float:
@@ -268,7 +281,7 @@ class AdaptiveController:
         # X = R^-1 A_hat with R R^T = A_hat_0 A_hat_0^T: A_hat in the unit-free input space
         self._unit_free = np.linalg.inv(np.linalg.cholesky(self._gram0))
         self._max_condition_sq = self.robust.max_condition**2
-        self._lo, self._hi = self._projection_box(a0)
+        self._lo, self._hi = projection_box(a0, self.robust)
         self._u_min = self.robust.c_min**2
         self._u_max = self.robust.c_max**2
         tau = self.robust.regressor_tau
@@ -276,17 +289,6 @@ class AdaptiveController:
         self.reset()
 
     # -- estimate management -------------------------------------------------------------
-    def _projection_box(self, a0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lo_r, hi_r = self.robust.projection_ratio
-        row_scale = np.abs(a0).max(axis=1, keepdims=True)
-        band = self.robust.projection_zero_band * row_scale * np.ones_like(a0)
-        small = np.abs(a0) < 1e-6 * row_scale
-        lo = np.where(a0 > 0, lo_r * a0, hi_r * a0)
-        hi = np.where(a0 > 0, hi_r * a0, lo_r * a0)
-        lo = np.where(small, -band, lo)
-        hi = np.where(small, band, hi)
-        return lo, hi
-
     def reset(self, a_hat: np.ndarray | None = None) -> None:
         """Restart from A_hat_0 (or from a given estimate, e.g. one learned earlier)."""
         start = self.a0 if a_hat is None else np.array(a_hat, dtype=float)

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.adaptive import AdaptiveGains, Leakage, Robustness
+from companion.adaptive import AdaptiveGains, Leakage, Robustness, projection_box
 from companion.allocation import lower_collective
 from companion.config import FlightConfig
 from companion.constants import G
@@ -315,13 +315,7 @@ class BatchAdaptive:
         self.lam_dt = np.array(gains.lam, dtype=float)[:, None] * self.dt
         self.gram0 = self.a0 @ np.swapaxes(self.a0, 1, 2)  # (M, 4, 4)
         self.gram0_inv = np.linalg.inv(self.gram0)
-        lo_r, hi_r = robust.projection_ratio
-        scale = np.abs(self.a0).max(axis=2, keepdims=True)
-        small = np.abs(self.a0) < 1e-6 * scale
-        band = robust.projection_zero_band * scale * np.ones_like(self.a0)
-        lo = np.where(self.a0 > 0, lo_r * self.a0, hi_r * self.a0)
-        hi = np.where(self.a0 > 0, hi_r * self.a0, lo_r * self.a0)
-        self.lo, self.hi = np.where(small, -band, lo), np.where(small, band, hi)
+        self.lo, self.hi = projection_box(self.a0, robust)
         self.u_min, self.u_max = robust.c_min**2, robust.c_max**2
         self.a_hat = self.a0.copy()
         b, ok = self._checked_inverse(self.a_hat)
