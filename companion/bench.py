@@ -9,7 +9,8 @@ are shared and noisy.  The figures:
 * the in-process simulation's real-time factor (one quad, 1 kHz RK4);
 * the service over MAVLink against ``sitl serve``: sensor-to-actuator latency and real-time
   factor of the lockstep paper flight (:mod:`companion.bench_service`), 50 Hz period jitter,
-  CPU and RSS of ``companion run`` in a realtime hover;
+  CPU and RSS of ``companion run`` in a realtime hover, on a core of its own as deployed and
+  unpinned, side by side;
 * ``sitl serve`` alone in lockstep with a minimal client (:mod:`sitl.bench_server`);
 * telemetry: publish cost on the loop and delivery latency (:mod:`companion.bench_telemetry`);
 * campaign throughput: batch vehicle-flights (:mod:`sitl.batch`).
@@ -145,6 +146,10 @@ def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
         ("simulation_quad_1khz", lambda: bench_simulation(5.0 if quick else 20.0)),
         ("service_lockstep", lambda: bench_lockstep_paper(30.0 if quick else 75.0)),
         ("service_realtime", lambda: bench_realtime_hover(5.0 if quick else 10.0)),
+        (
+            "service_realtime_unpinned",
+            lambda: bench_realtime_hover(5.0 if quick else 10.0, pin=False),
+        ),
         ("sitl_lockstep", lambda: asdict(lockstep_rtf(15.0 if quick else 75.0))),
         ("telemetry", lambda: bench_telemetry(quick=quick)),
         ("campaign_throughput", lambda: bench_campaign_throughput(1000, 15.0 if quick else 75.0)),
@@ -209,27 +214,35 @@ def bench_rows(r: dict) -> list[str]:
                 f">= 30x real time ({ls['flight_sim_s']:.0f} s in {ls['flight_wall_s']:.1f} s)",
             )
         )
-    if "service_realtime" in r:
-        rt = r["service_realtime"]
+    for key, where in (
+        ("service_realtime", "own core"),
+        ("service_realtime_unpinned", "unpinned"),
+    ):
+        if key not in r:
+            continue
+        rt = r[key]
+        if key == "service_realtime" and not rt.get("service_cpus"):
+            where = "unpinned: < 2 CPUs"
         rows.append(
             _row(
-                "50 Hz period jitter, realtime (us)",
+                f"50 Hz period jitter, realtime, {where} (us)",
                 f"{rt['jitter_us']['p50']:.0f}",
                 f"{rt['jitter_us']['p99']:.0f}",
-                "p99 <= 500",
+                "p99 <= 500" if key == "service_realtime" else "(reference)",
             )
         )
         rows.append(
             _row(
-                "companion run CPU at 50 Hz, realtime",
+                f"companion run CPU at 50 Hz, {where}",
                 f"{rt['cpu_percent']:.2f}%",
                 "",
-                "<= 3 % of one core",
+                "<= 3 % of one core" if key == "service_realtime" else "(reference)",
             )
         )
-        rows.append(
-            _row("companion run resident memory", f"{rt['rss_mb']:.1f} MB", "", "<= 100 MB")
-        )
+        if key == "service_realtime":
+            rows.append(
+                _row("companion run resident memory", f"{rt['rss_mb']:.1f} MB", "", "<= 100 MB")
+            )
     if "sitl_lockstep" in r:
         sl = r["sitl_lockstep"]
         rows.append(

@@ -11,6 +11,12 @@ Each function starts the two processes on free loopback ports, flies, and return
   resident memory, and the age of the newest ATTITUDE when the setpoint goes out, from its kernel
   receive stamp (p50 / p99; the loop reads its sockets at the cycle's deadline, so with a 100 Hz
   stream and a timer-driven loop that is up to 10 ms plus the cycle's time by construction).
+  ``pin=True`` (the default) runs the service on a core of its own, as ``deploy/install.sh``
+  configures it (``CPUAffinity=``), and ``sitl serve`` -- on a vehicle the Pixhawk, a separate
+  board -- on the others; ``pin=False`` lets the scheduler place both.  On a 2-core VM pinning
+  cut the service's CPU from 3.7-4.6 % to 2.7-3.0 % and the jitter p99 from 0.5-1.1 ms to
+  0.3 ms: an unpinned service migrates between cores and starts cycles on cold caches (a 4x4
+  inverse that takes 3 us warm took 60 us as a cycle's first numpy call).
 
 Targets (issue 3): latency p99 <= 1 ms, jitter p99 <= 0.5 ms, CPU <= 3 %, RSS <= 100 MB,
 lockstep >= 30x real time.
@@ -71,8 +77,20 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def bench_realtime_hover(hover_s: float = 10.0) -> dict:
-    """CPU, RSS, period jitter and attitude age of the realtime service in hover."""
+def core_split(available: set[int] | None = None) -> tuple[set[int], set[int]] | None:
+    """(the service's CPU, the SITL's CPUs): the highest available CPU for the service, the
+    rest for the SITL; None with fewer than two CPUs."""
+    cpus = sorted(os.sched_getaffinity(0) if available is None else available)
+    if len(cpus) < 2:
+        return None
+    return {cpus[-1]}, set(cpus[:-1])
+
+
+def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True) -> dict:
+    """CPU, RSS, period jitter and attitude age of the realtime service in hover (``pin``: on
+    a core of its own, see the module docstring)."""
+    split = core_split() if pin else None
+    service_cpus, sitl_cpus = split if split is not None else (None, None)
     names = ("offboard_bind", "offboard_target", "mocap", "commands")
     ports = dict(zip(names, free_udp_ports(len(names)), strict=True))
     with tempfile.TemporaryDirectory() as tmp:
@@ -85,8 +103,10 @@ def bench_realtime_hover(hover_s: float = 10.0) -> dict:
             f'[logging]\ndirectory = "{out / "logs"}"\nlevel = "warning"\n'
         )
         args = sitl_args(ports, lockstep=False, vehicle="paper", seed=1)
-        companion, cfh = _spawn(["-m", "companion", "run", "--config", str(cfg)], out / "c.out")
-        sitl, sfh = _spawn(args, out / "s.out")
+        companion, cfh = _spawn(
+            ["-m", "companion", "run", "--config", str(cfg)], out / "c.out", service_cpus
+        )
+        sitl, sfh = _spawn(args, out / "s.out", sitl_cpus)
         try:
             time.sleep(8.0)  # link up, OFFBOARD, arm, climb to the set-point
             cpu0, w0 = _cpu_seconds(companion.pid), time.monotonic()
@@ -103,6 +123,7 @@ def bench_realtime_hover(hover_s: float = 10.0) -> dict:
     periods = np.diff([r["wall"] for r in records])
     return {
         "hover_s": hover_s,
+        "service_cpus": sorted(service_cpus) if service_cpus else None,
         "cpu_percent": 100.0 * cpu,
         "rss_mb": rss,
         "period_mean_us": float(np.mean(periods) * 1e6),
@@ -115,10 +136,13 @@ def run_service_bench(quick: bool = False) -> dict:
     """Both benchmarks, printed; returns {"lockstep": ..., "realtime": ...}."""
     lockstep = bench_lockstep_paper(30.0 if quick else 75.0)
     realtime = bench_realtime_hover(5.0 if quick else 10.0)
+    unpinned = bench_realtime_hover(5.0 if quick else 10.0, pin=False)
     from companion.bench import bench_rows  # the one table format of `companion bench`
 
-    print("\n".join(bench_rows({"service_lockstep": lockstep, "service_realtime": realtime})))
-    return {"lockstep": lockstep, "realtime": realtime}
+    r = {"service_lockstep": lockstep, "service_realtime": realtime,
+         "service_realtime_unpinned": unpinned}  # fmt: skip
+    print("\n".join(bench_rows(r)))
+    return {"lockstep": lockstep, "realtime": realtime, "realtime_unpinned": unpinned}
 
 
 if __name__ == "__main__":

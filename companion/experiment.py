@@ -126,12 +126,18 @@ def sitl_args(ports: dict[str, int], *, lockstep: bool, vehicle: str, seed: int)
     ]  # fmt: skip
 
 
-def _spawn(args: list[str], log_path: Path) -> tuple[subprocess.Popen, object]:
+def _spawn(
+    args: list[str], log_path: Path, cpus: set[int] | None = None
+) -> tuple[subprocess.Popen, object]:
+    """``python args...`` with output to ``log_path``; ``cpus``: pinned to those CPUs from
+    before ``exec`` (as ``taskset`` does), so every thread it starts inherits them."""
     fh = log_path.open("wb")
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(REPO)}
+    pin = None if cpus is None else (lambda: os.sched_setaffinity(0, cpus))
     proc = subprocess.Popen(
-        [sys.executable, *args], cwd=log_path.parent, stdout=fh, stderr=subprocess.STDOUT, env=env
-    )
+        [sys.executable, *args], cwd=log_path.parent, stdout=fh, stderr=subprocess.STDOUT,
+        env=env, preexec_fn=pin,
+    )  # fmt: skip
     return proc, fh
 
 

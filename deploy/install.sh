@@ -1,12 +1,13 @@
 #!/bin/sh
 # Install adaptive-companion as a systemd service (idempotent: run it again to upgrade).
 #
-#   sudo deploy/install.sh [--enable] [--start] [--signing-key FILE]
+#   sudo deploy/install.sh [--enable] [--start] [--signing-key FILE] [--cpu LIST]
 #
 # Installs: a virtual environment with the package in /opt/NAME/venv, the unit in
 # /etc/systemd/system/NAME.service, the example configuration in /etc/NAME/ (companion.toml is
 # written only if it does not exist yet: an existing configuration is always kept), and with
-# --signing-key the key (root only, 0600) plus a drop-in that loads it as a systemd credential.
+# --signing-key the key (root only, 0600) plus a drop-in that loads it as a systemd credential,
+# and a drop-in that pins the service to a core of its own (CPUAffinity=, see --cpu).
 #
 # Options:
 #   --root DIR        install under DIR instead of / (tests, images); never runs systemctl
@@ -16,6 +17,8 @@
 #                     directory above this script)
 #   --pip-args ARGS   extra pip arguments, e.g. "--no-index --find-links /srv/wheels"
 #   --signing-key F   install F as the MAVLink signing key and the LoadCredential= drop-in
+#   --cpu LIST        CPUs for the service (CPUAffinity=, e.g. 3 or 2-3); "auto" (default):
+#                     this machine's highest-numbered CPU if it has two or more; "none": unpinned
 #   --no-systemctl    do not call systemctl (implied by --root other than /)
 #   --enable          systemctl enable the service
 #   --start           systemctl restart the service now
@@ -28,11 +31,12 @@ HERE=$(cd "$(dirname "$0")" && pwd)
 SOURCE=$(dirname "$HERE")
 PIP_ARGS=
 SIGNING_KEY=
+CPUS=auto
 SYSTEMCTL=yes
 ENABLE=no
 START=no
 
-usage() { sed -n '2,23p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,24p' "$0" | sed 's/^# \{0,1\}//'; }
 die() { echo "install.sh: $*" >&2; exit 1; }
 
 while [ $# -gt 0 ]; do
@@ -43,6 +47,7 @@ while [ $# -gt 0 ]; do
         --source) SOURCE=${2:?--source needs a directory}; shift 2 ;;
         --pip-args) PIP_ARGS=${2-}; shift 2 ;;
         --signing-key) SIGNING_KEY=${2:?--signing-key needs a file}; shift 2 ;;
+        --cpu) CPUS=${2:?--cpu needs a CPU list, auto or none}; shift 2 ;;
         --no-systemctl) SYSTEMCTL=no; shift ;;
         --enable) ENABLE=yes; shift ;;
         --start) START=yes; shift ;;
@@ -54,6 +59,14 @@ done
 case "$NAME" in
     *[!A-Za-z0-9_.-]*|'') die "--name must be letters, digits, '.', '_', '-'" ;;
 esac
+case "$CPUS" in
+    auto|none) ;;
+    *[!0-9,-]*|''|[,-]*) die "--cpu must be a CPU list such as 3 or 2-3, auto or none (got '$CPUS')" ;;
+esac
+if [ "$CPUS" = auto ]; then
+    N=$(getconf _NPROCESSORS_ONLN 2>/dev/null || echo 1)
+    if [ "$N" -ge 2 ]; then CPUS=$((N - 1)); else CPUS=none; fi
+fi
 ROOT=${ROOT%/}
 [ -z "$ROOT" ] || SYSTEMCTL=no  # a staging root: never touch the running system
 case "$SOURCE" in
@@ -106,6 +119,16 @@ if [ -n "$SIGNING_KEY" ]; then
         > "$DROPIN/signing.conf"
     chmod 0644 "$DROPIN/signing.conf"
     say "installed the signing key $ETC/signing.key; set [signing] enabled = true in the config"
+fi
+
+if [ "$CPUS" != none ]; then
+    install -d -m 0755 "$DROPIN"
+    sed "s/@CPUS@/$CPUS/" "$HERE/adaptive-companion.service.d/cpu-affinity.conf" \
+        > "$DROPIN/cpu-affinity.conf"
+    chmod 0644 "$DROPIN/cpu-affinity.conf"
+    say "pinned the service to CPU $CPUS (drop-in cpu-affinity.conf; --cpu none to leave it out)"
+else
+    rm -f "$DROPIN/cpu-affinity.conf"
 fi
 
 # 4. systemd

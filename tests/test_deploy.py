@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DEPLOY = ROOT / "deploy"
 UNIT = DEPLOY / "adaptive-companion.service"
 DROPIN = DEPLOY / "adaptive-companion.service.d" / "signing.conf"
+CPU_DROPIN = DEPLOY / "adaptive-companion.service.d" / "cpu-affinity.conf"
 EXAMPLE = DEPLOY / "companion.example.toml"
 NAME = "adaptive-companion"
 
@@ -144,6 +145,8 @@ def test_systemd_analyze_verify(tmp_path):
     unit.write_text(UNIT.read_text().replace(f"/opt/{NAME}", str(tmp_path / "opt" / NAME)))
     (tmp_path / f"{NAME}.service.d").mkdir()
     shutil.copy(DROPIN, tmp_path / f"{NAME}.service.d" / "signing.conf")
+    cpu_conf = CPU_DROPIN.read_text().replace("@CPUS@", "0")  # as install.sh --cpu 0 writes it
+    (tmp_path / f"{NAME}.service.d" / "cpu-affinity.conf").write_text(cpu_conf)
     r = subprocess.run(
         [tool, "verify", "--man=no", str(unit)],
         capture_output=True,
@@ -231,13 +234,16 @@ def test_install_twice_keeps_config_then_uninstall(tmp_path, fake_systemctl):
         "--signing-key",
         str(key),
     ]
-    first = _run("install.sh", *args, env=env)
+    first = _run("install.sh", *args, "--cpu", "1", env=env)
     etc = root / "etc" / NAME
     unit = root / "etc" / "systemd" / "system" / f"{NAME}.service"
     venv_py = root / "opt" / NAME / "venv" / "bin" / "python"
     assert "wrote" in first.stdout
     assert unit.read_text() == UNIT.read_text()
     assert (unit.parent / f"{NAME}.service.d" / "signing.conf").is_file()
+    cpu_conf = unit.parent / f"{NAME}.service.d" / "cpu-affinity.conf"
+    assert _unit_settings(cpu_conf.read_text())["CPUAffinity"] == ["1"]
+    assert "pinned the service to CPU 1" in first.stdout
     assert (etc / "companion.toml").read_text() == EXAMPLE.read_text()
     assert (etc / "signing.key").stat().st_mode & 0o777 == 0o600
     assert (root / "opt" / NAME / "README.md").is_file()
@@ -245,12 +251,19 @@ def test_install_twice_keeps_config_then_uninstall(tmp_path, fake_systemctl):
     assert subprocess.run(import_check, capture_output=True, text=True, timeout=30).stdout == "ok\n"
 
     (etc / "companion.toml").write_text("[link]\nurl = '/dev/ttyAMA0'\n")  # the operator's edit
-    second = _run("install.sh", *args, env=env)
+    second = _run("install.sh", *args, "--cpu", "none", env=env)
+    assert not cpu_conf.exists(), "--cpu none takes the pinning drop-in out"
     assert "reusing the virtual environment" in second.stdout
     assert "kept the existing configuration" in second.stdout
     assert (etc / "companion.toml").read_text() == "[link]\nurl = '/dev/ttyAMA0'\n"
     assert (etc / "companion.example.toml").read_text() == EXAMPLE.read_text()
     assert unit.read_text() == UNIT.read_text()
+    third = _run("install.sh", *args, env=env)  # --cpu auto: the highest-numbered CPU
+    n = os.sysconf("SC_NPROCESSORS_ONLN")
+    if n >= 2:
+        assert _unit_settings(cpu_conf.read_text())["CPUAffinity"] == [str(n - 1)]
+    else:
+        assert not cpu_conf.exists() and "pinned" not in third.stdout
 
     (root / "var" / "lib" / NAME).mkdir(parents=True)
     (root / "var" / "lib" / NAME / "model.json").write_text("{}")
@@ -265,7 +278,9 @@ def test_install_twice_keeps_config_then_uninstall(tmp_path, fake_systemctl):
 
 def test_install_refuses_bad_options(tmp_path, fake_systemctl):
     env, calls = fake_systemctl
-    for args in (["--bogus"], ["--name", "a b"], ["--source", str(tmp_path)]):
+    bad = (["--bogus"], ["--name", "a b"], ["--source", str(tmp_path)], ["--cpu", "x"],
+           ["--cpu", "-1"], ["--cpu", ""])  # fmt: skip
+    for args in bad:
         r = subprocess.run(
             ["sh", str(DEPLOY / "install.sh"), "--root", str(tmp_path / "r"), *args],
             capture_output=True,
@@ -274,5 +289,7 @@ def test_install_refuses_bad_options(tmp_path, fake_systemctl):
             timeout=30,
         )
         assert r.returncode != 0, args
+        if args[0] == "--cpu":
+            assert "--cpu" in r.stderr, r.stderr  # the error names the option
     assert not (tmp_path / "r").exists()
     assert not calls.exists()
