@@ -10,7 +10,7 @@ are shared and noisy.  The figures:
 * the service over MAVLink against ``sitl serve``: sensor-to-actuator latency and real-time
   factor of the lockstep paper flight (:mod:`companion.bench_service`), 50 Hz period jitter,
   CPU and RSS of ``companion run`` in a realtime hover, on a core of its own as deployed and
-  unpinned, side by side;
+  unpinned, side by side, and the CPU of its I/O alone for reference;
 * ``sitl serve`` alone in lockstep with a minimal client (:mod:`sitl.bench_server`);
 * telemetry: publish cost on the loop and delivery latency (:mod:`companion.bench_telemetry`);
 * campaign throughput: batch vehicle-flights (:mod:`sitl.batch`).
@@ -134,7 +134,7 @@ def bench_campaign_throughput(
 
 def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
     """Measure everything (``quick``: fewer samples, shorter flights), print one table."""
-    from companion.bench_service import bench_lockstep_paper, bench_realtime_hover
+    from companion.bench_service import bench_io_floor, bench_lockstep_paper, bench_realtime_hover
     from companion.bench_telemetry import bench_telemetry
     from sitl.bench_server import lockstep_rtf
 
@@ -150,6 +150,7 @@ def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
             "service_realtime_unpinned",
             lambda: bench_realtime_hover(5.0 if quick else 10.0, pin=False),
         ),
+        ("service_io_floor", lambda: bench_io_floor(5.0 if quick else 10.0)),
         ("sitl_lockstep", lambda: asdict(lockstep_rtf(15.0 if quick else 75.0))),
         ("telemetry", lambda: bench_telemetry(quick=quick)),
         ("campaign_throughput", lambda: bench_campaign_throughput(1000, 15.0 if quick else 75.0)),
@@ -243,6 +244,16 @@ def bench_rows(r: dict) -> list[str]:
             rows.append(
                 _row("companion run resident memory", f"{rt['rss_mb']:.1f} MB", "", "<= 100 MB")
             )
+    if "service_io_floor" in r:
+        io = r["service_io_floor"]
+        rows.append(
+            _row(
+                "the service's I/O alone at 50 Hz, own core",
+                f"{io['cpu_percent']:.2f}%",
+                "",
+                f"(reference: wake, drain {io['datagrams_per_cycle']:.1f} datagrams, send 1)",
+            )
+        )
     if "sitl_lockstep" in r:
         sl = r["sitl_lockstep"]
         rows.append(

@@ -6,6 +6,8 @@ Each function starts the two processes on free loopback ports, flies, and return
   flight (simulated time / wall time between take-off and landing, from the state log's
   per-cycle wall stamps) and the sensor-to-actuator latency (the triggering ATTITUDE received ->
   its SET_ACTUATOR_CONTROL_TARGET sent: the companion's whole reaction time), p50 / p99;
+* :func:`bench_io_floor` -- for reference, the CPU of the service's I/O alone at 50 Hz (wake,
+  drain both sockets, send one frame), on the same core;
 * :func:`bench_realtime_hover` -- a realtime hover at 50 Hz: period jitter (|send-to-send
   period - 20 ms|) p50 / p99, the service's CPU (% of one core, from /proc over the hover), its
   resident memory, and the age of the newest ATTITUDE when the setpoint goes out, from its kernel
@@ -132,17 +134,97 @@ def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True) -> dict:
     }
 
 
+def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
+    """The CPU of the service's I/O alone, for reference: this process, on the core the service
+    would have, wakes at 50 Hz as the service does (1 ns timer slack, one blocking wait per
+    cycle), drains the link and mocap sockets with their kernel receive stamps and sends one
+    pre-packed SET_ACTUATOR_CONTROL_TARGET per cycle to a realtime ``sitl serve`` -- no
+    decoding, no control law, no logs, no telemetry.  What ``companion run`` costs above this
+    is the Python work of the cycle."""
+    import select
+    import socket
+
+    from companion import rx_stamps
+    from companion.clock import precise_timers
+    from companion.link import _ACTUATOR_TARGET
+    from companion.mavlink_env import mavlink
+    from companion.mavlink_fast import pack_frame
+
+    names = ("offboard_bind", "offboard_target", "mocap")
+    ports = dict(zip(names, free_udp_ports(len(names)), strict=True))
+    split = core_split() if pin else None
+    mine = os.sched_getaffinity(0)
+    socks = []
+    for name in ("offboard_target", "mocap"):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", ports[name]))
+        sock.setblocking(False)
+        rx_stamps.enable(sock)
+        socks.append(sock)
+    autopilot = ("127.0.0.1", ports["offboard_bind"])
+    mav = mavlink.MAVLink(None, srcSystem=245, srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
+    unused = ("ATTITUDE_QUATERNION", "HIGHRES_IMU", "LOCAL_POSITION_NED")  # as the service
+    interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    setup = [
+        mav.command_long_encode(1, 1, interval, 0, getattr(mavlink, f"MAVLINK_MSG_ID_{n}"), -1,
+                                0, 0, 0, 0, 0).pack(mav)
+        for n in unused
+    ]  # fmt: skip
+    frame = pack_frame(_ACTUATOR_TARGET, (0, *[0.0] * 8, 0, 1, 1), 0, 245, 191)
+    with tempfile.TemporaryDirectory() as tmp:
+        args = sitl_args(ports, lockstep=False, vehicle="paper", seed=1)
+        sitl, sfh = _spawn(args, Path(tmp) / "s.out", split[1] if split else None)
+        try:
+            if split:
+                os.sched_setaffinity(0, split[0])
+            precise_timers()
+            time.sleep(1.0)
+            for msg in setup:
+                socks[0].sendto(msg, autopilot)
+            time.sleep(1.0)
+            received, cycles = 0, 0
+            cpu0, w0 = time.thread_time(), time.monotonic()
+            deadline = w0
+            while deadline - w0 < duration_s:
+                deadline += 0.02
+                select.select([], [], [], max(0.0, deadline - time.monotonic()))
+                for sock in socks:
+                    while True:
+                        try:
+                            rx_stamps.recv_stamped(sock, 65535)
+                        except BlockingIOError:
+                            break
+                        received += 1
+                socks[0].sendto(frame, autopilot)
+                cycles += 1
+            wall = time.monotonic() - w0
+            cpu = time.thread_time() - cpu0
+        finally:
+            os.sched_setaffinity(0, mine)
+            _stop(sitl)
+            sfh.close()
+            for sock in socks:
+                sock.close()
+    return {
+        "duration_s": wall,
+        "cpu_percent": 100.0 * cpu / wall,
+        "datagrams_per_cycle": received / max(cycles, 1),
+        "service_cpus": sorted(split[0]) if split else None,
+    }
+
+
 def run_service_bench(quick: bool = False) -> dict:
     """Both benchmarks, printed; returns {"lockstep": ..., "realtime": ...}."""
     lockstep = bench_lockstep_paper(30.0 if quick else 75.0)
     realtime = bench_realtime_hover(5.0 if quick else 10.0)
     unpinned = bench_realtime_hover(5.0 if quick else 10.0, pin=False)
+    io_floor = bench_io_floor(5.0 if quick else 10.0)
     from companion.bench import bench_rows  # the one table format of `companion bench`
 
     r = {"service_lockstep": lockstep, "service_realtime": realtime,
-         "service_realtime_unpinned": unpinned}  # fmt: skip
+         "service_realtime_unpinned": unpinned, "service_io_floor": io_floor}  # fmt: skip
     print("\n".join(bench_rows(r)))
-    return {"lockstep": lockstep, "realtime": realtime, "realtime_unpinned": unpinned}
+    return r
 
 
 if __name__ == "__main__":
