@@ -22,11 +22,13 @@ requested again.  A serial port that fails is closed and reopened every
 microseconds since the epoch + the raw frame, as pymavlink and MAVProxy write it).
 
 ATTITUDE becomes an :class:`~companion.measurements.AttitudeSample` through
-:mod:`companion.frames`, stamped by the injected clock.  On a UDP link with the realtime clock the
-socket carries kernel receive stamps (:mod:`companion.rx_stamps`; :attr:`AutopilotLink.
-reads_late`): the service then reads it once per cycle, at the deadline, and a message's arrival
-time (its sample's ``t``, the heartbeat and receive times, :attr:`AutopilotLink.last_attitude_ns`)
-is the kernel's stamp, not the time of the read.
+:mod:`companion.frames`, stamped by the injected clock.  With the realtime clock the service
+reads the link once per cycle, at the deadline (:attr:`AutopilotLink.reads_late`), and a
+message's arrival time is not the time of the read: on UDP the socket carries kernel receive
+stamps (:mod:`companion.rx_stamps`), which time the sample's ``t``, the heartbeat and receive
+times and :attr:`AutopilotLink.last_attitude_ns`; on a serial port, which has none, ATTITUDE's
+arrival comes from its ``time_boot_ms`` through :class:`~companion.rx_stamps.BootClockArrivals`
+(the heartbeat keeps the time of the read: its timeouts are seconds).
 """
 
 from __future__ import annotations
@@ -161,8 +163,10 @@ class AutopilotLink:
         self.acks: dict[int, tuple[int, float]] = {}  # command -> (MAV_RESULT, service time)
         self.autopilot_version: Any = None
         self.last_attitude_ns: int = 0  # perf_counter_ns() when the newest ATTITUDE arrived
-        #: kernel receive stamps on (realtime UDP): the service may read the link late
+        #: realtime, UDP with kernel receive stamps or serial: the service reads the link late
         self.reads_late = False
+        self._stamped = False  # UDP with kernel receive stamps
+        self._boot_arrivals: rx_stamps.BootClockArrivals | None = None  # serial, read late
         self._rx_age_ns = 0  # age of the datagram being handled (kernel stamps), else 0
         self._pending: dict[int, PendingCommand] = {}
         self._requested: dict[int, list[float]] = {}  # command -> its params, for the ACK
@@ -196,9 +200,11 @@ class AutopilotLink:
             return False
         self._conn.mav.robust_parsing = True
         port = getattr(self._conn, "port", None)
-        self.reads_late = (
-            self._udp and not self.clock.lockstep and port is not None and rx_stamps.enable(port)
-        )
+        realtime = not self.clock.lockstep
+        self._stamped = realtime and self._udp and port is not None and rx_stamps.enable(port)
+        serial = not self._udp and not self.cfg.url.startswith("tcp")
+        self.reads_late = self._stamped or (realtime and serial)
+        self._boot_arrivals = rx_stamps.BootClockArrivals() if self.reads_late and serial else None
         log.info("link open: %s", self.cfg.url)
         return True
 
@@ -233,7 +239,7 @@ class AutopilotLink:
         out: list[AttitudeSample] = []
         if self._conn is None:
             return out
-        if self.reads_late:
+        if self._stamped:
             return self._poll_stamped(out)
         for _ in range(MAX_READS_PER_POLL):
             try:
@@ -354,8 +360,15 @@ class AutopilotLink:
         t_msg = msg.time_boot_ms * 1e-3
         self.clock.observe(t_msg)
         age_ns = self._rx_age_ns
+        if self._boot_arrivals is not None:  # serial, read late: from the autopilot's clock
+            now = self.clock.now()
+            t = self._boot_arrivals.arrival(t_msg, now)
+            age_ns = round((now - t) * 1e9)
+        elif age_ns:
+            t = self._arrival()
+        else:
+            t = self.clock.stamp(t_msg)
         self.last_attitude_ns = time.perf_counter_ns() - age_ns
-        t = self.clock.stamp(t_msg) if not age_ns else self._arrival()
         out.append(attitude_sample(msg, t))
 
     def _on_ack(self, msg: Any, out: list[AttitudeSample]) -> None:

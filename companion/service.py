@@ -10,8 +10,10 @@ SET_ACTUATOR_CONTROL_TARGET, the state-log record.  Realtime: the cycle times ar
 ``time.monotonic`` (``t_k+1 = t_k + dt``, no drift; an overrun of more than a period re-anchors
 the schedule); the UDP link and the mocap socket carry kernel receive stamps and are read once
 per cycle, at its deadline, so the loop wakes 50 times a second instead of for every datagram
-(~200/s), each sample keeping its arrival time (:mod:`companion.rx_stamps`; a serial link, or a
-system without the stamps, still wakes the loop per datagram).  Lockstep (docs/mavlink.md): the
+(~200/s), each sample keeping its arrival time (:mod:`companion.rx_stamps`).  A serial link is
+read at the deadline too, its ATTITUDE timed by the autopilot's ``time_boot_ms``
+(:class:`~companion.rx_stamps.BootClockArrivals`); a UDP socket without the stamps (not Linux)
+still wakes the loop per datagram.  Lockstep (docs/mavlink.md): the
 clock is the newest ATTITUDE's ``time_boot_ms``; a cycle runs on the ATTITUDE that reaches the
 next cycle time, after draining the mocap socket, and its setpoint is what advances the SITL by
 one period.
@@ -240,6 +242,7 @@ class SequenceState:
 
 @dataclass
 class ServiceStats:
+    waits: int = 0  # blocking waits for I/O: one per cycle when the sockets are read late
     cycles: int = 0
     sent: int = 0
     overruns: int = 0
@@ -450,9 +453,9 @@ class Service:
         self.telemetry.wake_if_queued()  # the loop goes idle next
 
     def _read_late(self) -> None:
-        """Realtime: the sockets with kernel receive stamps, read once per pass of the loop (at
-        the cycle's deadline) instead of a wake-up per datagram; samples keep their arrival
-        times (:mod:`companion.rx_stamps`)."""
+        """Realtime: the link (UDP with kernel receive stamps, or serial) and the stamped mocap
+        socket, read once per pass of the loop (at the cycle's deadline) instead of a wake-up
+        per datagram; samples keep their arrival times (:mod:`companion.rx_stamps`)."""
         if self.link.reads_late:
             for sample in self.link.poll():
                 self.core.on_attitude(sample)
@@ -460,6 +463,7 @@ class Service:
             self._drain_mocap()
 
     def _poll(self, timeout: float) -> None:
+        self.stats.waits += 1
         fds = [self.commands] if self.commands else []
         link_fd = None if self.link.reads_late else self.link.fileno()
         if not self.clock.lockstep and not self.mocap.kernel_stamps:
@@ -576,6 +580,7 @@ class Service:
 
     def summary(self) -> dict:
         return {
+            "waits": self.stats.waits,
             "cycles": self.stats.cycles,
             "sent": self.stats.sent,
             "overruns": self.stats.overruns,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import socket
 import time
@@ -84,11 +85,21 @@ def test_short_realtime_flight(flight_factory):
 
 
 def test_serial_path_through_a_pty(flight_factory):
-    f = flight_factory(serial=True, sequence={"land_after": 6.0, "exit_when_landed": True})
+    """Realtime over a pty: the serial link is read at the deadline like UDP."""
+    f = flight_factory(
+        serial=True, lockstep=False, sequence={"land_after": 5.0, "exit_when_landed": True}
+    )
     assert f.companion.wait(timeout=40.0) == 0, f.companion.output()[-3000:]
     log = f.state_log()
     assert log.header["config"]["link"]["url"].startswith("/dev/")
     assert {"hold", "landed"} <= {r["mode"] for r in log.records}
+    # read once per cycle (not a wake-up per message), ATTITUDE timed by the autopilot's clock
+    summary = f.companion.output().rsplit("companion stopped", 1)[1]
+    waits = int(re.search(r"'waits': (\d+)", summary).group(1))
+    cycles = int(re.search(r"'cycles': (\d+)", summary).group(1))
+    assert cycles > 100 and waits < 1.5 * cycles, summary
+    ages = [r["latency_us"] for r in log.records if r["mode"] == "hold" and r["sent"]]
+    assert ages and min(ages) >= 0.0 and max(ages) < 30_000.0  # within a period (+ the cycle)
 
 
 # -- failsafes -----------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import socket
@@ -13,6 +14,7 @@ from companion.clock import LockstepClock, RealtimeClock
 from companion.link import AutopilotLink, attitude_sample
 from companion.log_files import LogDirectory, RotatingTlog
 from companion.mavlink_env import mavlink, mavutil
+from companion.rx_stamps import BootClockArrivals
 from companion.service_config import LinkConfig
 from tests.e2e_helpers import encoder, free_udp_port, pack, wait_for
 
@@ -228,6 +230,85 @@ def test_serial_link_through_a_pty():
         assert any(m.get_type() == "COMMAND_LONG" for m in msgs)
     finally:
         link.close()
+        os.close(master)
+        os.close(slave)
+
+
+def _stream_read_late(
+    arrivals: BootClockArrivals,
+    seconds: float,
+    delay: float,
+    rate_error: float = 0.0,
+    boot0: float = 0.0,
+    t0: float = 0.0,
+):
+    """A 100 Hz stream with transport ``delay`` read at 50 Hz deadlines (off the stream's phase)
+    on the service clock; the autopilot clock runs ``rate_error`` fast.  Yields (estimated
+    arrival, true arrival, read time)."""
+    reads = [t0 + 0.0137 + 0.02 * k for k in range(int(seconds * 50))]
+    msgs = [t0 + 0.01 * i for i in range(int(seconds * 100))]
+    j = 0
+    for read in reads:
+        while j < len(msgs) and msgs[j] + delay <= read:
+            boot = boot0 + (msgs[j] - t0) * (1.0 + rate_error)
+            yield arrivals.arrival(round(boot, 3), read), msgs[j] + delay, read
+            j += 1
+
+
+def test_boot_clock_arrivals_recover_the_arrival_time_of_a_late_read():
+    got = list(_stream_read_late(BootClockArrivals(), 30.0, delay=0.003))
+    est, true, read = got[0]
+    assert est == read  # nothing learned yet: the time of the read
+    assert all(e <= r for e, _, r in got)  # never after the read
+    waited = [r - t for _, t, r in got]
+    assert max(waited) > 0.01  # the reads were late, by up to a stream period
+    assert max(abs(e - t) for e, t, _ in got[100:]) < 1.5e-3  # time_boot_ms: whole ms
+    steps = [b[0] - a[0] for a, b in itertools.pairwise(got[100:])]
+    assert steps == pytest.approx([0.01] * len(steps), abs=1e-9)  # the autopilot's intervals
+
+
+def test_boot_clock_arrivals_follow_clock_drift_and_restart_after_a_reboot():
+    arrivals = BootClockArrivals()
+    drift = list(_stream_read_late(arrivals, 120.0, delay=0.002, rate_error=-100e-6))
+    assert max(abs(e - t) for e, t, _ in drift[500:]) < 2e-3  # 100 ppm over two minutes
+    # the autopilot reboots: its boot clock restarts at 0 while the service clock goes on;
+    # this stream's phase is locked to the reads so that no message waits < 9.7 ms
+    after = list(_stream_read_late(arrivals, 10.0, delay=0.004, boot0=0.0, t0=130.0))
+    assert after[0][0] == after[0][2]  # the estimate started over
+    assert min(r - t for _, t, r in after) > 0.0096
+    assert all(0.0 <= e - t <= 0.0098 for e, t, _ in after)  # late by < one stream period
+    steps = [b[0] - a[0] for a, b in itertools.pairwise(after[1:])]
+    assert steps == pytest.approx([0.01] * len(steps), abs=1e-9)
+
+
+def test_serial_link_is_read_late_and_timed_by_the_autopilot_clock():
+    """Realtime serial: read once per cycle like UDP, an ATTITUDE read 0.1 s late keeps the
+    time it arrived, from its time_boot_ms (a serial port has no kernel receive stamps)."""
+    master, slave = os.openpty()
+    link = AutopilotLink(LinkConfig(url=os.ttyname(slave)), RealtimeClock(), None)
+    try:
+        assert link.open() and link.reads_late
+        mav = encoder(1, 1)
+        os.write(master, pack(mav, mav.attitude_encode(1000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)))
+        assert wait_for(lambda: len(link.poll()) == 1, 1.0)  # read at once: learns the offset
+        time.sleep(0.1)
+        os.write(master, pack(mav, mav.attitude_encode(1100, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0)))
+        time.sleep(0.1)
+        before_read = link.clock.now()
+        samples = link.poll()
+        assert len(samples) == 1 and samples[0].phi == pytest.approx(0.2)
+        assert before_read - 0.13 < samples[0].t <= before_read - 0.08
+        assert time.perf_counter_ns() - link.last_attitude_ns >= 80_000_000
+    finally:
+        link.close()
+        os.close(master)
+        os.close(slave)
+    master, slave = os.openpty()
+    lockstep = AutopilotLink(LinkConfig(url=os.ttyname(slave)), LockstepClock(), None)
+    try:
+        assert lockstep.open() and not lockstep.reads_late  # lockstep reads on arrival
+    finally:
+        lockstep.close()
         os.close(master)
         os.close(slave)
 
