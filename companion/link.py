@@ -37,6 +37,8 @@ import contextlib
 import errno
 import logging
 import math
+import os
+import select
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -167,6 +169,7 @@ class AutopilotLink:
         self.reads_late = False
         self._stamped = False  # UDP with kernel receive stamps
         self._boot_arrivals: rx_stamps.BootClockArrivals | None = None  # serial, read late
+        self._serial_fd: int | None = None  # a POSIX serial port, read with os.read
         self._rx_age_ns = 0  # age of the datagram being handled (kernel stamps), else 0
         self._pending: dict[int, PendingCommand] = {}
         self._requested: dict[int, list[float]] = {}  # command -> its params, for the ACK
@@ -205,6 +208,8 @@ class AutopilotLink:
         serial = not self._udp and not self.cfg.url.startswith("tcp")
         self.reads_late = self._stamped or (realtime and serial)
         self._boot_arrivals = rx_stamps.BootClockArrivals() if self.reads_late and serial else None
+        fd = getattr(self._conn, "fd", None)  # pymavlink's mavserial: pyserial's non-blocking fd
+        self._serial_fd = fd if serial and os.name == "posix" and isinstance(fd, int) else None
         log.info("link open: %s", self.cfg.url)
         return True
 
@@ -241,17 +246,31 @@ class AutopilotLink:
             return out
         if self._stamped:
             return self._poll_stamped(out)
-        for _ in range(MAX_READS_PER_POLL):
+        recv = self._conn.recv if self._serial_fd is None else self._read_serial
+        for i in range(MAX_READS_PER_POLL):
             try:
-                data = self._conn.recv(4096)
+                data = recv(4096)
             except Exception as exc:
                 self._drop_port(str(exc))
                 return out
             if not data:
+                if i == 0 and self._serial_fd is not None and _readable(self._serial_fd):
+                    # readable but empty: a hung-up tty (unplugged USB), as pyserial judges it
+                    self._drop_port("serial port returned no data (device disconnected?)")
                 break
             self.status.last_rx_wall = time.monotonic()
             self._parse(data, out)
         return out
+
+    def _read_serial(self, n: int) -> bytes:
+        """What is waiting on the serial port (b"" if nothing), read from its non-blocking
+        descriptor in one system call; pyserial's ``read`` adds a select and a timeout object.
+        A raw tty with VMIN = 0 returns b"" both when nothing is waiting and when it has hung
+        up; :meth:`poll` tells the two apart only when a poll finds nothing at all."""
+        try:
+            return os.read(self._serial_fd, n)
+        except BlockingIOError:
+            return b""
 
     def _poll_stamped(self, out: list[AttitudeSample]) -> list[AttitudeSample]:
         """:meth:`poll` on a UDP link with kernel receive stamps: pymavlink's ``mavudp.recv``
@@ -548,6 +567,10 @@ class AutopilotLink:
     def drain_events(self) -> list[LinkEvent]:
         ev, self.events = self.events, []
         return ev
+
+
+def _readable(fd: int) -> bool:
+    return bool(select.select([fd], [], [], 0.0)[0])
 
 
 def _describe(msg: Any) -> str:

@@ -313,6 +313,22 @@ def test_serial_link_is_read_late_and_timed_by_the_autopilot_clock():
         os.close(slave)
 
 
+def test_serial_port_that_goes_away_is_closed_and_reopened_later():
+    """The serial port is read straight from its descriptor: a device that goes away (here the
+    pty's other end closes) is an I/O error, the port is closed and retried, nothing raises."""
+    master, slave = os.openpty()
+    link = AutopilotLink(LinkConfig(url=os.ttyname(slave), reconnect_interval=0.2),
+                         RealtimeClock(), None)  # fmt: skip
+    try:
+        assert link.open()
+        os.close(master)
+        assert link.poll() == []
+        assert not link.is_open and link.counters.io_errors == 1
+    finally:
+        link.close()
+        os.close(slave)
+
+
 def test_realtime_udp_link_read_late_keeps_the_kernel_arrival_time(udp_link):
     """The realtime service reads the link once per cycle: a message read late is stamped when
     it arrived (kernel receive stamp), not when it was read."""
