@@ -42,6 +42,25 @@ switchable parts below (DESIGN.md; Ioannou & Sun, *Robust Adaptive Control*) cov
   carries the excitation the law learns from (hover level, activation, payload) almost unchanged;
   the proof's V_dot = -s^T K s picks up the term s^T A_tilde (u - u_f), small while u varies
   slowly.  ``regressor_tau = 0`` is the paper's law (u_f = u).
+* scheduled adaptation gain (``gain_schedule``) -- per axis, Lambda is scaled by
+  rho_i = min(rho_max, rho_min + (1 - rho_min) (s_bar_i / s_ref_i)^2), where s_bar is a
+  first-order low-pass of s (time constant ``schedule_tau``): A_hat_dot = Lambda P s u_f^T with
+  P = diag(rho), i.e. eq. (6) with a time-varying gain.  Why: after convergence s is sensor
+  noise of zero mean, and eq. (6) integrates it into A_hat; that noise-driven motion is what
+  lifted the adaptive law's noise floor above the PID baseline's (README, campaign).  A real
+  model error (take-off, a payload, a weak motor) gives a *persistent* s whose low-pass is far
+  above the noise's: measured at tau = 0.5 s, |s_bar| stays below 0.002-0.007 m/s (z) and
+  0.01-0.02 rad/s (roll, pitch) at the floor, and reaches 0.2-0.7 m/s and 0.2-1.1 rad/s after
+  a +30 % payload or a 30 % motor loss.  So at the floor Lambda falls to about rho_min Lambda
+  -- but does not stop, unlike the dead-zone, so A_hat keeps tracking slow changes, and
+  without pulling it toward A_hat_0, unlike leakage -- while a transient gets rho_max Lambda
+  (rho_max Lambda must stay below K^2 on every axis, AdaptiveGains).  The cancellation in the
+  paper's proof (V_dot = -s^T K s) is exact where rho = 1; elsewhere V_dot = -s^T K s -
+  s^T (I - P) A_tilde u_f, a partial cancellation like a dead-zone's.  Measured on the
+  campaign's 100 random vehicles per rotor count (README): altitude floor 0.027 / 0.046 /
+  0.063 -> 0.024 / 0.038 / 0.052 cm (N = 4 / 6 / 8), attitude 0.117 / 0.122 / 0.125 ->
+  0.110 / 0.110 / 0.111 deg, worst payload recovery 2.9 -> 2.6 s, motor fault 2.9 -> 2.4 s.
+  ``gain_schedule = False`` is eq. (6)'s constant Lambda.
 * tilt compensation of thrust (optional; off reproduces the paper).
 
 The update is integrated explicitly at the control rate: A_hat[k+1] = A_hat[k] + dt * A_hat_dot.
@@ -102,6 +121,9 @@ class Robustness:
     A_hat in the unit-free input space (X = R^-1 A_hat, :func:`unit_free_condition_sq`): 4 at
     A_hat_0 and between cond_2 and 4 cond_2 of A_hat_0^+ A_hat, so 50 always refuses
     cond_2 > 50 and never refuses cond_2 <= 12.5 (about 1.3-1.5 for a true A, DESIGN.md).
+
+    ``gain_schedule`` and its ``schedule_*`` settings (module docstring) are measured in the
+    SITL campaign only, not yet in flight.
     """
 
     c_min: float = 0.0
@@ -118,6 +140,11 @@ class Robustness:
     min_tilt_cos: float = 0.5
     regressor_tau: float = 0.2
     desaturate_collective: bool = True
+    gain_schedule: bool = True
+    schedule_tau: float = 0.5  # s, low-pass of s that the schedule reads
+    schedule_min: float = 0.1  # rho at s_bar = 0 (the noise floor)
+    schedule_max: float = 1.25  # rho of a transient; keep rho_max Lambda < K^2
+    schedule_s_ref: tuple[float, float, float, float] = (0.02, 0.08, 0.08, 0.05)  # m/s, rad/s
 
     def validate(self, prefix: str = "robustness") -> None:
         if not (0.0 <= self.c_min < self.c_max <= 1.0):
@@ -146,6 +173,24 @@ class Robustness:
             raise ConfigError(
                 f"{prefix}.regressor_tau", f"must be >= 0 (seconds), got {self.regressor_tau}"
             )
+        if not (self.schedule_tau > 0.0 and math.isfinite(self.schedule_tau)):
+            raise ConfigError(
+                f"{prefix}.schedule_tau", f"must be > 0 (seconds), got {self.schedule_tau}"
+            )
+        if not (0.0 < self.schedule_min <= 1.0):
+            raise ConfigError(
+                f"{prefix}.schedule_min", f"must be in (0, 1], got {self.schedule_min}"
+            )
+        if not (self.schedule_max >= 1.0 and math.isfinite(self.schedule_max)):
+            raise ConfigError(f"{prefix}.schedule_max", f"must be >= 1, got {self.schedule_max}")
+        if len(self.schedule_s_ref) != 4:
+            raise ConfigError(
+                f"{prefix}.schedule_s_ref",
+                f"needs 4 values [z, phi, theta, psi], got {len(self.schedule_s_ref)}",
+            )
+        for i, v in enumerate(self.schedule_s_ref):
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"{prefix}.schedule_s_ref[{i}]", f"must be > 0, got {v}")
 
 
 @dataclass
@@ -241,7 +286,7 @@ def unit_free_condition_sq(
 
 @dataclass
 class AdaptiveController:
-    """Eq. (6) with limits, projection, conditioning guard, dead-zone and leakage.
+    """Eq. (6) with limits, projection, conditioning guard, dead-zone, leakage, gain schedule.
 
     ``a0`` is the nominal matrix A_hat_0 of eq. (4) (4 x N); ``rate_hz`` the control rate the
     update is discretized at.  Call :meth:`update` once per control period.
@@ -286,6 +331,8 @@ class AdaptiveController:
         self._u_max = self.robust.c_max**2
         tau = self.robust.regressor_tau
         self._reg_alpha = 1.0 if tau == 0.0 else self.dt / (tau + self.dt)
+        self._sched_alpha = self.dt / (self.robust.schedule_tau + self.dt)
+        self._sched_inv_ref = tuple(1.0 / float(x) for x in self.robust.schedule_s_ref)
         self.reset()
 
     # -- estimate management -------------------------------------------------------------
@@ -302,6 +349,7 @@ class AdaptiveController:
         self.a_hat = start.copy()
         self._b_hat = inverse
         self.u_filtered: np.ndarray | None = None  # the regressor's low-pass (seeded by u)
+        self.s_filtered = [0.0, 0.0, 0.0, 0.0]  # the gain schedule's low-pass of s
 
     def set_adapting(self, on: bool) -> None:
         """Switch the update of eq. (6) on or off (the paper switches it on mid-flight)."""
@@ -396,16 +444,38 @@ class AdaptiveController:
             uf += self._reg_alpha * (u - uf)
         self.u_filtered = uf
         v_prime = 0.5 * (s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + s[3] * s[3])
-        adapted = self.adapting and self._adapt(s, uf, v_prime)
+        s_update = s
+        if self.robust.gain_schedule:  # s_bar follows s whether or not adaptation is on
+            p0, p1, p2, p3 = self.schedule(s)
+            s_update = (p0 * s[0], p1 * s[1], p2 * s[2], p3 * s[3])
+        adapted = self.adapting and self._adapt(s_update, uf, v_prime)
         c = tuple([math.sqrt(x) for x in ul])
         return ControlOutput(
             u=u, c=c, s=s, v=tuple(vv), v_prime=v_prime, saturated=saturated, adapted=adapted
         )
 
-    def _adapt(self, s: tuple[float, ...], u: np.ndarray, v_prime: float) -> bool:
-        """A_hat += dt (Lambda s u^T - leakage), projected; refused if ill-conditioned.
+    def schedule(self, s: tuple[float, ...]) -> tuple[float, float, float, float]:
+        """Advance the low-pass s_bar of s by one period; return the factors rho_i in
+        [schedule_min, schedule_max] of eq. (6)'s Lambda (``gain_schedule``, module docstring):
+        rho_i = min(rho_max, rho_min + (1 - rho_min) (s_bar_i / s_ref_i)^2)."""
+        a = self._sched_alpha
+        sb = self.s_filtered
+        lo, hi = self.robust.schedule_min, self.robust.schedule_max
+        rho = []
+        for i in range(4):
+            sb[i] += a * (s[i] - sb[i])
+            x = sb[i] * self._sched_inv_ref[i]
+            x *= x
+            x = lo + (1.0 - lo) * x
+            rho.append(hi if x >= hi else x)
+        return rho[0], rho[1], rho[2], rho[3]
 
-        ``u`` is the regressor: the applied command, low-passed if ``regressor_tau`` > 0.
+    def _adapt(self, s: tuple[float, ...], u: np.ndarray, v_prime: float) -> bool:
+        """A_hat += dt (Lambda P s u^T - leakage), projected; refused if ill-conditioned.
+
+        ``u`` is the regressor: the applied command, low-passed if ``regressor_tau`` > 0; ``s``
+        arrives already scaled by the gain schedule's P = diag(rho) (:meth:`schedule`; P = I
+        unless ``gain_schedule``).  The dead-zone tests the unscaled V'.
         """
         r = self.robust
         if v_prime < r.dead_zone:

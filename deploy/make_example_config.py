@@ -39,7 +39,7 @@ SECTIONS = {
     "control": "The adaptive law (eq. 6) and the lateral PD (Sec. III-C).",
     "control.gains": "K and Lambda of eq. 6 per axis [z, phi, theta, psi]; keep Lambda < K^2.",
     "control.robustness": "What a real vehicle needs beyond the proof: limits, projection, "
-    "conditioning guard, dead-zone, leakage.",
+    "conditioning guard, dead-zone, leakage, gain schedule.",
     "control.lateral": "Position PD -> attitude set-points; kp and kd must stay below the "
     "attitude gains.",
     "mission": "Where to fly and how fast the set-points move (m, m/s, world z up).",
@@ -87,6 +87,16 @@ DESCRIPTIONS = {
     ),
     "control.robustness.desaturate_collective": (
         "a rotor above its limit lowers the collective first, keeping the torques (as PX4)"
+    ),
+    "control.robustness.gain_schedule": (
+        "scale Lambda by rho in [schedule_min, schedule_max] from the low-passed s: "
+        "full gain on a real error, a fraction on noise; false = eq. 6's constant Lambda"
+    ),
+    "control.robustness.schedule_tau": "s: low-pass of s the schedule reads, > 0",
+    "control.robustness.schedule_min": "rho at the noise floor, (0, 1]",
+    "control.robustness.schedule_max": "rho of a transient, >= 1; keep schedule_max * lam < k^2",
+    "control.robustness.schedule_s_ref": (
+        "[z m/s, phi, theta, psi rad/s]: low-passed |s| where rho reaches 1, all > 0"
     ),
     "control.lateral.kp": "1/s^2, below every attitude gain",
     "control.lateral.kd": "1/s, below every attitude gain",

@@ -301,7 +301,7 @@ class BatchAdaptive:
     With the robustness parts of :class:`~companion.adaptive.AdaptiveController` (command limits
     with the applied u in the update, collective desaturation, projection box, conditioning guard
     in the unit-free input space (:func:`~companion.adaptive.unit_free_condition_sq`), dead-zone,
-    sigma-/e-modification, low-passed regressor), operation for operation.
+    sigma-/e-modification, low-passed regressor, scheduled gain), operation for operation.
     """
 
     def __init__(
@@ -326,6 +326,9 @@ class BatchAdaptive:
         tau = robust.regressor_tau
         self.reg_alpha = 1.0 if tau == 0.0 else self.dt / (tau + self.dt)
         self.u_filtered: np.ndarray | None = None
+        self.sched_alpha = self.dt / (robust.schedule_tau + self.dt)
+        self.sched_inv_ref = 1.0 / np.array(robust.schedule_s_ref, dtype=float)
+        self.s_filtered = np.zeros((self.m, 4))
 
     def _checked_inverse(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(right inverses A^T (A A^T)^-1, ok) -- ok False where non-finite, singular or
@@ -371,9 +374,16 @@ class BatchAdaptive:
         else:
             self.u_filtered += self.reg_alpha * (u - self.u_filtered)
         v_prime = 0.5 * (s * s).sum(axis=1)
+        s_update = s
+        if r.gain_schedule:  # AdaptiveController.schedule, batched
+            self.s_filtered += self.sched_alpha * (s - self.s_filtered)
+            x = self.s_filtered * self.sched_inv_ref
+            x *= x
+            lo, hi = r.schedule_min, r.schedule_max
+            s_update = s * np.minimum(hi, lo + (1.0 - lo) * x)
         act = adapting & (v_prime >= r.dead_zone)
         if act.any():
-            self._adapt(act, s, self.u_filtered, v_prime)
+            self._adapt(act, s_update, self.u_filtered, v_prime)
         return u, v, saturated
 
     def _adapt(self, act: np.ndarray, s: np.ndarray, u: np.ndarray, v_prime: np.ndarray) -> None:

@@ -22,6 +22,7 @@ from companion.dynamic_matrix import RotorEstimate, nominal_matrix
 from companion.errors import ConfigError
 
 A0 = nominal_matrix(PAPER_ESTIMATE)
+EQ6 = Robustness(gain_schedule=False)  # Lambda constant, as in eq. 6
 
 
 def hexa_estimate() -> RotorEstimate:
@@ -53,7 +54,8 @@ def test_hexa_command_is_the_minimum_norm_right_inverse():
 
 
 def test_update_is_lambda_s_u_transposed_dt():
-    ctl = AdaptiveController(A0, rate_hz=50.0, adapting=True)
+    # eq. 6's constant Lambda (the gain schedule off; its own tests are below)
+    ctl = AdaptiveController(A0, robust=EQ6, rate_hz=50.0, adapting=True)
     before = ctl.a_hat.copy()
     out = ctl.update((-0.1, 0.01, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
     lam = np.array(ctl.gains.lam)[:, None]
@@ -177,7 +179,7 @@ def test_fast_inv_is_nan_without_a_warning_when_singular_and_restores_the_error_
 
 
 def test_saturated_command_is_limited_and_update_uses_applied():
-    robust = Robustness(c_min=0.1, c_max=0.9)
+    robust = Robustness(c_min=0.1, c_max=0.9, gain_schedule=False)
     ctl = AdaptiveController(A0, robust=robust, adapting=True)
     before = ctl.a_hat.copy()
     out = ctl.update((-5.0, 1.0, 0.0, 0.0), (-3.0, 5.0, 0.0, 0.0))
@@ -255,8 +257,9 @@ def _noise_hover(robust: Robustness, a0: np.ndarray, cycles: int = 6000) -> np.n
 def test_low_passed_regressor_removes_the_noise_bias_that_shrinks_a_hat(a0):
     # s and u = A_hat^+ v share this cycle's noise with a negative correlation: with the
     # paper's regressor (tau = 0) white noise alone shrinks the attitude rows, most of all yaw
-    paper = _noise_hover(Robustness(regressor_tau=0.0), a0)
-    filtered = _noise_hover(Robustness(regressor_tau=0.2), a0)
+    # (the gain schedule off: it would slow the bias 10-fold along with all noise-driven motion)
+    paper = _noise_hover(Robustness(regressor_tau=0.0, gain_schedule=False), a0)
+    filtered = _noise_hover(Robustness(regressor_tau=0.2, gain_schedule=False), a0)
     # (measured: yaw -3 % on the paper quad, -39 % on the hexa in 2 minutes; the tilt is 10x less)
     assert np.all(paper[1:] < 1.0) and paper[3] < 0.99
     assert np.all(np.abs(filtered[1:] - 1.0) < 0.2 * np.abs(paper[1:] - 1.0))
@@ -266,7 +269,8 @@ def test_low_passed_regressor_removes_the_noise_bias_that_shrinks_a_hat(a0):
 
 def test_regressor_is_the_low_passed_applied_command():
     tau, rate = 0.2, 50.0
-    ctl = AdaptiveController(A0, robust=Robustness(regressor_tau=tau), rate_hz=rate, adapting=True)
+    robust = Robustness(regressor_tau=tau, gain_schedule=False)
+    ctl = AdaptiveController(A0, robust=robust, rate_hz=rate, adapting=True)
     first = ctl.update((-0.1, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
     assert np.array_equal(ctl.u_filtered, first.u)  # seeded by the first applied command
     before, uf0 = ctl.a_hat.copy(), ctl.u_filtered.copy()
@@ -281,3 +285,50 @@ def test_regressor_is_the_low_passed_applied_command():
     assert ctl.u_filtered is None
     with pytest.raises(ConfigError, match="regressor_tau"):
         AdaptiveController(A0, robust=Robustness(regressor_tau=-1.0))
+
+
+def test_gain_schedule_scales_lambda_by_rho_of_the_low_passed_s():
+    rate = 50.0
+    robust = Robustness(gain_schedule=True, schedule_tau=0.5, schedule_min=0.1, schedule_max=1.25)
+    ctl = AdaptiveController(A0, robust=robust, rate_hz=rate, adapting=True)
+    lam = np.array(ctl.gains.lam)[:, None] / rate
+    alpha = (1.0 / rate) / (0.5 + 1.0 / rate)
+    s_ref = np.array(robust.schedule_s_ref)
+    s_bar = np.zeros(4)
+    rng = np.random.default_rng(3)
+    for scale in (1e-4, 1e-3, 3.0):  # noise-sized s, then a persistent model error
+        for _ in range(40):
+            e = tuple(rng.normal(0.0, scale, 4))
+            e_dot = tuple(rng.normal(0.0, scale, 4))
+            before = ctl.a_hat.copy()
+            out = ctl.update(e, e_dot)
+            s_bar += alpha * (np.array(out.s) - s_bar)
+            x = (s_bar / s_ref) ** 2
+            rho = np.minimum(1.25, 0.1 + 0.9 * x)
+            assert np.allclose(ctl.s_filtered, s_bar, rtol=1e-12, atol=1e-15)
+            assert np.allclose(ctl.a_hat, before + lam * np.outer(rho * out.s, ctl.u_filtered))
+        if scale == 1e-4:
+            assert np.all(rho < 0.11)  # the floor: a tenth of Lambda, never zero
+        if scale == 3.0:
+            assert np.all(rho == 1.25)  # a real error: schedule_max x eq. 6's Lambda
+    ctl.reset()
+    assert ctl.s_filtered == [0.0, 0.0, 0.0, 0.0]
+
+
+def test_gain_schedule_off_is_eq_6_and_bad_settings_are_refused():
+    out = []
+    for on in (False, True):
+        ctl = AdaptiveController(A0, robust=Robustness(gain_schedule=on), adapting=True)
+        ctl.update((0.3, 0.2, -0.2, 0.1), (0.5, 0.4, 0.0, -0.3))
+        out.append(ctl.a_hat.copy())  # s_bar starts at 0: the first step is scaled down
+    assert not np.allclose(out[0], out[1])
+    for kw, key in (
+        ({"schedule_tau": 0.0}, "schedule_tau"),
+        ({"schedule_min": 0.0}, "schedule_min"),
+        ({"schedule_min": 1.5}, "schedule_min"),
+        ({"schedule_max": 0.9}, "schedule_max"),
+        ({"schedule_s_ref": (0.02, 0.06, 0.06)}, "schedule_s_ref"),
+        ({"schedule_s_ref": (0.02, 0.06, -1.0, 0.05)}, r"schedule_s_ref\[2\]"),
+    ):
+        with pytest.raises(ConfigError, match=key):
+            AdaptiveController(A0, robust=Robustness(**kw))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -135,3 +136,23 @@ def test_batch_guard_and_inverse_agree_with_the_controller(n_rotors: int) -> Non
         assert ok[i] == (inverse is not None)
         if ok[i]:
             assert np.allclose(b[i], inverse, rtol=1e-12, atol=1e-15)
+
+
+def test_batch_gain_schedule_agrees_with_the_controller() -> None:
+    a0 = load_vehicle("hexa").nominal_matrix()
+    cfg = FlightConfig().control
+    robust = replace(cfg.robustness, gain_schedule=True)
+    single = [AdaptiveController(a0, cfg.gains, robust, adapting=True) for _ in range(3)]
+    law = BatchAdaptive(np.repeat(a0[None], 3, axis=0), cfg.gains, robust, 50.0)
+    rng = np.random.default_rng(7)
+    on = np.ones(3, dtype=bool)
+    for k in range(200):
+        scale = 0.05 if k < 100 else 1e-3  # a transient, then noise-sized errors
+        e, e_dot = rng.normal(0.0, scale, (3, 4)), rng.normal(0.0, scale, (3, 4))
+        u, _, _ = law.step(e, e_dot, np.zeros((3, 4)), np.ones(3), on)
+        for i, ctl in enumerate(single):
+            out = ctl.update(tuple(e[i]), tuple(e_dot[i]))
+            assert np.allclose(u[i], out.u, rtol=1e-10, atol=1e-13)
+    for i, ctl in enumerate(single):
+        assert np.allclose(law.s_filtered[i], ctl.s_filtered, rtol=1e-10, atol=1e-13)
+        assert np.allclose(law.a_hat[i], ctl.a_hat, rtol=1e-10, atol=1e-13)

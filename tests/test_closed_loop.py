@@ -76,7 +76,8 @@ def test_lyapunov_function_does_not_increase_without_noise_or_saturation():
     plant.hover(z=0.8)
     ctl = AdaptiveController(
         vehicle.nominal_matrix(),
-        robust=Robustness(projection=False),
+        # the proof's constant Lambda: the gain schedule (Lambda P(t)) cancels only where rho = 1
+        robust=Robustness(projection=False, gain_schedule=False),
         rate_hz=CONTROL_HZ,
         adapting=True,
     )
