@@ -49,17 +49,20 @@ switchable parts below (DESIGN.md; Ioannou & Sun, *Robust Adaptive Control*) cov
   noise of zero mean, and eq. (6) integrates it into A_hat; that noise-driven motion is what
   lifted the adaptive law's noise floor above the PID baseline's (README, campaign).  A real
   model error (take-off, a payload, a weak motor) gives a *persistent* s whose low-pass is far
-  above the noise's: measured at tau = 0.5 s, |s_bar| stays below 0.002-0.007 m/s (z) and
-  0.01-0.02 rad/s (roll, pitch) at the floor, and reaches 0.2-0.7 m/s and 0.2-1.1 rad/s after
-  a +30 % payload or a 30 % motor loss.  So at the floor Lambda falls to about rho_min Lambda
-  -- but does not stop, unlike the dead-zone, so A_hat keeps tracking slow changes, and
-  without pulling it toward A_hat_0, unlike leakage -- while a transient gets rho_max Lambda
-  (rho_max Lambda must stay below K^2 on every axis, AdaptiveGains).  The cancellation in the
-  paper's proof (V_dot = -s^T K s) is exact where rho = 1; elsewhere V_dot = -s^T K s -
-  s^T (I - P) A_tilde u_f, a partial cancellation like a dead-zone's.  Measured on the
+  above the noise's: measured at tau = 0.5 s without the schedule, the 99th percentile of
+  |s_bar| at the floor is 0.002-0.007 m/s (z) and 0.01-0.024 rad/s (roll, pitch), while after
+  a +30 % payload or a 30 % motor loss its largest axis reaches 0.2-1.1.  So at the floor
+  Lambda falls to about rho_min Lambda -- but does not stop, unlike the dead-zone, so A_hat
+  keeps tracking slow changes, and without pulling it toward A_hat_0, unlike leakage -- while
+  a transient gets rho_max Lambda (rho_max Lambda must stay below K^2 on every axis,
+  AdaptiveGains).  The cancellation in the paper's proof (V_dot = -s^T K s) is exact where
+  rho = 1; elsewhere V_dot = -s^T K s - s^T (I - P) A_tilde u_f (besides the regressor's term
+  above), a partial cancellation like a dead-zone's.  Measured on the
   campaign's 100 random vehicles per rotor count (README): altitude floor 0.027 / 0.046 /
   0.063 -> 0.024 / 0.038 / 0.052 cm (N = 4 / 6 / 8), attitude 0.117 / 0.122 / 0.125 ->
   0.110 / 0.110 / 0.111 deg, worst payload recovery 2.9 -> 2.6 s, motor fault 2.9 -> 2.4 s.
+  The cost: moving set-points (a step, a figure-8), whose errors are persistent but small, get
+  rho < 1 too and track worse (position 2.0 -> 2.4 cm and 7.9 -> 8.6 cm).
   ``gain_schedule = False`` is eq. (6)'s constant Lambda.
 * tilt compensation of thrust (optional; off reproduces the paper).
 
@@ -90,7 +93,8 @@ class AdaptiveGains:
     """K and Lambda of eq. (6), per axis [z, phi, theta, psi].
 
     DESIGN.md: Lambda above roughly K^2 drives a limit cycle through motor lag and sampling
-    delay, so the defaults keep Lambda < K^2 on every axis.  Yaw adapts slowest (2, was 8): it
+    delay, so the defaults keep Lambda < K^2 on every axis, and schedule_max x Lambda < K^2
+    for the gain schedule's transients (Robustness).  Yaw adapts slowest (2, was 8): it
     is the weakest axis per unit u, so its row of A_hat moves most per unit of noise, and every
     rotor's command carries that noise into thrust and roll/pitch through the (unlearned) yaw
     column of the crude model.  Measured on 8 random hexas / octos: altitude noise floor

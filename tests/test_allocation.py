@@ -64,7 +64,8 @@ def test_adaptive_law_keeps_roll_torque_at_full_throttle_only_with_desaturation(
 
 
 def test_update_uses_the_desaturated_command() -> None:
-    ctl = AdaptiveController(A0, adapting=True)
+    # eq. 6's constant Lambda, so the step is Lambda s u^T dt exactly
+    ctl = AdaptiveController(A0, robust=Robustness(gain_schedule=False), adapting=True)
     before = ctl.a_hat.copy()
     out = ctl.update((-3.0, 0.05, 0.0, 0.0), (-2.0, 0.0, 0.0, 0.0))
     lam = np.array(ctl.gains.lam)[:, None]
