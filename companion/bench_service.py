@@ -15,10 +15,13 @@ Each function starts the two processes on free loopback ports, flies, and return
   stream and a timer-driven loop that is up to 10 ms plus the cycle's time by construction).
   ``pin=True`` (the default) runs the service on a core of its own, as ``deploy/install.sh``
   configures it (``CPUAffinity=``), and ``sitl serve`` -- on a vehicle the Pixhawk, a separate
-  board -- on the others; ``pin=False`` lets the scheduler place both.  On a 2-core VM pinning
-  cut the service's CPU from 3.7-4.6 % to 2.7-3.0 % and the jitter p99 from 0.5-1.1 ms to
-  0.3 ms: an unpinned service migrates between cores and starts cycles on cold caches (a 4x4
-  inverse that takes 3 us warm took 60 us as a cycle's first numpy call).
+  board -- on the others; ``pin=False`` lets the scheduler place both.  An unpinned service
+  migrates between cores and starts cycles on cold caches; on the 2-core VM every cycle starts
+  cold anyway (a 4x4 inverse that takes 3 us warm took 60 us as a cycle's first numpy call: the
+  idle vCPU halts, guest_halt_poll_ns = 0).  Paired runs there (README, Benchmarks): pinned
+  2.7-3.2 % and jitter p99 0.31-0.38 ms against 2.9-4.6 % and 0.4-1.2 ms unpinned while the
+  host was quiet; later the same code measured 4.2-5.4 % pinned -- the host's state moves
+  these figures more than pinning does.
 
 Targets (issue 3): latency p99 <= 1 ms, jitter p99 <= 0.5 ms, CPU <= 3 %, RSS <= 100 MB,
 lockstep >= 30x real time.
