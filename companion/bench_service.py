@@ -19,7 +19,7 @@ Each function starts the two processes on free loopback ports, flies, and return
   migrates between cores and starts cycles on cold caches; on the 2-core VM every cycle starts
   cold anyway (a 4x4 inverse that takes 3 us warm took 60 us as a cycle's first numpy call: the
   idle vCPU halts, guest_halt_poll_ns = 0).  Paired runs there (README, Benchmarks): pinned
-  2.7-3.2 % and jitter p99 0.31-0.38 ms against 2.9-4.6 % and 0.4-1.2 ms unpinned while the
+  2.7-3.2 % and jitter p99 0.31-0.38 ms against 2.9-4.3 % and 0.5-1.2 ms unpinned while the
   host was quiet; later the same code measured 4.2-5.4 % pinned -- the host's state moves
   these figures more than pinning does.
 
