@@ -10,7 +10,8 @@ are shared and noisy.  The figures:
 * the service over MAVLink against ``sitl serve``: sensor-to-actuator latency and real-time
   factor of the lockstep paper flight (:mod:`companion.bench_service`), 50 Hz period jitter,
   CPU and RSS of ``companion run`` in a realtime hover, on a core of its own as deployed and
-  unpinned, side by side, and the CPU of its I/O alone for reference;
+  unpinned, three runs of each interleaved (the median-CPU run shown, every run's figures
+  beside it), and the CPU of its I/O alone for reference;
 * ``sitl serve`` alone in lockstep with a minimal client (:mod:`sitl.bench_server`);
 * telemetry: publish cost on the loop and delivery latency (:mod:`companion.bench_telemetry`);
 * campaign throughput: batch vehicle-flights (:mod:`sitl.batch`).
@@ -134,7 +135,11 @@ def bench_campaign_throughput(
 
 def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
     """Measure everything (``quick``: fewer samples, shorter flights), print one table."""
-    from companion.bench_service import bench_io_floor, bench_lockstep_paper, bench_realtime_hover
+    from companion.bench_service import (
+        bench_io_floor,
+        bench_lockstep_paper,
+        bench_realtime_pinned_and_unpinned,
+    )
     from companion.bench_telemetry import bench_telemetry
     from sitl.bench_server import lockstep_rtf
 
@@ -145,10 +150,9 @@ def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
         ("flight_core_cycle", lambda: bench_flight_core(n)),
         ("simulation_quad_1khz", lambda: bench_simulation(5.0 if quick else 20.0)),
         ("service_lockstep", lambda: bench_lockstep_paper(30.0 if quick else 75.0)),
-        ("service_realtime", lambda: bench_realtime_hover(5.0 if quick else 10.0)),
         (
-            "service_realtime_unpinned",
-            lambda: bench_realtime_hover(5.0 if quick else 10.0, pin=False),
+            "service_realtime*",  # "*": the measure returns several keys
+            lambda: bench_realtime_pinned_and_unpinned(5.0 if quick else 10.0, 1 if quick else 3),
         ),
         ("service_io_floor", lambda: bench_io_floor(5.0 if quick else 10.0)),
         ("sitl_lockstep", lambda: asdict(lockstep_rtf(15.0 if quick else 75.0))),
@@ -165,7 +169,10 @@ def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
     }
     for key, measure in steps:
         print(f"measuring {key} ...", file=sys.stderr, flush=True)
-        results[key] = measure()
+        if key.endswith("*"):
+            results.update(measure())
+        else:
+            results[key] = measure()
     print(format_bench(results))
     if json_path:
         Path(json_path).write_text(json.dumps(results, indent=2))
@@ -224,20 +231,32 @@ def bench_rows(r: dict) -> list[str]:
         rt = r[key]
         if key == "service_realtime" and not rt.get("service_cpus"):
             where = "unpinned: < 2 CPUs"
+        runs_cpu = rt.get("runs_cpu_percent", [rt["cpu_percent"]])
+        runs_p99 = rt.get("runs_jitter_p99_us", [rt["jitter_us"]["p99"]])
+        spread = (
+            f" ({len(runs_cpu)} runs: {min(runs_p99):.0f}-{max(runs_p99):.0f})"
+            if len(runs_p99) > 1
+            else ""
+        )
         rows.append(
             _row(
                 f"50 Hz period jitter, realtime, {where} (us)",
                 f"{rt['jitter_us']['p50']:.0f}",
                 f"{rt['jitter_us']['p99']:.0f}",
-                "p99 <= 500" if key == "service_realtime" else "(reference)",
+                ("p99 <= 500" if key == "service_realtime" else "(reference)") + spread,
             )
+        )
+        spread = (
+            f" ({len(runs_cpu)} runs: {min(runs_cpu):.2f}-{max(runs_cpu):.2f} %)"
+            if len(runs_cpu) > 1
+            else ""
         )
         rows.append(
             _row(
                 f"companion run CPU at 50 Hz, {where}",
                 f"{rt['cpu_percent']:.2f}%",
                 "",
-                "<= 3 % of one core" if key == "service_realtime" else "(reference)",
+                ("<= 3 % of one core" if key == "service_realtime" else "(reference)") + spread,
             )
         )
         if key == "service_realtime":

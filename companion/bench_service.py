@@ -216,16 +216,34 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
     }
 
 
+def bench_realtime_pinned_and_unpinned(hover_s: float = 10.0, runs: int = 3) -> dict:
+    """:func:`bench_realtime_hover` pinned and unpinned, ``runs`` times each, interleaved (the
+    host's state drifts between runs on a shared VM): ``{"service_realtime": ...,
+    "service_realtime_unpinned": ...}``, each the run of median CPU with every run's CPU and
+    jitter p99 beside it (``runs_cpu_percent``, ``runs_jitter_p99_us``)."""
+    results: dict[bool, list[dict]] = {True: [], False: []}
+    for _ in range(runs):
+        for pin in (True, False):
+            results[pin].append(bench_realtime_hover(hover_s, pin=pin))
+    out = {}
+    for pin, key in ((True, "service_realtime"), (False, "service_realtime_unpinned")):
+        rs = sorted(results[pin], key=lambda r: r["cpu_percent"])
+        out[key] = {
+            **rs[len(rs) // 2],
+            "runs_cpu_percent": [r["cpu_percent"] for r in results[pin]],
+            "runs_jitter_p99_us": [r["jitter_us"]["p99"] for r in results[pin]],
+        }
+    return out
+
+
 def run_service_bench(quick: bool = False) -> dict:
     """Both benchmarks, printed; returns {"lockstep": ..., "realtime": ...}."""
     lockstep = bench_lockstep_paper(30.0 if quick else 75.0)
-    realtime = bench_realtime_hover(5.0 if quick else 10.0)
-    unpinned = bench_realtime_hover(5.0 if quick else 10.0, pin=False)
+    realtime = bench_realtime_pinned_and_unpinned(5.0 if quick else 10.0, 1 if quick else 3)
     io_floor = bench_io_floor(5.0 if quick else 10.0)
     from companion.bench import bench_rows  # the one table format of `companion bench`
 
-    r = {"service_lockstep": lockstep, "service_realtime": realtime,
-         "service_realtime_unpinned": unpinned, "service_io_floor": io_floor}  # fmt: skip
+    r = {"service_lockstep": lockstep, **realtime, "service_io_floor": io_floor}
     print("\n".join(bench_rows(r)))
     return r
 
