@@ -61,8 +61,12 @@ switchable parts below (DESIGN.md; Ioannou & Sun, *Robust Adaptive Control*) cov
   campaign's 100 random vehicles per rotor count (README): altitude floor 0.027 / 0.046 /
   0.063 -> 0.024 / 0.038 / 0.052 cm (N = 4 / 6 / 8), attitude 0.117 / 0.122 / 0.125 ->
   0.110 / 0.110 / 0.111 deg, worst payload recovery 2.9 -> 2.6 s, motor fault 2.9 -> 2.4 s.
-  The cost: moving set-points (a step, a figure-8), whose errors are persistent but small, get
-  rho < 1 too and track worse (position 2.0 -> 2.4 cm and 7.9 -> 8.6 cm).
+  Moving set-points (a step, a figure-8) give persistent but small errors that the schedule
+  would treat as noise (rho < 1: position 2.0 -> 2.4 cm and 7.9 -> 8.6 cm), so while the
+  flight core reports the horizontal reference moving (``reference_moving``, and for
+  :data:`companion.flight.MOVING_HOLD` s after) rho = 1 (``schedule_off_while_moving``): the
+  errors of a moving reference are not the noise the schedule is for.  Hover, take-off and
+  the fault scenarios never move it horizontally, so their figures are unchanged.
   ``gain_schedule = False`` is eq. (6)'s constant Lambda.
 * tilt compensation of thrust (optional; off reproduces the paper).
 
@@ -149,6 +153,7 @@ class Robustness:
     schedule_min: float = 0.1  # rho at s_bar = 0 (the noise floor)
     schedule_max: float = 1.25  # rho of a transient; keep rho_max Lambda < K^2
     schedule_s_ref: tuple[float, float, float, float] = (0.02, 0.08, 0.08, 0.05)  # m/s, rad/s
+    schedule_off_while_moving: bool = True  # rho = 1 while the horizontal reference moves
 
     def validate(self, prefix: str = "robustness") -> None:
         if not (0.0 <= self.c_min < self.c_max <= 1.0):
@@ -301,6 +306,10 @@ class AdaptiveController:
     robust: Robustness = field(default_factory=Robustness)
     rate_hz: float = 50.0
     adapting: bool = False
+    #: the flight core's word that the horizontal position reference is moving (a trajectory,
+    #: a set-point change); with ``schedule_off_while_moving`` the gain schedule then gives
+    #: rho = 1, eq. (6)'s own Lambda (module docstring)
+    reference_moving: bool = False
     stats: AdaptiveStats = field(default_factory=AdaptiveStats)
 
     def __post_init__(self) -> None:
@@ -465,6 +474,8 @@ class AdaptiveController:
         a = self._sched_alpha
         sb = self.s_filtered
         lo, hi = self.robust.schedule_min, self.robust.schedule_max
+        if self.reference_moving and self.robust.schedule_off_while_moving:
+            lo = hi = 1.0  # a moving set-point's errors are persistent, not noise
         rho = []
         for i in range(4):
             sb[i] += a * (s[i] - sb[i])

@@ -52,6 +52,11 @@ from companion.trajectory import ReferenceAxis
 
 MAX_RATE = 50.0  # rad/s: anything faster is not a real attitude sample
 HALF_PI = 0.5 * math.pi
+#: the horizontal position reference counts as moving above this speed (m/s) or acceleration
+#: (m/s^2), and for MOVING_HOLD s after (the adaptive law's gain schedule is off meanwhile)
+MOVING_SPEED = 0.01
+MOVING_ACCEL = 0.05
+MOVING_HOLD = 1.0
 
 
 class Mode(StrEnum):
@@ -108,6 +113,7 @@ class AttitudeAltitudeController(Protocol):
 
     a_hat: np.ndarray
     adapting: bool
+    reference_moving: bool  # set each cycle: the horizontal position reference is moving
 
     def update(self, e, e_dot, beta_dd_d=..., tilt_cos: float = 1.0) -> ControlOutput: ...
 
@@ -174,6 +180,7 @@ class FlightCore:
         self._hover_v0 = G
         self._hover_att = [0.0, 0.0]
         self._hover_seen = False
+        self._moving_until = -math.inf  # the horizontal reference moved until then (+ hold)
         self._trajectory: Trajectory | None = None
         self._traj_start = (0.0, [0.0, 0.0, 0.0])
 
@@ -365,6 +372,9 @@ class FlightCore:
         # attitude errors are zero (nothing to learn there) and a badly mismatched vehicle tips
         # while its CM is still within millimetres of the ground (README, campaign)
         adapt = self.adaptation_enabled and (airborne or self.mode is Mode.TAKEOFF)
+        if max(abs(vxd), abs(vyd)) > MOVING_SPEED or max(abs(axd), abs(ayd)) > MOVING_ACCEL:
+            self._moving_until = t + MOVING_HOLD
+        self.controller.reference_moving = t <= self._moving_until
         out = self._control(e, e_dot, (azd, 0.0, 0.0, 0.0), att, adapt)
         if airborne and self.mode is Mode.HOLD:
             self._remember_hover(out.v[0], phi_d, theta_d, vel)

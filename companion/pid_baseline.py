@@ -186,8 +186,9 @@ class PidLaw:
 class PidBaseline:
     """The cascade behind the FlightCore's controller Protocol (one vehicle).
 
-    ``a_hat`` is the fixed mixer model A_hat_0; ``adapting`` is accepted and ignored (nothing
-    adapts).  ``s`` and ``V'`` are reported with the adaptive law's K for comparable logs.
+    ``a_hat`` is the fixed mixer model A_hat_0; ``adapting`` and ``reference_moving`` are
+    accepted and ignored (nothing adapts).  ``s`` and ``V'`` are reported with the adaptive
+    law's K for comparable logs.
     """
 
     a0: np.ndarray
@@ -196,6 +197,7 @@ class PidBaseline:
     c_limits: tuple[float, float] = (0.0, 1.0)
     report_k: tuple[float, float, float, float] = AdaptiveGains().k
     adapting: bool = False
+    reference_moving: bool = False
 
     def __post_init__(self) -> None:
         self.a0 = np.asarray(self.a0, dtype=float)

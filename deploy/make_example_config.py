@@ -98,6 +98,9 @@ DESCRIPTIONS = {
     "control.robustness.schedule_s_ref": (
         "[z m/s, phi, theta, psi rad/s]: low-passed |s| where rho reaches 1, all > 0"
     ),
+    "control.robustness.schedule_off_while_moving": (
+        "rho = 1 while the horizontal reference moves (trajectory, set-point change) and 1 s after"
+    ),
     "control.lateral.kp": "1/s^2, below every attitude gain",
     "control.lateral.kd": "1/s, below every attitude gain",
     "control.lateral.tilt_max": "rad, largest commanded tilt, (0, 60 deg)",

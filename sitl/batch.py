@@ -37,6 +37,7 @@ from companion.allocation import lower_collective
 from companion.config import FlightConfig
 from companion.constants import G
 from companion.dynamic_matrix import spin_sign
+from companion.flight import MOVING_ACCEL, MOVING_HOLD, MOVING_SPEED
 from companion.pid_baseline import PidLaw
 from sitl.dynamics import MIN_PHYSICS_RATE_HZ
 from sitl.metrics import FlightMetrics, MetricWindow
@@ -327,6 +328,7 @@ class BatchAdaptive:
         self.reg_alpha = 1.0 if tau == 0.0 else self.dt / (tau + self.dt)
         self.u_filtered: np.ndarray | None = None
         self.sched_alpha = self.dt / (robust.schedule_tau + self.dt)
+        self.reference_moving: np.ndarray | None = None  # (M,) bool, set by BatchCore each cycle
         self.sched_inv_ref = 1.0 / np.array(robust.schedule_s_ref, dtype=float)
         self.s_filtered = np.zeros((self.m, 4))
 
@@ -380,7 +382,10 @@ class BatchAdaptive:
             x = self.s_filtered * self.sched_inv_ref
             x *= x
             lo, hi = r.schedule_min, r.schedule_max
-            s_update = s * np.minimum(hi, lo + (1.0 - lo) * x)
+            rho = np.minimum(hi, lo + (1.0 - lo) * x)
+            if r.schedule_off_while_moving and self.reference_moving is not None:
+                rho[self.reference_moving] = 1.0  # as AdaptiveController.schedule
+            s_update = s * rho
         act = adapting & (v_prime >= r.dead_zone)
         if act.any():
             self._adapt(act, s_update, self.u_filtered, v_prime)
@@ -409,6 +414,8 @@ class _PidAdapter:
     def __init__(self, law: PidLaw) -> None:
         self.law = law
         self.a_hat = law.a0
+
+    reference_moving = None  # accepted and ignored, as by PidBaseline
 
     def step(self, e, e_dot, acc_ff, tilt_cos, adapting):
         return self.law.step(e, e_dot, acc_ff, tilt_cos)
@@ -470,6 +477,7 @@ class BatchCore:
         self.target = np.zeros((3, m))
         self.flying = False
         self.taking_off = np.zeros(self.m, dtype=bool)  # FlightCore's TAKEOFF mode, per vehicle
+        self.moving_until = np.full(m, -np.inf)  # FlightCore._moving_until, per vehicle
         self.adapting = False
         self.att = None  # newest attitude sample tuple
         self.yaw = np.zeros(m)
@@ -571,6 +579,11 @@ class BatchCore:
         e_dot = np.where(live[:, None], e_dot, 0.0)
         tilt = np.cos(phi) * np.cos(theta)
         adapt = self.adapting & (airborne | self.taking_off) & live  # as FlightCore
+        moving = (np.maximum(np.abs(vxd), np.abs(vyd)) > MOVING_SPEED) | (
+            np.maximum(np.abs(axd), np.abs(ayd)) > MOVING_ACCEL
+        )
+        self.moving_until = np.where(moving, t + MOVING_HOLD, self.moving_until)
+        self.ctl.reference_moving = t <= self.moving_until  # as FlightCore
         u, v, sat = self.ctl.step(e, e_dot, acc_ff, tilt, adapt)
         self.taking_off &= ~(np.abs(zd - self.target[2]) < 0.01)  # -> hold, after the cycle
         self.thrust_accel = v[:, 0]

@@ -315,6 +315,25 @@ def test_gain_schedule_scales_lambda_by_rho_of_the_low_passed_s():
     assert ctl.s_filtered == [0.0, 0.0, 0.0, 0.0]
 
 
+def test_gain_schedule_gives_eq_6_lambda_while_the_reference_moves():
+    """A moving set-point's errors are persistent, not noise: rho = 1 while the flight core
+    reports the reference moving (unless schedule_off_while_moving is off); s_bar still runs."""
+    for off_while_moving in (True, False):
+        robust = Robustness(gain_schedule=True, schedule_off_while_moving=off_while_moving)
+        ctl = AdaptiveController(A0, robust=robust, adapting=True)
+        for _ in range(20):
+            ctl.update((1e-4, 1e-4, -1e-4, 1e-4), (0.0, 0.0, 0.0, 0.0))  # s_bar at the floor
+        ctl.reference_moving = True
+        rho = ctl.schedule((1e-4, 1e-4, -1e-4, 1e-4))
+        if off_while_moving:
+            assert rho == (1.0, 1.0, 1.0, 1.0)
+        else:
+            assert all(r < 0.11 for r in rho)
+        assert ctl.s_filtered[0] > 0.0
+        ctl.reference_moving = False
+        assert all(r < 0.11 for r in ctl.schedule((1e-4, 1e-4, -1e-4, 1e-4)))
+
+
 def test_gain_schedule_off_is_eq_6_and_bad_settings_are_refused():
     out = []
     for on in (False, True):

@@ -97,6 +97,30 @@ def test_batch_campaign_metrics_agree_with_single_flights() -> None:
             assert batch[i][key] == pytest.approx(single[key], rel=0.02, abs=1e-5), key
 
 
+def test_batch_agrees_with_single_flights_through_a_horizontal_set_point_change() -> None:
+    """The batch's moving-reference test (gain schedule off meanwhile) is FlightCore's."""
+    spec = ScenarioSpec(
+        "agree_step",
+        "test",
+        ((VehicleSpec(random_seed=7, n_rotors=4), 7), (VehicleSpec(random_seed=8, n_rotors=6), 8)),
+        16.0,
+        0.5,
+        (8.0, 16.0),
+        0.5,
+        setpoints=((8.0, (0.5, -0.3, 0.8)),),
+        batch=True,
+    )
+    batch = fly_batch_flights(spec, [0, 1], "adaptive")
+    for i in range(2):
+        single = fly_flight(spec, i, "adaptive")
+        for key in ("rms_z_m", "rms_att_rad", "max_att_rad", "rms_pos_m", "effort"):
+            assert batch[i][key] == pytest.approx(single[key], rel=0.02, abs=1e-5), key
+    still = replace(spec, control=replace(
+        spec.control, robustness=replace(spec.control.robustness,
+                                         schedule_off_while_moving=False)))  # fmt: skip
+    assert fly_batch_flights(still, [0], "adaptive")[0]["rms_pos_m"] != batch[0]["rms_pos_m"]
+
+
 def test_batch_oracle_beats_nominal_and_underpowered_is_grounded() -> None:
     paper = load_vehicle("paper")
     weak = VehicleSpec("quad", thrust_to_weight=0.9).build()
@@ -155,4 +179,15 @@ def test_batch_gain_schedule_agrees_with_the_controller() -> None:
             assert np.allclose(u[i], out.u, rtol=1e-10, atol=1e-13)
     for i, ctl in enumerate(single):
         assert np.allclose(law.s_filtered[i], ctl.s_filtered, rtol=1e-10, atol=1e-13)
+        assert np.allclose(law.a_hat[i], ctl.a_hat, rtol=1e-10, atol=1e-13)
+    law.reference_moving = np.array([True, False, True])  # BatchCore sets it each cycle
+    for i, ctl in enumerate(single):
+        ctl.reference_moving = bool(law.reference_moving[i])
+    for _ in range(20):
+        e, e_dot = rng.normal(0.0, 1e-3, (3, 4)), rng.normal(0.0, 1e-3, (3, 4))
+        u, _, _ = law.step(e, e_dot, np.zeros((3, 4)), np.ones(3), on)
+        for i, ctl in enumerate(single):
+            out = ctl.update(tuple(e[i]), tuple(e_dot[i]))
+            assert np.allclose(u[i], out.u, rtol=1e-10, atol=1e-13)
+    for i, ctl in enumerate(single):
         assert np.allclose(law.a_hat[i], ctl.a_hat, rtol=1e-10, atol=1e-13)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from companion.config import FlightConfig
-from companion.flight import FlightCore
+from companion.flight import MOVING_HOLD, FlightCore
 from companion.measurements import AttitudeSample, PositionSample
 from sitl.campaign import aggregate, check_targets, fly_flight, format_markdown, run_campaign
 from sitl.dynamics import Multirotor
@@ -137,7 +137,13 @@ def test_follow_is_refused_unless_holding_and_tracks_in_flight() -> None:
             Action(10.0, "trajectory", FigureEight(duration=30.0)),
         ),
     )
-    res = fly(v, scen, seed=2)
+    moving = []
+    res = fly(v, scen, seed=2, observer=lambda out, core, plant: moving.append(
+        (out.t, core.controller.reference_moving)))  # fmt: skip
+    # the gain schedule is off while the reference moves, and MOVING_HOLD s after
+    assert not any(m for t, m in moving if 3.0 < t < 10.0)  # hover (the climb is vertical)
+    assert all(m for t, m in moving if 10.5 < t < 39.9)  # it starts from rest
+    assert not any(m for t, m in moving if t > 40.0 + MOVING_HOLD + 0.05)
     rec = [r for r in res.records if 12.0 <= r["t"] <= 38.0]
     pd = np.array([r["position_d"] for r in rec])
     pos = np.array([r["position"] for r in rec])
