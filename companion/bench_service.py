@@ -152,6 +152,7 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
     from companion.link import _ACTUATOR_TARGET
     from companion.mavlink_env import mavlink
     from companion.mavlink_fast import pack_frame
+    from companion.service_config import LinkConfig
 
     names = ("offboard_bind", "offboard_target", "mocap")
     ports = dict(zip(names, free_udp_ports(len(names)), strict=True))
@@ -166,7 +167,7 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
         socks.append(sock)
     autopilot = ("127.0.0.1", ports["offboard_bind"])
     mav = mavlink.MAVLink(None, srcSystem=245, srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
-    unused = ("ATTITUDE_QUATERNION", "HIGHRES_IMU", "LOCAL_POSITION_NED")  # as the service
+    unused = LinkConfig().unused_streams  # the streams the service switches off
     interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
     setup = [
         mav.command_long_encode(1, 1, interval, 0, getattr(mavlink, f"MAVLINK_MSG_ID_{n}"), -1,

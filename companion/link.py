@@ -165,8 +165,6 @@ class AutopilotLink:
         self.acks: dict[int, tuple[int, float]] = {}  # command -> (MAV_RESULT, service time)
         self.autopilot_version: Any = None
         self.last_attitude_ns: int = 0  # perf_counter_ns() when the newest ATTITUDE arrived
-        #: realtime, UDP with kernel receive stamps or serial: the service reads the link late
-        self.reads_late = False
         self._stamped = False  # UDP with kernel receive stamps
         self._boot_arrivals: rx_stamps.BootClockArrivals | None = None  # serial, read late
         self._serial_fd: int | None = None  # a POSIX serial port, read with os.read
@@ -184,6 +182,12 @@ class AutopilotLink:
     @property
     def is_open(self) -> bool:
         return self._conn is not None
+
+    @property
+    def reads_late(self) -> bool:
+        """Realtime, UDP with kernel receive stamps or serial: the service reads the link once
+        per cycle, and each message keeps its arrival time."""
+        return self._stamped or self._boot_arrivals is not None
 
     def open(self) -> bool:
         """Open the port (UDP socket or serial device); False (and retried later) on failure."""
@@ -206,8 +210,7 @@ class AutopilotLink:
         realtime = not self.clock.lockstep
         self._stamped = realtime and self._udp and port is not None and rx_stamps.enable(port)
         serial = not self._udp and not self.cfg.url.startswith("tcp")
-        self.reads_late = self._stamped or (realtime and serial)
-        self._boot_arrivals = rx_stamps.BootClockArrivals() if self.reads_late and serial else None
+        self._boot_arrivals = rx_stamps.BootClockArrivals() if realtime and serial else None
         fd = getattr(self._conn, "fd", None)  # pymavlink's mavserial: pyserial's non-blocking fd
         self._serial_fd = fd if serial and os.name == "posix" and isinstance(fd, int) else None
         log.info("link open: %s", self.cfg.url)

@@ -170,13 +170,16 @@ def test_batch_gain_schedule_agrees_with_the_controller() -> None:
     law = BatchAdaptive(np.repeat(a0[None], 3, axis=0), cfg.gains, robust, 50.0)
     rng = np.random.default_rng(7)
     on = np.ones(3, dtype=bool)
-    for k in range(200):
-        scale = 0.05 if k < 100 else 1e-3  # a transient, then noise-sized errors
+
+    def step_both(scale: float) -> None:
         e, e_dot = rng.normal(0.0, scale, (3, 4)), rng.normal(0.0, scale, (3, 4))
         u, _, _ = law.step(e, e_dot, np.zeros((3, 4)), np.ones(3), on)
         for i, ctl in enumerate(single):
             out = ctl.update(tuple(e[i]), tuple(e_dot[i]))
             assert np.allclose(u[i], out.u, rtol=1e-10, atol=1e-13)
+
+    for k in range(200):
+        step_both(0.05 if k < 100 else 1e-3)  # a transient, then noise-sized errors
     for i, ctl in enumerate(single):
         assert np.allclose(law.s_filtered[i], ctl.s_filtered, rtol=1e-10, atol=1e-13)
         assert np.allclose(law.a_hat[i], ctl.a_hat, rtol=1e-10, atol=1e-13)
@@ -184,10 +187,6 @@ def test_batch_gain_schedule_agrees_with_the_controller() -> None:
     for i, ctl in enumerate(single):
         ctl.reference_moving = bool(law.reference_moving[i])
     for _ in range(20):
-        e, e_dot = rng.normal(0.0, 1e-3, (3, 4)), rng.normal(0.0, 1e-3, (3, 4))
-        u, _, _ = law.step(e, e_dot, np.zeros((3, 4)), np.ones(3), on)
-        for i, ctl in enumerate(single):
-            out = ctl.update(tuple(e[i]), tuple(e_dot[i]))
-            assert np.allclose(u[i], out.u, rtol=1e-10, atol=1e-13)
+        step_both(1e-3)
     for i, ctl in enumerate(single):
         assert np.allclose(law.a_hat[i], ctl.a_hat, rtol=1e-10, atol=1e-13)
