@@ -422,6 +422,19 @@ class ZenohTelemetry:
             )
             for topic in TOPICS
         }
+        # A ground subscriber matching any topic: the loop wakes the publisher thread every
+        # cycle only then (see wake_if_queued).  Zenoh calls _on_matching on its own thread.
+        self._matching = {topic: False for topic in TOPICS}
+        self.subscribed = False
+        self._matching_listeners = []
+        for topic, pub in self._pubs.items():
+            self._matching_listeners.append(
+                pub.declare_matching_listener(
+                    lambda status, topic=topic: self._on_matching(topic, status.matching)
+                )
+            )
+            if pub.matching_status.matching:
+                self._on_matching(topic, True)
         self._queryable = None
         self._command_key = key_expr(cfg.prefix, cfg.vehicle_id, COMMAND_TOPIC)
         if cfg.commands_enabled:
@@ -454,8 +467,23 @@ class ZenohTelemetry:
             self._wake.release()
 
     def wake_if_queued(self) -> None:
-        """The loop is going idle: wake the publisher for what :meth:`publish_cycle` queued."""
-        if self._unsignalled:
+        """The loop is going idle: wake the publisher for what :meth:`publish_cycle` queued,
+        if a ground subscriber is there to receive it.
+
+        With nobody subscribed, the cycles wait in the queue for the publisher's own wake every
+        ``IDLE_WAKE`` s (a batch of about 25, all published, none dropped), and the loop saves
+        the thread switch of every cycle -- on a guest vCPU that halts when idle, about a point
+        of a core (``companion bench``).  A subscriber that appears wakes the publisher at
+        once (:meth:`_on_matching`), so what it receives is never older than a cycle after
+        that."""
+        if self._unsignalled and self.subscribed:
+            self.wake()
+
+    def _on_matching(self, topic: str, matching: bool) -> None:
+        """Zenoh's matching status of one publisher changed (on a Zenoh thread)."""
+        self._matching[topic] = matching
+        self.subscribed = any(self._matching.values())
+        if self.subscribed:
             self.wake()
 
     def publish_cycle(
@@ -560,7 +588,7 @@ class ZenohTelemetry:
             except queue.Empty:
                 break
             self._send_reply(query, {"ok": False, "cmd": cmd.name, "message": "shutting down"})
-        for obj in (self._queryable, *self._pubs.values()):
+        for obj in (*self._matching_listeners, self._queryable, *self._pubs.values()):
             if obj is not None:
                 with contextlib.suppress(Exception):
                     obj.undeclare()

@@ -246,6 +246,40 @@ def test_decimation_publishes_every_nth_cycle(vehicle_port, ground):
         tm.close()
 
 
+def test_the_loop_wakes_the_publisher_only_while_a_ground_subscribes(telemetry, ground):
+    """No subscriber: the loop's wake_if_queued wakes nobody, and the publisher's own idle
+    wake still publishes every queued cycle.  A subscriber: every cycle is woken for, at once;
+    it leaves: back to batches."""
+    wakes = []
+    wake = telemetry.wake
+    telemetry.wake = lambda: (wakes.append(time.perf_counter()), wake())
+    core = hovering_core()
+
+    def loop(n: int, first: int) -> None:
+        for k in range(first, first + n):
+            telemetry.publish_cycle(cycle(core, k), core, wake=False)
+            telemetry.wake_if_queued()
+
+    assert wait_for(lambda: connected(ground), 5.0)
+    assert not telemetry.subscribed
+    loop(20, 1)
+    assert wakes == []
+    assert wait_for(lambda: telemetry.stats.cycles == 20, 2.0)  # the idle wake drained them
+    assert telemetry.stats.queue_drops == 0
+    col = Collector(ground, key="adaptive/*/state")
+    assert wait_for(lambda: telemetry.subscribed, 3.0)
+    del wakes[:]
+    loop(20, 21)
+    assert len(wakes) == 20
+    assert wait_for(lambda: len(col.topic("state")) == 20, 3.0)
+    assert [m["seq"] for m in col.topic("state")] == list(range(21, 41))
+    col.sub.undeclare()
+    assert wait_for(lambda: not telemetry.subscribed, 3.0)
+    del wakes[:]
+    loop(5, 41)
+    assert wakes == []
+
+
 def test_loop_keeps_its_rate_with_the_ground_absent(telemetry):
     res = run_loop(telemetry, hovering_core(), 100)
     assert_kept_rate(res, 100)
