@@ -375,8 +375,9 @@ class AutopilotLink:
             self.request_streams()
 
     def _on_attitude(self, msg: Any, out: list[AttitudeSample]) -> None:
-        values = (msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-        if not all(math.isfinite(v) for v in values):
+        # NaN / infinity propagate through the sum (float32 fields: it cannot overflow)
+        total = msg.roll + msg.pitch + msg.yaw + msg.rollspeed + msg.pitchspeed + msg.yawspeed
+        if not math.isfinite(total):
             self.counters.bad_attitude += 1
             return
         t_msg = msg.time_boot_ms * 1e-3

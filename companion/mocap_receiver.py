@@ -166,10 +166,11 @@ class MocapReceiver:
             c.wrong_type += 1
             return None
         usec, ned = _ned_position(msg)
-        if not all(math.isfinite(v) for v in ned):
+        x, y, z = ned
+        if not math.isfinite(x + y + z):  # NaN / infinity propagate (float32: cannot overflow)
             c.non_finite += 1
             return None
-        if max(abs(v) for v in ned) > self.cfg.max_position:
+        if max(abs(x), abs(y), abs(z)) > self.cfg.max_position:
             c.absurd += 1
             return None
         if self._last_usec is not None and usec <= self._last_usec:

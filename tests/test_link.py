@@ -122,13 +122,13 @@ def test_bad_input_is_counted_and_never_raises(udp_link):
     peer.raw(b"\xfd" + os.urandom(40))
     Peer(peer.dest[1], system=42).send(peer.heartbeat())  # another system
     Peer(peer.dest[1], component=99).send(peer.heartbeat())  # another component
-    nan = peer.mav.attitude_encode(1, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)
-    peer.send(nan)
+    peer.send(peer.mav.attitude_encode(1, math.nan, 0.0, 0.0, 0.0, 0.0, 0.0))
+    peer.send(peer.mav.attitude_encode(2, 0.0, 0.0, 0.0, 0.0, 0.0, -math.inf))  # a rate
     peer.send(peer.heartbeat())
     pump(link, 0.2)
     c = link.counters
     assert c.bad_data + c.unknown_id >= 2 and c.truncated >= 1
-    assert c.other_system == 1 and c.other_component == 1 and c.bad_attitude == 1
+    assert c.other_system == 1 and c.other_component == 1 and c.bad_attitude == 2
     assert link.status.connected and link.status.heartbeats == 1
 
 
