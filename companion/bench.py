@@ -5,7 +5,7 @@ and, with ``--json``, written for machines.  Nothing here is asserted in a test:
 are shared and noisy.  The figures:
 
 * the adaptive law's step (eq. 6 with every robustness part on; N = 4 and N = 6) and the whole
-  flight-core cycle, in-process;
+  flight-core cycle, in-process, warm and right after a control period asleep;
 * the in-process simulation's real-time factor (one quad, 1 kHz RK4);
 * the service over MAVLink against ``sitl serve``: sensor-to-actuator latency and real-time
   factor of the lockstep paper flight (:mod:`companion.bench_service`), 50 Hz period jitter,
@@ -65,7 +65,9 @@ def bench_adaptive_step(n_rotors: int, n: int = 20000) -> dict[str, float]:
     return time_calls(lambda i: ctl.update(errs[i & 255], errs[(i + 7) & 255]), n)
 
 
-def bench_flight_core(n: int = 20000) -> dict[str, float]:
+def _hover_cycle() -> Callable[[int], None]:
+    """One cycle of a hovering, adapting :class:`~companion.flight.FlightCore` (both sensor
+    samples in, one step) per call."""
     from companion.flight import FlightCore
     from companion.measurements import AttitudeSample, PositionSample
 
@@ -82,7 +84,63 @@ def bench_flight_core(n: int = 20000) -> dict[str, float]:
         core.on_position(PositionSample(t, 0.0, 0.0, 0.3))
         core.step(t)
 
-    return time_calls(cycle, n)
+    return cycle
+
+
+def bench_flight_core(n: int = 20000) -> dict[str, float]:
+    return time_calls(_hover_cycle(), n)
+
+
+IDLE_MODES = {  # key: (seconds before the cycle, spent asleep or spinning)
+    "asleep_20ms": (0.02, "sleep"),
+    "asleep_0.2ms": (0.0002, "sleep"),
+    "busy_20ms": (0.02, "spin"),
+}
+
+
+def bench_flight_core_after_idle(
+    n: int = 250, block: int = 25, settle: int = 5
+) -> dict[str, dict[str, float]]:
+    """The flight-core cycle timed right after the thread spent a control period (20 ms)
+    asleep, as the service's cycle starts, against the same after 0.2 ms asleep and after
+    20 ms spinning, on the service's core (:func:`core_split`).  The three alternate in blocks
+    of ``block`` cycles (the first ``settle`` of each block, in transition from the previous
+    mode, are not counted), ``n`` counted cycles each.
+
+    What the idle core's lost caches cost: on a dedicated board the three are close.  On this
+    VM the first measured several times the others (issue 3; README, Benchmarks): the host
+    gives an idle vCPU's physical core to other work, which evicts the process's code and data.
+    Sleeping in 0.5-5 ms slices instead (waking more often) left it as cold, so on such a host
+    the service's CPU is set by what a cycle touches, not by how many instructions it runs.
+    """
+    from companion.bench_service import core_split
+
+    split = core_split()
+    mine = os.sched_getaffinity(0)
+    cycle = _hover_cycle()
+    for i in range(200):
+        cycle(i)
+    clock = time.perf_counter_ns
+    samples: dict[str, list[int]] = {key: [] for key in IDLE_MODES}
+    try:
+        if split is not None:
+            os.sched_setaffinity(0, split[0])
+        for _ in range(max(1, n // block)):
+            for key, (idle_s, how) in IDLE_MODES.items():
+                for i in range(block + settle):
+                    if how == "sleep":
+                        time.sleep(idle_s)
+                    else:
+                        end = clock() + int(idle_s * 1e9)
+                        while clock() < end:
+                            pass
+                    t0 = clock()
+                    cycle(i)
+                    if i >= settle:
+                        samples[key].append(clock() - t0)
+    finally:
+        os.sched_setaffinity(0, mine)
+    return {key: _percentiles(v) for key, v in samples.items()}
 
 
 def bench_simulation(duration: float = 20.0) -> dict[str, float]:
@@ -148,6 +206,7 @@ def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
         ("adaptive_step_quad", lambda: bench_adaptive_step(4, n)),
         ("adaptive_step_hexa", lambda: bench_adaptive_step(6, n)),
         ("flight_core_cycle", lambda: bench_flight_core(n)),
+        ("flight_core_after_idle", lambda: bench_flight_core_after_idle(100 if quick else 250)),
         ("simulation_quad_1khz", lambda: bench_simulation(5.0 if quick else 20.0)),
         ("service_lockstep", lambda: bench_lockstep_paper(30.0 if quick else 75.0)),
         (
@@ -194,6 +253,24 @@ def bench_rows(r: dict) -> list[str]:
         if key in r:
             target = "(reference)" if key == "flight_core_cycle" else "p50 <= 20, p99 <= 100"
             rows.append(_row(label, f"{r[key]['p50_us']:.1f}", f"{r[key]['p99_us']:.1f}", target))
+    if "flight_core_after_idle" in r:
+        idle = r["flight_core_after_idle"]
+        cold, warm = idle["asleep_20ms"]["p50_us"], idle["busy_20ms"]["p50_us"]
+        for key, label in (
+            ("asleep_20ms", "after 20 ms asleep"),
+            ("asleep_0.2ms", "after 0.2 ms asleep"),
+            ("busy_20ms", "after 20 ms busy"),
+        ):
+            rows.append(
+                _row(
+                    f"flight-core cycle {label}, own core (us)",
+                    f"{idle[key]['p50_us']:.1f}",
+                    f"{idle[key]['p99_us']:.1f}",
+                    f"(reference: asleep / busy = {cold / warm:.1f}x)"
+                    if key == "asleep_20ms"
+                    else "(reference)",
+                )
+            )
     if "simulation_quad_1khz" in r:
         sim = r["simulation_quad_1khz"]
         rows.append(
@@ -224,6 +301,7 @@ def bench_rows(r: dict) -> list[str]:
         )
     for key, where in (
         ("service_realtime", "own core"),
+        ("service_realtime_ground", "own core, ground subscribed"),
         ("service_realtime_unpinned", "unpinned"),
     ):
         if key not in r:

@@ -13,6 +13,8 @@ Each function starts the two processes on free loopback ports, flies, and return
   resident memory, and the age of the newest ATTITUDE when the setpoint goes out, from its kernel
   receive stamp (p50 / p99; the loop reads its sockets at the cycle's deadline, so with a 100 Hz
   stream and a timer-driven loop that is up to 10 ms plus the cycle's time by construction).
+  ``ground=True`` adds a ground station (a Zenoh subscriber to all of the vehicle's
+  telemetry): the service then publishes every cycle at once, and Zenoh transmits it.
   ``pin=True`` (the default) runs the service on a core of its own, as ``deploy/install.sh``
   configures it (``CPUAffinity=``), and ``sitl serve`` -- on a vehicle the Pixhawk, a separate
   board -- on the others; ``pin=False`` lets the scheduler place both.  An unpinned service
@@ -91,13 +93,21 @@ def core_split(available: set[int] | None = None) -> tuple[set[int], set[int]] |
     return {cpus[-1]}, set(cpus[:-1])
 
 
-def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True) -> dict:
+def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True, ground: bool = False) -> dict:
     """CPU, RSS, period jitter and attitude age of the realtime service in hover (``pin``: on
-    a core of its own, see the module docstring)."""
+    a core of its own, see the module docstring).  ``ground``: a Zenoh subscriber to all of
+    the vehicle's telemetry in this process (a ground station), so that the service publishes
+    every cycle as it is produced; without one it publishes in batches (docs/telemetry.md).
+    ``telemetry_per_s``: the samples that subscriber received per second of the hover."""
+    from companion.bench_telemetry import free_tcp_port
+    from companion.telemetry import open_session, session_config
+
     split = core_split() if pin else None
     service_cpus, sitl_cpus = split if split is not None else (None, None)
     names = ("offboard_bind", "offboard_target", "mocap", "commands")
     ports = dict(zip(names, free_udp_ports(len(names)), strict=True))
+    zenoh_endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    received = [0]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         cfg = out / "companion.toml"
@@ -105,6 +115,7 @@ def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True) -> dict:
             f'[link]\nurl = "udpin:127.0.0.1:{ports["offboard_target"]}"\n'
             f'[mocap]\nlisten = "127.0.0.1:{ports["mocap"]}"\n'
             f'[commands]\nlisten = "127.0.0.1:{ports["commands"]}"\n'
+            f'[telemetry]\nlisten = ["{zenoh_endpoint}"]\n'
             f'[logging]\ndirectory = "{out / "logs"}"\nlevel = "warning"\n'
         )
         args = sitl_args(ports, lockstep=False, vehicle="paper", seed=1)
@@ -112,13 +123,22 @@ def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True) -> dict:
             ["-m", "companion", "run", "--config", str(cfg)], out / "c.out", service_cpus
         )
         sitl, sfh = _spawn(args, out / "s.out", sitl_cpus)
+        session = None
         try:
+            if ground:
+                session = open_session(session_config(connect=[zenoh_endpoint]))
+                session.declare_subscriber("adaptive/**", lambda _: received.__setitem__(
+                    0, received[0] + 1))  # fmt: skip
             time.sleep(8.0)  # link up, OFFBOARD, arm, climb to the set-point
-            cpu0, w0 = _cpu_seconds(companion.pid), time.monotonic()
+            cpu0, w0, n0 = _cpu_seconds(companion.pid), time.monotonic(), received[0]
             time.sleep(hover_s)
-            cpu = (_cpu_seconds(companion.pid) - cpu0) / (time.monotonic() - w0)
+            wall = time.monotonic() - w0
+            cpu = (_cpu_seconds(companion.pid) - cpu0) / wall
+            telemetry_per_s = (received[0] - n0) / wall
             rss = _rss_mb(companion.pid)
         finally:
+            if session is not None:
+                session.close()
             _stop(companion)
             _stop(sitl)
             cfh.close()
@@ -130,6 +150,7 @@ def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True) -> dict:
         "hover_s": hover_s,
         "service_cpus": sorted(service_cpus) if service_cpus else None,
         "cpu_percent": 100.0 * cpu,
+        "telemetry_per_s": telemetry_per_s,
         "rss_mb": rss,
         "period_mean_us": float(np.mean(periods) * 1e6),
         "jitter_us": _pct(np.abs(periods - 0.02), 1e6),
@@ -217,22 +238,29 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
     }
 
 
+REALTIME_VARIANTS = {  # key: (pin, ground subscriber)
+    "service_realtime": (True, False),
+    "service_realtime_ground": (True, True),
+    "service_realtime_unpinned": (False, False),
+}
+
+
 def bench_realtime_pinned_and_unpinned(hover_s: float = 10.0, runs: int = 3) -> dict:
-    """:func:`bench_realtime_hover` pinned and unpinned, ``runs`` times each, interleaved (the
-    host's state drifts between runs on a shared VM): ``{"service_realtime": ...,
-    "service_realtime_unpinned": ...}``, each the run of median CPU with every run's CPU and
-    jitter p99 beside it (``runs_cpu_percent``, ``runs_jitter_p99_us``)."""
-    results: dict[bool, list[dict]] = {True: [], False: []}
+    """:func:`bench_realtime_hover` pinned, pinned with a ground subscriber, and unpinned,
+    ``runs`` times each, interleaved (the host's state drifts between runs on a shared VM):
+    ``{key: ...}`` for each key of :data:`REALTIME_VARIANTS`, the run of median CPU with every
+    run's CPU and jitter p99 beside it (``runs_cpu_percent``, ``runs_jitter_p99_us``)."""
+    results: dict[str, list[dict]] = {key: [] for key in REALTIME_VARIANTS}
     for _ in range(runs):
-        for pin in (True, False):
-            results[pin].append(bench_realtime_hover(hover_s, pin=pin))
+        for key, (pin, ground) in REALTIME_VARIANTS.items():
+            results[key].append(bench_realtime_hover(hover_s, pin=pin, ground=ground))
     out = {}
-    for pin, key in ((True, "service_realtime"), (False, "service_realtime_unpinned")):
-        rs = sorted(results[pin], key=lambda r: r["cpu_percent"])
+    for key, runs_of in results.items():
+        rs = sorted(runs_of, key=lambda r: r["cpu_percent"])
         out[key] = {
             **rs[len(rs) // 2],
-            "runs_cpu_percent": [r["cpu_percent"] for r in results[pin]],
-            "runs_jitter_p99_us": [r["jitter_us"]["p99"] for r in results[pin]],
+            "runs_cpu_percent": [r["cpu_percent"] for r in runs_of],
+            "runs_jitter_p99_us": [r["jitter_us"]["p99"] for r in runs_of],
         }
     return out
 
