@@ -239,7 +239,7 @@ def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
 
 
 def _row(name: str, p50: str, p99: str, target: str) -> str:
-    return f"{name:<46} {p50:>11} {p99:>11}  {target}"
+    return f"{name:<53} {p50:>11} {p99:>11}  {target}"
 
 
 def bench_rows(r: dict) -> list[str]:
@@ -257,13 +257,13 @@ def bench_rows(r: dict) -> list[str]:
         idle = r["flight_core_after_idle"]
         cold, warm = idle["asleep_20ms"]["p50_us"], idle["busy_20ms"]["p50_us"]
         for key, label in (
-            ("asleep_20ms", "after 20 ms asleep"),
-            ("asleep_0.2ms", "after 0.2 ms asleep"),
-            ("busy_20ms", "after 20 ms busy"),
+            ("asleep_20ms", "20 ms asleep before"),
+            ("asleep_0.2ms", "0.2 ms asleep before"),
+            ("busy_20ms", "20 ms busy before"),
         ):
             rows.append(
                 _row(
-                    f"flight-core cycle {label}, own core (us)",
+                    f"flight-core cycle, {label} (us)",
                     f"{idle[key]['p50_us']:.1f}",
                     f"{idle[key]['p99_us']:.1f}",
                     f"(reference: asleep / busy = {cold / warm:.1f}x)"
@@ -301,7 +301,7 @@ def bench_rows(r: dict) -> list[str]:
         )
     for key, where in (
         ("service_realtime", "own core"),
-        ("service_realtime_ground", "own core, ground subscribed"),
+        ("service_realtime_ground", "own core + ground"),
         ("service_realtime_unpinned", "unpinned"),
     ):
         if key not in r:
