@@ -67,14 +67,15 @@ def bench_adaptive_step(n_rotors: int, n: int = 20000) -> dict[str, float]:
 
 def _hover_cycle() -> Callable[[int], None]:
     """One cycle of a hovering, adapting :class:`~companion.flight.FlightCore` (both sensor
-    samples in, one step) per call."""
+    samples in, one step) per call: held at its set-point, 0.3 m up, a small attitude error,
+    no motor at a limit."""
     from companion.flight import FlightCore
     from companion.measurements import AttitudeSample, PositionSample
 
     core = FlightCore()
     core.on_attitude(AttitudeSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
-    core.on_position(PositionSample(0.0, 0.0, 0.0, 0.0))
-    core.takeoff(0.0)
+    core.on_position(PositionSample(0.0, 0.0, 0.0, 0.3))
+    core.takeoff(0.0, altitude=0.3)
     core.set_adaptation(0.0, True)
     state = {"t": 0.0}
 
