@@ -69,6 +69,7 @@ TIMING_WINDOW = 500  # cycles in the period / compute statistics
 MAX_PENDING_COMMANDS = 16
 CONNECT_RETRY = {"period_init_ms": 200, "period_max_ms": 2000, "period_increase_factor": 1.5}
 IDLE_WAKE = 0.5  # s: the publisher thread also wakes this often with nothing queued
+UNSUBSCRIBED_BATCH = 25  # cycles per wake of the publisher while no ground subscriber matches
 
 ReplyFn = Callable[..., None]  # reply(ok, message) or reply({"ok": .., "message": ..})
 
@@ -394,7 +395,7 @@ class ZenohTelemetry:
         self._queue: deque = deque(maxlen=cfg.queue_size)
         self._commands: queue.SimpleQueue = queue.SimpleQueue()
         self._wake = threading.Lock()  # a binary semaphore: released = something was queued
-        self._unsignalled = False  # queued by publish_cycle(wake=False), not woken for yet
+        self._unsignalled = 0  # cycles queued by publish_cycle(wake=False), not woken for yet
         self._wake.acquire()
         self._status_every = max(1, round(rate_hz / cfg.status_rate_hz))
         self._cycle_n = 0
@@ -458,25 +459,25 @@ class ZenohTelemetry:
         if wake:
             self.wake()
         else:
-            self._unsignalled = True
+            self._unsignalled += 1
 
     def wake(self) -> None:
         """Wake the publisher thread (cheap when nothing is queued since the last wake)."""
-        self._unsignalled = False
+        self._unsignalled = 0
         with contextlib.suppress(RuntimeError):  # released already: not woken up since
             self._wake.release()
 
     def wake_if_queued(self) -> None:
-        """The loop is going idle: wake the publisher for what :meth:`publish_cycle` queued,
-        if a ground subscriber is there to receive it.
+        """The loop is going idle: wake the publisher for what :meth:`publish_cycle` queued --
+        every cycle while a ground subscriber matches, else every ``UNSUBSCRIBED_BATCH``-th.
 
-        With nobody subscribed, the cycles wait in the queue for the publisher's own wake every
-        ``IDLE_WAKE`` s (a batch of about 25, all published, none dropped), and the loop saves
-        the thread switch of every cycle -- on a guest vCPU that halts when idle, about a point
-        of a core (``companion bench``).  A subscriber that appears wakes the publisher at
-        once (:meth:`_on_matching`), so what it receives is never older than a cycle after
-        that."""
-        if self._unsignalled and self.subscribed:
+        With nobody subscribed the cycles wait in the queue and go out as one batch (all
+        published, none dropped), and the loop saves the thread switch of every cycle: on a
+        guest vCPU that halts when idle, about a point of a core (``companion bench``).  The
+        batch, too, starts as the loop goes idle, so it runs in the idle part of the period
+        rather than across a deadline.  A subscriber that appears wakes the publisher at once
+        (:meth:`_on_matching`), so what it receives is never older than a cycle after that."""
+        if self._unsignalled >= (1 if self.subscribed else UNSUBSCRIBED_BATCH):
             self.wake()
 
     def _on_matching(self, topic: str, matching: bool) -> None:

@@ -31,6 +31,7 @@ from companion.service_config import TelemetryConfig, service_config_from_mappin
 from companion.telemetry import (
     SCHEMA_VERSION,
     TOPICS,
+    UNSUBSCRIBED_BATCH,
     SchemaError,
     ZenohTelemetry,
     a_hat_message,
@@ -247,9 +248,9 @@ def test_decimation_publishes_every_nth_cycle(vehicle_port, ground):
 
 
 def test_the_loop_wakes_the_publisher_only_while_a_ground_subscribes(telemetry, ground):
-    """No subscriber: the loop's wake_if_queued wakes nobody, and the publisher's own idle
-    wake still publishes every queued cycle.  A subscriber: every cycle is woken for, at once;
-    it leaves: back to batches."""
+    """No subscriber: the loop wakes the publisher once per batch of UNSUBSCRIBED_BATCH
+    cycles (and the publisher's own idle wake drains a partial one).  A subscriber: every
+    cycle is woken for, at once; it leaves: back to batches."""
     wakes = []
     wake = telemetry.wake
     telemetry.wake = lambda: (wakes.append(time.perf_counter()), wake())
@@ -260,23 +261,29 @@ def test_the_loop_wakes_the_publisher_only_while_a_ground_subscribes(telemetry, 
             telemetry.publish_cycle(cycle(core, k), core, wake=False)
             telemetry.wake_if_queued()
 
+    batch = UNSUBSCRIBED_BATCH
     assert wait_for(lambda: connected(ground), 5.0)
     assert not telemetry.subscribed
-    loop(20, 1)
+    loop(batch - 1, 1)
     assert wakes == []
-    assert wait_for(lambda: telemetry.stats.cycles == 20, 2.0)  # the idle wake drained them
+    loop(1, batch)
+    assert len(wakes) == 1  # the batch is full: one wake as the loop goes idle
+    loop(10, batch + 1)
+    assert len(wakes) == 1
+    n = batch + 10
+    assert wait_for(lambda: telemetry.stats.cycles == n, 2.0)  # the idle wake drained the rest
     assert telemetry.stats.queue_drops == 0
     col = Collector(ground, key="adaptive/*/state")
     assert wait_for(lambda: telemetry.subscribed, 3.0)
     del wakes[:]
-    loop(20, 21)
+    loop(20, n + 1)
     assert len(wakes) == 20
     assert wait_for(lambda: len(col.topic("state")) == 20, 3.0)
-    assert [m["seq"] for m in col.topic("state")] == list(range(21, 41))
+    assert [m["seq"] for m in col.topic("state")] == list(range(n + 1, n + 21))
     col.sub.undeclare()
     assert wait_for(lambda: not telemetry.subscribed, 3.0)
     del wakes[:]
-    loop(5, 41)
+    loop(5, n + 21)
     assert wakes == []
 
 
