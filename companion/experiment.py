@@ -14,6 +14,7 @@ from the landing on are left out, as the in-process flight ends at ``duration`` 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -30,6 +31,7 @@ from companion.state_log import read_state_log
 
 TAKEOFF_AT = 0.5  # s: the in-process scenario's take-off time (sitl.simulate.paper_scenario)
 REPO = Path(__file__).resolve().parents[1]
+SITL_EXIT_GRACE = 3.0  # s: the SITL's own exit after the companion's, before it is stopped
 
 
 @dataclass
@@ -186,6 +188,11 @@ def fly_over_mavlink(
         except subprocess.TimeoutExpired:
             print(f"companion experiment: no landing within {timeout:.0f} s", file=sys.stderr)
         result.wall_s = time.monotonic() - t0
+        if result.companion_exit is not None:
+            # the SITL ends itself after the landing too (--exit-after-landed): a SIGTERM while
+            # it is already exiting would land in the interpreter's shutdown (exit -15)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                sitl.wait(timeout=SITL_EXIT_GRACE)
     finally:
         result.companion_exit = _stop(companion)
         result.sitl_exit = _stop(sitl)

@@ -51,6 +51,7 @@ def test_paper_experiment_over_mavlink_agrees_with_in_process(tmp_path):
 
     result = fly_over_mavlink(tmp_path, duration=75.0, t_on=23.0, seed=1, timeout=150.0)
     assert result.companion_exit == 0, (tmp_path / "companion.out").read_text()[-3000:]
+    assert result.sitl_exit == 0, (tmp_path / "sitl.out").read_text()[-3000:]  # ended itself
     _, ours = analyse_state_log(result.state_log)
     ref = run_flight(1, duration=75.0, t_on=23.0).summary
     assert ours["t_on"] == pytest.approx(23.0, abs=0.05)
