@@ -9,9 +9,10 @@ are shared and noisy.  The figures:
 * the in-process simulation's real-time factor (one quad, 1 kHz RK4);
 * the service over MAVLink against ``sitl serve``: sensor-to-actuator latency and real-time
   factor of the lockstep paper flight (:mod:`companion.bench_service`), 50 Hz period jitter,
-  CPU and RSS of ``companion run`` in a realtime hover, on a core of its own as deployed and
-  unpinned, three runs of each interleaved (the median-CPU run shown, every run's figures
-  beside it), and the CPU of its I/O alone for reference;
+  CPU and RSS of ``companion run`` in a realtime hover, on a core of its own as deployed (with
+  and without a ground station subscribed to its telemetry) and unpinned, three runs of each
+  interleaved (the median-CPU run shown, every run's figures beside it), and the CPU of its
+  I/O alone for reference;
 * ``sitl serve`` alone in lockstep with a minimal client (:mod:`sitl.bench_server`);
 * telemetry: publish cost on the loop and delivery latency (:mod:`companion.bench_telemetry`);
 * campaign throughput: batch vehicle-flights (:mod:`sitl.batch`).
