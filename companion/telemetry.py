@@ -429,10 +429,12 @@ class ZenohTelemetry:
         self.subscribed = False
         self._matching_listeners = []
         for topic, pub in self._pubs.items():
+            declare = getattr(pub, "declare_matching_listener", None)
+            if declare is None:  # a Zenoh without the matching API: as if always subscribed
+                self._on_matching(topic, True)
+                continue
             self._matching_listeners.append(
-                pub.declare_matching_listener(
-                    lambda status, topic=topic: self._on_matching(topic, status.matching)
-                )
+                declare(lambda status, topic=topic: self._on_matching(topic, status.matching))
             )
             if pub.matching_status.matching:
                 self._on_matching(topic, True)

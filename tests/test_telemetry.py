@@ -287,6 +287,44 @@ def test_the_loop_wakes_the_publisher_only_while_a_ground_subscribes(telemetry, 
     assert wakes == []
 
 
+def test_without_the_matching_api_every_cycle_wakes_the_publisher():
+    """A Zenoh whose publishers have no matching status: the loop wakes the publisher every
+    cycle (as if a ground station were subscribed), and everything is put."""
+
+    class Publisher:  # a put and an undeclare, nothing else
+        def __init__(self) -> None:
+            self.payloads: list[bytes] = []
+
+        def put(self, payload) -> None:
+            self.payloads.append(payload)
+
+        def undeclare(self) -> None:
+            pass
+
+    class Session:
+        def __init__(self) -> None:
+            self.pubs: dict[str, Publisher] = {}
+
+        def declare_publisher(self, key, **_):
+            return self.pubs.setdefault(key.rsplit("/", 1)[-1], Publisher())
+
+    session = Session()
+    tm = ZenohTelemetry(TelemetryConfig(), rate_hz=RATE, session=session)
+    try:
+        assert tm.subscribed
+        wakes = []
+        wake = tm.wake
+        tm.wake = lambda: (wakes.append(1), wake())
+        core = hovering_core()
+        for k in range(1, 6):
+            tm.publish_cycle(cycle(core, k), core, wake=False)
+            tm.wake_if_queued()
+        assert len(wakes) == 5
+        assert wait_for(lambda: len(session.pubs["state"].payloads) == 5, 2.0)
+    finally:
+        tm.close()
+
+
 def test_loop_keeps_its_rate_with_the_ground_absent(telemetry):
     res = run_loop(telemetry, hovering_core(), 100)
     assert_kept_rate(res, 100)
