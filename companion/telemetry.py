@@ -398,6 +398,7 @@ class ZenohTelemetry:
         self._unsignalled = 0  # cycles queued by publish_cycle(wake=False), not woken for yet
         self._wake.acquire()
         self._status_every = max(1, round(rate_hz / cfg.status_rate_hz))
+        self._batch = max(1, min(UNSUBSCRIBED_BATCH, cfg.queue_size // 2))  # never a full queue
         self._cycle_n = 0
         self._last_cost = 0.0
         self._closed = False
@@ -471,7 +472,8 @@ class ZenohTelemetry:
 
     def wake_if_queued(self) -> None:
         """The loop is going idle: wake the publisher for what :meth:`publish_cycle` queued --
-        every cycle while a ground subscriber matches, else every ``UNSUBSCRIBED_BATCH``-th.
+        every cycle while a ground subscriber matches, else every ``UNSUBSCRIBED_BATCH``-th
+        (at most half of ``queue_size``, so that a batch never fills the queue).
 
         With nobody subscribed the cycles wait in the queue and go out as one batch (all
         published, none dropped), and the loop saves the thread switch of every cycle: on a
@@ -479,7 +481,7 @@ class ZenohTelemetry:
         batch, too, starts as the loop goes idle, so it runs in the idle part of the period
         rather than across a deadline.  A subscriber that appears wakes the publisher at once
         (:meth:`_on_matching`), so what it receives is never older than a cycle after that."""
-        if self._unsignalled >= (1 if self.subscribed else UNSUBSCRIBED_BATCH):
+        if self._unsignalled >= (1 if self.subscribed else self._batch):
             self.wake()
 
     def _on_matching(self, topic: str, matching: bool) -> None:

@@ -287,6 +287,21 @@ def test_the_loop_wakes_the_publisher_only_while_a_ground_subscribes(telemetry, 
     assert wakes == []
 
 
+def test_unsubscribed_batches_never_fill_a_small_queue(vehicle_port):
+    tm = ZenohTelemetry(TelemetryConfig(listen=(endpoint(vehicle_port),), queue_size=16))
+    try:
+        assert not tm.subscribed
+        core = hovering_core()
+        for k in range(1, 41):
+            tm.publish_cycle(cycle(core, k), core, wake=False)
+            tm.wake_if_queued()
+            time.sleep(0.002)  # the publisher drains a batch between cycles
+        assert wait_for(lambda: tm.stats.cycles == 40, 2.0)
+        assert tm.stats.queue_drops == 0
+    finally:
+        tm.close()
+
+
 def test_without_the_matching_api_every_cycle_wakes_the_publisher():
     """A Zenoh whose publishers have no matching status: the loop wakes the publisher every
     cycle (as if a ground station were subscribed), and everything is put."""
