@@ -287,6 +287,28 @@ def test_the_loop_wakes_the_publisher_only_while_a_ground_subscribes(telemetry, 
     assert wakes == []
 
 
+def test_a_subscriber_through_a_router_is_seen_in_client_mode(vehicle_port):
+    """The field setting: vehicle and ground are Zenoh clients of a router.  The vehicle still
+    learns that a ground subscriber matches (and that it left)."""
+    router_cfg = session_config(listen=[endpoint(vehicle_port)])
+    router = open_session({**router_cfg, "mode": "router"})
+    tm = ground = None
+    try:
+        cfg = TelemetryConfig(mode="client", listen=(), connect=(endpoint(vehicle_port),))
+        tm = ZenohTelemetry(cfg, rate_hz=RATE)
+        assert not tm.subscribed
+        ground = open_session(session_config(mode="client", connect=[endpoint(vehicle_port)]))
+        Collector(ground)
+        assert wait_for(lambda: tm.subscribed, 5.0)
+        ground.close()
+        ground = None
+        assert wait_for(lambda: not tm.subscribed, 5.0)
+    finally:
+        for obj in (ground, tm, router):
+            if obj is not None:
+                obj.close()
+
+
 def test_unsubscribed_batches_never_fill_a_small_queue(vehicle_port):
     tm = ZenohTelemetry(TelemetryConfig(listen=(endpoint(vehicle_port),), queue_size=16))
     try:
