@@ -301,11 +301,9 @@ def bench_rows(r: dict) -> list[str]:
                 f">= 30x real time ({ls['flight_sim_s']:.0f} s in {ls['flight_wall_s']:.1f} s)",
             )
         )
-    for key, where in (
-        ("service_realtime", "own core"),
-        ("service_realtime_ground", "own core + ground"),
-        ("service_realtime_unpinned", "unpinned"),
-    ):
+    from companion.bench_service import REALTIME_VARIANTS
+
+    for key, (_, _, where) in REALTIME_VARIANTS.items():
         if key not in r:
             continue
         rt = r[key]

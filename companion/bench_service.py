@@ -238,10 +238,10 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
     }
 
 
-REALTIME_VARIANTS = {  # key: (pin, ground subscriber)
-    "service_realtime": (True, False),
-    "service_realtime_ground": (True, True),
-    "service_realtime_unpinned": (False, False),
+REALTIME_VARIANTS = {  # key: (pin, ground subscriber, the bench table's label)
+    "service_realtime": (True, False, "own core"),
+    "service_realtime_ground": (True, True, "own core + ground"),
+    "service_realtime_unpinned": (False, False, "unpinned"),
 }
 
 
@@ -252,7 +252,7 @@ def bench_realtime_pinned_and_unpinned(hover_s: float = 10.0, runs: int = 3) -> 
     run's CPU and jitter p99 beside it (``runs_cpu_percent``, ``runs_jitter_p99_us``)."""
     results: dict[str, list[dict]] = {key: [] for key in REALTIME_VARIANTS}
     for _ in range(runs):
-        for key, (pin, ground) in REALTIME_VARIANTS.items():
+        for key, (pin, ground, _) in REALTIME_VARIANTS.items():
             results[key].append(bench_realtime_hover(hover_s, pin=pin, ground=ground))
     out = {}
     for key, runs_of in results.items():
