@@ -91,6 +91,23 @@ def run_loop(tm, core: FlightCore, n: int, rate: float = RATE) -> dict:
     return {"costs": costs, "periods": np.diff(stamps), "elapsed": stamps[-1] - stamps[0]}
 
 
+def queue_cycles(tm, core: FlightCore, ks, pause: float = 0.0) -> None:
+    """Cycles ``ks`` as the service runs them: queued without a wake, then the loop goes idle."""
+    for k in ks:
+        tm.publish_cycle(cycle(core, k), core, wake=False)
+        tm.wake_if_queued()
+        if pause:
+            time.sleep(pause)
+
+
+def count_wakes(tm) -> list:
+    """Record every wake of ``tm``'s publisher thread (one entry each) in the returned list."""
+    wakes: list[float] = []
+    wake = tm.wake
+    tm.wake = lambda: (wakes.append(time.perf_counter()), wake())
+    return wakes
+
+
 def assert_kept_rate(res: dict, n: int, rate: float = RATE) -> None:
     """The loop ran all cycles on schedule: elapsed time within 10 % of n / rate, and no
     cycle late by more than 4 periods (a generous bound for 2 shared CI cores)."""
@@ -251,15 +268,11 @@ def test_the_loop_wakes_the_publisher_only_while_a_ground_subscribes(telemetry, 
     """No subscriber: the loop wakes the publisher once per batch of UNSUBSCRIBED_BATCH
     cycles (and the publisher's own idle wake drains a partial one).  A subscriber: every
     cycle is woken for, at once; it leaves: back to batches."""
-    wakes = []
-    wake = telemetry.wake
-    telemetry.wake = lambda: (wakes.append(time.perf_counter()), wake())
+    wakes = count_wakes(telemetry)
     core = hovering_core()
 
     def loop(n: int, first: int) -> None:
-        for k in range(first, first + n):
-            telemetry.publish_cycle(cycle(core, k), core, wake=False)
-            telemetry.wake_if_queued()
+        queue_cycles(telemetry, core, range(first, first + n))
 
     batch = UNSUBSCRIBED_BATCH
     assert wait_for(lambda: connected(ground), 5.0)
@@ -314,10 +327,7 @@ def test_unsubscribed_batches_never_fill_a_small_queue(vehicle_port):
     try:
         assert not tm.subscribed
         core = hovering_core()
-        for k in range(1, 41):
-            tm.publish_cycle(cycle(core, k), core, wake=False)
-            tm.wake_if_queued()
-            time.sleep(0.002)  # the publisher drains a batch between cycles
+        queue_cycles(tm, core, range(1, 41), pause=0.002)  # it drains a batch meanwhile
         assert wait_for(lambda: tm.stats.cycles == 40, 2.0)
         assert tm.stats.queue_drops == 0
     finally:
@@ -349,13 +359,8 @@ def test_without_the_matching_api_every_cycle_wakes_the_publisher():
     tm = ZenohTelemetry(TelemetryConfig(), rate_hz=RATE, session=session)
     try:
         assert tm.subscribed
-        wakes = []
-        wake = tm.wake
-        tm.wake = lambda: (wakes.append(1), wake())
-        core = hovering_core()
-        for k in range(1, 6):
-            tm.publish_cycle(cycle(core, k), core, wake=False)
-            tm.wake_if_queued()
+        wakes = count_wakes(tm)
+        queue_cycles(tm, hovering_core(), range(1, 6))
         assert len(wakes) == 5
         assert wait_for(lambda: len(session.pubs["state"].payloads) == 5, 2.0)
     finally:
