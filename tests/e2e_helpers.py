@@ -24,23 +24,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from companion.experiment import free_udp_ports
 from companion.mavlink_env import mavlink
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct UDP ports free on 127.0.0.1 (bound briefly, then released)."""
-    socks = []
-    try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def free_udp_port() -> int:

@@ -10,7 +10,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
@@ -21,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from companion.bench_telemetry import free_tcp_port
 from companion.commands import apply_command
 from companion.errors import ConfigError
 from companion.flight import CycleOutput, Event, FlightCore, Mode
@@ -48,12 +48,6 @@ from tests.e2e_helpers import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 RATE = 50.0
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def endpoint(port: int) -> str:
