@@ -78,6 +78,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import StrEnum
+from itertools import chain
+from operator import mul
 
 import numpy as np
 
@@ -218,46 +220,13 @@ class AdaptiveStats:
 class ControlOutput:
     """One cycle of the law: the applied command, and what produced it."""
 
-    u: np.ndarray  # applied (limited) normalized input u = c^2, length N
+    u: tuple[float, ...]  # applied (limited) normalized input u = c^2, length N
     c: tuple[float, ...]  # per-motor command sqrt(u) in [0, 1]
     s: tuple[float, float, float, float]
     v: tuple[float, float, float, float]
     v_prime: float  # V' = 1/2 s^T s (paper Fig. 8)
     saturated: bool
     adapted: bool
-
-
-try:  # numpy's own inverse kernel without np.linalg.inv's ~4 us of Python-level checks
-    from numpy.linalg import _umath_linalg
-
-    try:  # numpy >= 2 keeps the floating-point error state in a context variable: install
-        # np.errstate(all="ignore")'s state directly (np.errstate rebuilds it per entry, ~1 us)
-        from numpy._core._ufunc_config import _extobj_contextvar as _fp_state
-
-        with np.errstate(all="ignore"):
-            _FP_IGNORE = _fp_state.get()
-
-        def fast_inv(m: np.ndarray) -> np.ndarray:
-            """Inverse of a small square matrix; NaN (no exception, no warning) where singular."""
-            token = _fp_state.set(_FP_IGNORE)
-            try:
-                return _umath_linalg.inv(m, signature="d->d")
-            finally:
-                _fp_state.reset(token)
-
-    except ImportError:  # pragma: no cover - numpy 1.x
-
-        def fast_inv(m: np.ndarray) -> np.ndarray:
-            with np.errstate(all="ignore"):
-                return _umath_linalg.inv(m, signature="d->d")
-
-except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
-
-    def fast_inv(m: np.ndarray) -> np.ndarray:
-        try:
-            return np.linalg.inv(m)
-        except np.linalg.LinAlgError:
-            return np.full_like(m, np.nan)
 
 
 def projection_box(a0: np.ndarray, robust: Robustness) -> tuple[np.ndarray, np.ndarray]:
@@ -273,15 +242,98 @@ def projection_box(a0: np.ndarray, robust: Robustness) -> tuple[np.ndarray, np.n
     return np.where(small, -band, lo), np.where(small, band, hi)
 
 
+def gram_upper(columns: list[float]) -> tuple[float, ...]:
+    """The upper triangle of G = A A^T (00, 01, 02, 03, 11, 12, 13, 22, 23, 33) of a 4 x N
+    matrix A given column by column (``columns[4 j + i]`` = A[i, j]): sum over the rotors of
+    each column's outer product with itself."""
+    g00 = g01 = g02 = g03 = g11 = g12 = g13 = g22 = g23 = g33 = 0.0
+    it = iter(columns)
+    for x0, x1, x2, x3 in zip(it, it, it, it, strict=True):
+        g00 += x0 * x0
+        g01 += x0 * x1
+        g02 += x0 * x2
+        g03 += x0 * x3
+        g11 += x1 * x1
+        g12 += x1 * x2
+        g13 += x1 * x3
+        g22 += x2 * x2
+        g23 += x2 * x3
+        g33 += x3 * x3
+    return g00, g01, g02, g03, g11, g12, g13, g22, g23, g33
+
+
+def inverse_sym4(g: tuple[float, ...]) -> tuple[float, ...] | None:
+    """Inverse of a symmetric 4 x 4 matrix, both as their upper triangles (:func:`gram_upper`'s
+    order), by cofactors (2 x 2 minors of the top and bottom row pairs); None if the
+    determinant is zero or not finite (NaN or infinity in ``g``)."""
+    a00, a01, a02, a03, a11, a12, a13, a22, a23, a33 = g
+    s0 = a00 * a11 - a01 * a01
+    s1 = a00 * a12 - a01 * a02
+    s2 = a00 * a13 - a01 * a03
+    s3 = a01 * a12 - a11 * a02
+    s4 = a01 * a13 - a11 * a03
+    s5 = a02 * a13 - a12 * a03
+    c0 = a02 * a13 - a03 * a12
+    c1 = a02 * a23 - a03 * a22
+    c2 = a02 * a33 - a03 * a23
+    c3 = a12 * a23 - a13 * a22
+    c4 = a12 * a33 - a13 * a23
+    c5 = a22 * a33 - a23 * a23
+    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+    if not (det != 0.0 and math.isfinite(det)):
+        return None
+    d = 1.0 / det
+    return (
+        (a11 * c5 - a12 * c4 + a13 * c3) * d,
+        (a02 * c4 - a01 * c5 - a03 * c3) * d,
+        (a13 * s5 - a23 * s4 + a33 * s3) * d,
+        (a22 * s4 - a12 * s5 - a23 * s3) * d,
+        (a00 * c5 - a02 * c2 + a03 * c1) * d,
+        (a23 * s2 - a03 * s5 - a33 * s1) * d,
+        (a02 * s5 - a22 * s2 + a23 * s1) * d,
+        (a03 * s4 - a13 * s2 + a33 * s0) * d,
+        (a12 * s2 - a02 * s4 - a23 * s0) * d,
+        (a02 * s3 - a12 * s1 + a22 * s0) * d,
+    )
+
+
+def right_inverse(columns: list[float], gram_inv: tuple[float, ...]) -> list[tuple[float, ...]]:
+    """A^T (A A^T)^-1 (A^-1 for N = 4), N x 4, one row per rotor: each of A's columns times the
+    symmetric ``gram_inv`` (upper triangle)."""
+    i00, i01, i02, i03, i11, i12, i13, i22, i23, i33 = gram_inv
+    it = iter(columns)
+    return [
+        (
+            x0 * i00 + x1 * i01 + x2 * i02 + x3 * i03,
+            x0 * i01 + x1 * i11 + x2 * i12 + x3 * i13,
+            x0 * i02 + x1 * i12 + x2 * i22 + x3 * i23,
+            x0 * i03 + x1 * i13 + x2 * i23 + x3 * i33,
+        )
+        for x0, x1, x2, x3 in zip(it, it, it, it, strict=True)
+    ]
+
+
+def trace_weights(m: np.ndarray) -> tuple[float, ...]:
+    """Weights w with tr(G M) = sum(g_k w_k) for a symmetric G given as its upper triangle
+    (:func:`gram_upper`) and a symmetric 4 x 4 ``m``: the off-diagonal entries count twice."""
+    m = np.asarray(m, dtype=float)
+    return tuple(float(m[i, j]) * (1.0 if i == j else 2.0) for i in range(4) for j in range(i, 4))
+
+
 def unit_free_condition_sq(
-    gram: np.ndarray, gram_inv: np.ndarray, gram0: np.ndarray, gram0_inv: np.ndarray
+    gram: tuple[float, ...],
+    gram_inv: tuple[float, ...],
+    gram0_inv_weights: tuple[float, ...],
+    gram0_weights: tuple[float, ...],
 ) -> float:
     """Squared Frobenius condition of A_hat in the unit-free input space, without an SVD.
 
-    ``gram`` = A_hat A_hat^T and ``gram_inv`` its inverse; ``gram0``, ``gram0_inv`` the same for
-    A_hat_0.  With R R^T = A_hat_0 A_hat_0^T, the matrices A_hat_0^+ A_hat (N x N, DESIGN.md's
-    cond(A_hat_0^-1 A_hat) for N > 4) and X = R^-1 A_hat (4 x N) share their non-zero singular
-    values s_i, and P = X X^T = R^-1 A_hat A_hat^T R^-T needs no inverse of its own:
+    ``gram`` = A_hat A_hat^T and ``gram_inv`` its inverse (upper triangles, :func:`gram_upper`,
+    :func:`inverse_sym4`); the weights are :func:`trace_weights` of A_hat_0 A_hat_0^T's inverse
+    and of A_hat_0 A_hat_0^T.  With R R^T = A_hat_0 A_hat_0^T, the matrices A_hat_0^+ A_hat
+    (N x N, DESIGN.md's cond(A_hat_0^-1 A_hat) for N > 4) and X = R^-1 A_hat (4 x N) share
+    their non-zero singular values s_i, and P = X X^T = R^-1 A_hat A_hat^T R^-T needs no
+    inverse of its own:
 
         tr(P) tr(P^-1) = tr(gram gram0^-1) tr(gram^-1 gram0) = (sum s_i^2) (sum s_i^-2)
                        = (||X||_F ||X^+||_F)^2,
@@ -290,7 +342,7 @@ def unit_free_condition_sq(
     rows); it is 4 at A_hat = A_hat_0.  A NaN or infinity in ``gram`` or ``gram_inv`` (a
     non-finite or exactly singular estimate) propagates into the result.
     """
-    return float(np.vdot(gram, gram0_inv)) * float(np.vdot(gram_inv, gram0))
+    return sum(map(mul, gram, gram0_inv_weights)) * sum(map(mul, gram_inv, gram0_weights))
 
 
 @dataclass
@@ -334,12 +386,16 @@ class AdaptiveController:
             raise ConfigError(
                 "a0", "nominal matrix is singular: the rotor layout cannot control all four axes"
             )
-        self._gram0 = a0 @ a0.T
-        self._gram0_inv = np.linalg.inv(self._gram0)
+        gram0 = a0 @ a0.T
+        self._gram0, self._gram0_inv = gram0, np.linalg.inv(gram0)
+        self._gram0_weights = trace_weights(self._gram0)
+        self._gram0_inv_weights = trace_weights(self._gram0_inv)
         # X = R^-1 A_hat with R R^T = A_hat_0 A_hat_0^T: A_hat in the unit-free input space
-        self._unit_free = np.linalg.inv(np.linalg.cholesky(self._gram0))
+        self._unit_free = np.linalg.inv(np.linalg.cholesky(gram0))
         self._max_condition_sq = self.robust.max_condition**2
         self._lo, self._hi = projection_box(a0, self.robust)
+        self._lo_columns, self._hi_columns = _columns(self._lo), _columns(self._hi)
+        self._a0_columns = _columns(a0)
         self._u_min = self.robust.c_min**2
         self._u_max = self.robust.c_max**2
         tau = self.robust.regressor_tau
@@ -349,6 +405,14 @@ class AdaptiveController:
         self.reset()
 
     # -- estimate management -------------------------------------------------------------
+    # The estimate lives in plain floats, column by column (``_a_columns[4 j + i]`` =
+    # A_hat[i, j], rotor j's effect on axis i), its right inverse as one 4-tuple per rotor, and
+    # no numpy call is on the path of a cycle that does not saturate.  Measured on the 2-core
+    # VM of these sessions, against the numpy version in the same minutes: the step 13.4 /
+    # 16.5 us p50 warm (quad / hexa) against 14.1 / 15.1, and the flight-core cycle right after
+    # the 20 ms sleep between cycles 302 against 535 us p50, because there numpy's own code is
+    # out of the caches and each cycle's first numpy calls reload it (README, Benchmarks).
+
     def reset(self, a_hat: np.ndarray | None = None) -> None:
         """Restart from A_hat_0 (or from a given estimate, e.g. one learned earlier)."""
         start = self.a0 if a_hat is None else np.array(a_hat, dtype=float)
@@ -356,13 +420,26 @@ class AdaptiveController:
             raise ConfigError(
                 "a_hat", f"shape {start.shape} does not match the rotor count ({self.a0.shape})"
             )
-        inverse = self._checked_inverse(start)
+        columns = _columns(start)
+        inverse = self._checked_right_inverse(columns)
         if inverse is None:
             raise ConfigError("a_hat", "estimate is ill-conditioned relative to A_hat_0")
-        self.a_hat = start.copy()
-        self._b_hat = inverse
-        self.u_filtered: np.ndarray | None = None  # the regressor's low-pass (seeded by u)
+        self._a_columns = columns
+        self._b_rows = inverse
+        self.u_filtered: list[float] | None = None  # the regressor's low-pass (seeded by u)
         self.s_filtered = [0.0, 0.0, 0.0, 0.0]  # the gain schedule's low-pass of s
+
+    @property
+    def a_hat(self) -> np.ndarray:
+        """The current estimate A_hat (4 x N), a new array on every call."""
+        return np.array(self._a_columns).reshape(self.n, 4).T.copy()
+
+    @property
+    def a_hat_flat(self) -> list[float]:
+        """A_hat row by row as plain floats (``a_hat.ravel()``, the logs' layout); a new list
+        on every call, so a reference handed to another thread never changes."""
+        c = self._a_columns
+        return [*c[0::4], *c[1::4], *c[2::4], *c[3::4]]
 
     def set_adapting(self, on: bool) -> None:
         """Switch the update of eq. (6) on or off (the paper switches it on mid-flight)."""
@@ -374,36 +451,44 @@ class AdaptiveController:
         a = self.a_hat if a_hat is None else a_hat
         return float(np.linalg.cond(self._unit_free @ a))
 
-    def _checked_inverse(self, a_hat: np.ndarray) -> np.ndarray | None:
-        """The right inverse A_hat^T (A_hat A_hat^T)^-1 (A_hat^-1 for N = 4) of ``a_hat``, or
-        None if it is not finite or is ill-conditioned in the unit-free input space.
+    def _checked_inverse(self, a_hat: np.ndarray) -> list[tuple[float, ...]] | None:
+        """:meth:`_checked_right_inverse` of a 4 x N ``a_hat`` (N x 4, one row per rotor)."""
+        return self._checked_right_inverse(_columns(np.asarray(a_hat, dtype=float)))
+
+    def _checked_right_inverse(self, columns: list[float]) -> list[tuple[float, ...]] | None:
+        """The right inverse A_hat^T (A_hat A_hat^T)^-1 (A_hat^-1 for N = 4) of the estimate
+        given column by column, or None if it is not finite or is ill-conditioned in the
+        unit-free input space.
 
         One 4 x 4 inverse serves both: the guard (:func:`unit_free_condition_sq`, refused above
         ``max_condition`` squared) reads (A_hat A_hat^T)^-1 through the constant A_hat_0 A_hat_0^T,
-        and that one finite check also catches NaN or infinity in ``a_hat`` and a singular
+        and that one finite check also catches NaN or infinity in the estimate and a singular
         A_hat A_hat^T.  An inverse whose guard value is not positive (it is >= 16 in exact
         arithmetic) is garbage from a numerically singular matrix and refused too.
         """
-        gram = np.dot(a_hat, a_hat.T)
-        gram_inv = fast_inv(gram)
-        cond_sq = unit_free_condition_sq(gram, gram_inv, self._gram0, self._gram0_inv)
+        gram = gram_upper(columns)
+        gram_inv = inverse_sym4(gram)
+        if gram_inv is None:
+            return None
+        cond_sq = unit_free_condition_sq(
+            gram, gram_inv, self._gram0_inv_weights, self._gram0_weights
+        )
         if not (0.0 < cond_sq < math.inf):  # False for NaN
             return None
         if self.robust.condition_guard and cond_sq > self._max_condition_sq:
             return None
-        return np.dot(a_hat.T, gram_inv)
+        return right_inverse(columns, gram_inv)
 
     # -- the law ---------------------------------------------------------------------------
     def command(self, v: list[float]) -> tuple[list[float], bool]:
-        """u = A_hat^-1 v (or the right inverse), limited per rotor; returns (u, saturated).
-
-        Plain floats: at N <= 8 a Python loop is cheaper than numpy's clip call.
-        """
-        u = self._b_hat.dot(v).tolist()
+        """u = A_hat^-1 v (or the right inverse), limited per rotor; returns (u, saturated)."""
+        v0, v1, v2, v3 = v
+        u = [b0 * v0 + b1 * v1 + b2 * v2 + b3 * v3 for b0, b1, b2, b3 in self._b_rows]
         lo, hi = self._u_min, self._u_max
         saturated = False
         if self.robust.desaturate_collective and max(u) > hi:
-            u = lower_collective(np.array([u]), self._b_hat[None, :, 0], hi)[0].tolist()
+            collective = np.array([[row[0] for row in self._b_rows]])  # A_hat^+ e_z
+            u = lower_collective(np.array([u]), collective, hi)[0].tolist()
             saturated = True
         for i, x in enumerate(u):
             if x < lo:
@@ -446,15 +531,14 @@ class AdaptiveController:
         # NaN and infinity propagate into the sum
         if not math.isfinite(vv[0] + vv[1] + vv[2] + vv[3] + s[0] + s[1] + s[2] + s[3]):
             raise ValueError(f"non-finite tracking error: e={e}, e_dot={e_dot}")
-        ul, saturated = self.command(vv)
+        u, saturated = self.command(vv)
         if saturated:
             self.stats.saturated_cycles += 1
-        u = np.array(ul)
-        uf = self.u_filtered
-        if uf is None or self._reg_alpha == 1.0:
-            uf = u.copy()
+        uf, alpha = self.u_filtered, self._reg_alpha
+        if uf is None or alpha == 1.0:
+            uf = list(u)
         else:
-            uf += self._reg_alpha * (u - uf)
+            uf = [f + alpha * (x - f) for f, x in zip(uf, u, strict=True)]
         self.u_filtered = uf
         v_prime = 0.5 * (s[0] * s[0] + s[1] * s[1] + s[2] * s[2] + s[3] * s[3])
         s_update = s
@@ -462,10 +546,11 @@ class AdaptiveController:
             p0, p1, p2, p3 = self.schedule(s)
             s_update = (p0 * s[0], p1 * s[1], p2 * s[2], p3 * s[3])
         adapted = self.adapting and self._adapt(s_update, uf, v_prime)
-        c = tuple([math.sqrt(x) for x in ul])
+        c = tuple([math.sqrt(x) for x in u])
         return ControlOutput(
-            u=u, c=c, s=s, v=tuple(vv), v_prime=v_prime, saturated=saturated, adapted=adapted
-        )
+            u=tuple(u), c=c, s=s, v=tuple(vv), v_prime=v_prime, saturated=saturated,
+            adapted=adapted,
+        )  # fmt: skip
 
     def schedule(self, s: tuple[float, ...]) -> tuple[float, float, float, float]:
         """Advance the low-pass s_bar of s by one period; return the factors rho_i in
@@ -485,34 +570,46 @@ class AdaptiveController:
             rho.append(hi if x >= hi else x)
         return rho[0], rho[1], rho[2], rho[3]
 
-    def _adapt(self, s: tuple[float, ...], u: np.ndarray, v_prime: float) -> bool:
+    def _adapt(self, s: tuple[float, ...], u: list[float], v_prime: float) -> bool:
         """A_hat += dt (Lambda P s u^T - leakage), projected; refused if ill-conditioned.
 
         ``u`` is the regressor: the applied command, low-passed if ``regressor_tau`` > 0; ``s``
         arrives already scaled by the gain schedule's P = diag(rho) (:meth:`schedule`; P = I
-        unless ``gain_schedule``).  The dead-zone tests the unscaled V'.
+        unless ``gain_schedule``).  The dead-zone tests the unscaled V'.  Entry 4 j + i of the
+        column-wise estimate moves by dt Lambda_i s_i u_j.
         """
         r = self.robust
         if v_prime < r.dead_zone:
             self.stats.skipped_dead_zone += 1
             return False
         l0, l1, l2, l3 = self._lam_dt
-        candidate = np.multiply.outer((l0 * s[0], l1 * s[1], l2 * s[2], l3 * s[3]), u)
+        step = (l0 * s[0], l1 * s[1], l2 * s[2], l3 * s[3]) * self.n  # dt Lambda P s, per entry
+        u_each = chain.from_iterable(zip(u, u, u, u, strict=True))  # u_j, per entry
+        a = self._a_columns
         if r.leakage is not Leakage.NONE and r.sigma > 0.0:
             gain = r.sigma if r.leakage is Leakage.SIGMA else r.sigma * math.sqrt(2.0 * v_prime)
-            candidate -= (gain * self.dt) * (self.a_hat - self.a0)
-        candidate += self.a_hat  # A_hat + dt A_hat_dot
+            k = gain * self.dt
+            nominal = self._a0_columns
+            candidate = [
+                x + g * uj - k * (x - x0)
+                for x, g, uj, x0 in zip(a, step, u_each, nominal, strict=True)
+            ]
+        else:
+            candidate = [x + g * uj for x, g, uj in zip(a, step, u_each, strict=True)]
         if r.projection:
-            clipped = np.minimum(np.maximum(candidate, self._lo), self._hi)  # np.clip, faster
-            if clipped.tobytes() != candidate.tobytes():  # bitwise; cheaper than (!=).any()
+            clipped = [
+                lo if x < lo else hi if x > hi else x
+                for x, lo, hi in zip(candidate, self._lo_columns, self._hi_columns, strict=True)
+            ]
+            if clipped != candidate:
                 self.stats.projected += 1
             candidate = clipped
-        inverse = self._checked_inverse(candidate)
+        inverse = self._checked_right_inverse(candidate)
         if inverse is None:
             self.stats.rejected_ill_conditioned += 1
             return False
-        self.a_hat = candidate
-        self._b_hat = inverse
+        self._a_columns = candidate
+        self._b_rows = inverse
         self.stats.updates += 1
         return True
 
@@ -521,3 +618,8 @@ class AdaptiveController:
         a_tilde = self.a_hat - a_true
         lam = np.array(self.gains.lam)[:, None]
         return 0.5 * float(np.dot(s, s)) + 0.5 * float(np.sum(a_tilde * a_tilde / lam))
+
+
+def _columns(m: np.ndarray) -> list[float]:
+    """A 4 x N matrix as plain floats, column by column (entry 4 j + i is m[i, j])."""
+    return np.asarray(m, dtype=float).T.ravel().tolist()

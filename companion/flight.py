@@ -108,10 +108,11 @@ class AttitudeAltitudeController(Protocol):
 
     ``update`` maps the tracking error of beta = [z, phi, theta, psi], its rate and the desired
     acceleration to the applied per-motor command; ``a_hat`` is the current model estimate
-    (logged; a baseline returns its fixed model).
+    (a baseline returns its fixed model), ``a_hat_flat`` the same row by row as plain floats.
     """
 
     a_hat: np.ndarray
+    a_hat_flat: list[float]  # a_hat row by row, plain floats (logged every cycle)
     adapting: bool
     reference_moving: bool  # set each cycle: the horizontal position reference is moving
 
@@ -458,7 +459,7 @@ class FlightCore:
             mode=self.mode,
             stream=True,
             c=out.c,
-            u=tuple(out.u.tolist()),
+            u=out.u,
             beta=beta,
             beta_d=beta_d,
             e=e,

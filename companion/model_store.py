@@ -235,6 +235,11 @@ class ModelSaver:
     _stop: bool = False
     _thread: threading.Thread | None = None
 
+    def due(self, t: float) -> bool:
+        """Whether :meth:`maybe_save` at ``t`` would look at A_hat (save, or start its clock):
+        the loop asks first, so it builds A_hat's array only when it may be saved."""
+        return self.interval > 0 and (self._last_t is None or t - self._last_t >= self.interval)
+
     def maybe_save(self, t: float, a_hat: np.ndarray) -> bool:
         """Queue a background save if ``interval`` has passed and A_hat changed."""
         if self.interval <= 0:

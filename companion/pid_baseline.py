@@ -205,6 +205,11 @@ class PidBaseline:
         self.law = PidLaw(self.a0, self.gains, self.rate_hz, self.c_limits)
         self.n = self.law.n
 
+    @property
+    def a_hat_flat(self) -> list[float]:
+        """The fixed model row by row (``a_hat.ravel()``), as the adaptive law gives it."""
+        return self.a_hat.ravel().tolist()
+
     def reset(self, a_hat: np.ndarray | None = None) -> None:
         """Zero the integrators (the mixer model is fixed; ``a_hat`` is ignored)."""
         self.law.reset()
@@ -224,10 +229,10 @@ class PidBaseline:
         )
         k = self.report_k
         s = tuple(float(e_dot[i] + k[i] * e[i]) for i in range(4))
-        u0 = u[0]
+        u0 = tuple(u[0].tolist())
         return ControlOutput(
             u=u0,
-            c=tuple(math.sqrt(x) for x in u0.tolist()),
+            c=tuple(math.sqrt(x) for x in u0),
             s=s,
             v=tuple(v[0].tolist()),
             v_prime=0.5 * sum(x * x for x in s),

@@ -363,7 +363,7 @@ class Service:
             saver.close()
         elif self._was_flying and not flying:
             saver.save_soon(ctl.a_hat)
-        elif self.core.adaptation_enabled:
+        elif self.core.adaptation_enabled and saver.due(t):
             saver.maybe_save(t, ctl.a_hat)
         self._was_flying = flying
 
@@ -812,7 +812,7 @@ class Service:
             "latency_us": latency_us,
             "late_us": round(late_us, 1),
         }
-        self.state_log.record(cycle_record(out, self.core.controller.a_hat, extra))
+        self.state_log.record(cycle_record(out, self.core.controller.a_hat_flat, extra))
 
 
 def _addr(address: tuple) -> str:

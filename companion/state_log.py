@@ -12,12 +12,11 @@ Writing goes through :class:`companion.log_files.RotatingStateLog` (size-bounded
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import orjson
 
 SCHEMA = "adaptive-flight/state-log"
@@ -34,8 +33,9 @@ def json_bytes(obj: Any) -> bytes:
     return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
-def cycle_record(out: Any, a_hat: np.ndarray | None = None, extra: dict | None = None) -> dict:
-    """A JSON-ready dict from a :class:`~companion.flight.CycleOutput`."""
+def cycle_record(out: Any, a_hat: Sequence[float] | None = None, extra: dict | None = None) -> dict:
+    """A JSON-ready dict from a :class:`~companion.flight.CycleOutput`; ``a_hat`` row by row
+    (the controller's ``a_hat_flat``)."""
     rec = {
         "t": out.t,
         "mode": str(out.mode),
@@ -55,7 +55,7 @@ def cycle_record(out: Any, a_hat: np.ndarray | None = None, extra: dict | None =
         "position_d": list(out.position_d),
     }
     if a_hat is not None:
-        rec["a_hat"] = a_hat.ravel().tolist()
+        rec["a_hat"] = list(a_hat)
     if extra:
         rec.update(extra)
     return rec

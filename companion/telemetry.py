@@ -136,15 +136,16 @@ def relative_deviation(a_hat: Sequence[float], a0: Sequence[float]) -> float:
 
 
 def a_hat_message(
-    vid: str, seq: int, t: float, a_hat: np.ndarray, a0: np.ndarray, with_a0: bool
+    vid: str, seq: int, t: float, a_hat: Sequence[float], a0: Sequence[float], with_a0: bool
 ) -> dict:
-    flat, flat0 = a_hat.ravel().tolist(), a0.ravel().tolist()
+    """``a_hat`` and ``a0``: 4 x N matrices row by row (``a_hat_flat``), plain floats."""
+    flat, flat0 = list(a_hat), list(a0)
     msg = {
         "v": SCHEMA_VERSION,
         "vehicle": vid,
         "seq": seq,
         "t": t,
-        "shape": list(a_hat.shape),
+        "shape": [4, len(flat) // 4],
         "a_hat": flat,
         "rel_dev": relative_deviation(flat, flat0),
     }
@@ -502,14 +503,11 @@ class ZenohTelemetry:
 
         ``wake=False`` leaves the wake to :meth:`wake_if_queued` (the service calls it when its
         loop goes idle).  Only references are queued: ``out`` is a fresh object per cycle and
-        the adaptive law rebinds ``controller.a_hat`` to a new array at every update (never
-        writes in place)."""
+        ``controller.a_hat_flat`` a fresh list per call."""
         t0 = time.perf_counter()
         self._cycle_n += 1
-        self._put(
-            ("c", t0, self._cycle_n, out, core.controller.a_hat, core, compute_s, self._last_cost),
-            wake,
-        )
+        a_hat = core.controller.a_hat_flat
+        self._put(("c", t0, self._cycle_n, out, a_hat, core, compute_s, self._last_cost), wake)
         self._last_cost = time.perf_counter() - t0
 
     def publish_event(self, event: Event) -> None:
@@ -613,6 +611,8 @@ class _Worker:
         self.last_mode_t = -math.inf
         self.last_a0: list[float] | None = None
         self.last_a0_t = -math.inf
+        self._a0_obj: object = None  # the A_hat_0 that _a0_list was converted from
+        self._a0_list: list[float] = []
         self.event_seq = 0
         self.link: dict[str, Any] = {}
 
@@ -656,10 +656,9 @@ class _Worker:
         tm.stats.cycles += 1
         self.timing.add(stamp, compute_s, cost)
         if n % tm.cfg.decimation == 0:
-            a0 = np.asarray(getattr(core.controller, "a0", core.a0), float)
             self.put("state", state_message(self.vid, n, out, time.time()))
             self.put("command_u", command_message(self.vid, n, out))
-            self.put("a_hat", self.a_hat(n, out.t, np.asarray(a_hat, float), a0))
+            self.put("a_hat", self.a_hat(n, out.t, a_hat, self._a0_flat(core)))
         mode = (str(out.mode), out.adapting, bool(core.adaptation_enabled))
         if mode != self.last_mode or out.t - self.last_mode_t >= MODE_REPEAT_S:
             self.last_mode, self.last_mode_t = mode, out.t
@@ -678,11 +677,17 @@ class _Worker:
         elif ev.kind == "autopilot":
             self.link["autopilot_mode"] = ev.detail
 
-    def a_hat(self, n: int, t: float, a_hat: np.ndarray, a0: np.ndarray) -> dict:
-        flat0 = a0.ravel().tolist()  # compared as a list: cheaper than np.array_equal
-        with_a0 = flat0 != self.last_a0 or t - self.last_a0_t >= A0_REPEAT_S
+    def _a0_flat(self, core: FlightCore) -> list[float]:
+        """A_hat_0 row by row, converted once per A_hat_0 object (no numpy call per cycle)."""
+        a0 = getattr(core.controller, "a0", core.a0)
+        if a0 is not self._a0_obj:
+            self._a0_obj, self._a0_list = a0, np.asarray(a0, float).ravel().tolist()
+        return self._a0_list
+
+    def a_hat(self, n: int, t: float, a_hat: list[float], a0: list[float]) -> dict:
+        with_a0 = a0 != self.last_a0 or t - self.last_a0_t >= A0_REPEAT_S
         if with_a0:
-            self.last_a0, self.last_a0_t = flat0, t
+            self.last_a0, self.last_a0_t = a0, t
         return a_hat_message(self.vid, n, t, a_hat, a0, with_a0)
 
     def mode_message(self, t: float, mode: tuple) -> dict:

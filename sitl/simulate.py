@@ -108,7 +108,7 @@ def fly(
         if observer is not None:
             observer(out, core, plant)
         if record_every and k % record_every == 0:
-            records.append(cycle_record(out, core.controller.a_hat, _truth(plant)))
+            records.append(cycle_record(out, core.controller.a_hat_flat, _truth(plant)))
         if on_cycle is not None:
             on_cycle(t, core, plant)
         for j in range(n_sub):

@@ -1,7 +1,6 @@
 """The adaptive law (eq. 6) and each robustness part, on the pure controller."""
 
 import math
-import warnings
 
 import numpy as np
 import pytest
@@ -13,7 +12,10 @@ from companion.adaptive import (
     AdaptiveGains,
     Leakage,
     Robustness,
-    fast_inv,
+    gram_upper,
+    inverse_sym4,
+    right_inverse,
+    trace_weights,
     unit_free_condition_sq,
 )
 from companion.config import PAPER_ESTIMATE
@@ -142,8 +144,10 @@ def test_guard_is_the_frobenius_condition_of_a0_pinv_a_hat_and_reuses_the_invers
         a = a0 * rng.uniform(0.3, 3.0, a0.shape) + rng.normal(0.0, 0.5, a0.shape)
         sv = np.linalg.svd(np.linalg.pinv(a0) @ a, compute_uv=False)[:4]  # rank 4
         frobenius = math.sqrt(np.sum(sv**2) * np.sum(sv**-2.0))
-        gram = a @ a.T
-        measured = unit_free_condition_sq(gram, np.linalg.inv(gram), ctl._gram0, ctl._gram0_inv)
+        gram = gram_upper(a.T.ravel().tolist())
+        measured = unit_free_condition_sq(
+            gram, inverse_sym4(gram), ctl._gram0_inv_weights, ctl._gram0_weights
+        )
         assert math.sqrt(measured) == pytest.approx(frobenius, rel=1e-8)
         assert ctl.condition(a) == pytest.approx(sv[0] / sv[-1], rel=1e-8)
         assert ctl.condition(a) <= math.sqrt(measured) <= 4.0 * ctl.condition(a) + 1e-9
@@ -165,17 +169,54 @@ def test_guard_refuses_non_finite_singular_and_ill_conditioned_estimates():
     assert AdaptiveController(A0)._checked_inverse(near) is None
 
 
-def test_fast_inv_is_nan_without_a_warning_when_singular_and_restores_the_error_state():
-    before = np.geterr()
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        assert np.isnan(fast_inv(np.zeros((4, 4)))).all()
-        assert np.isnan(fast_inv(np.ones((4, 4)))).all()
-    assert np.geterr() == before
-    m = A0 @ A0.T
-    assert np.allclose(fast_inv(m) @ m, np.eye(4))
-    with pytest.warns(RuntimeWarning):  # the caller's error state is back in force
-        np.array([1.0]) / 0.0
+def _upper(m: np.ndarray) -> tuple[float, ...]:
+    return tuple(float(m[i, j]) for i in range(4) for j in range(i, 4))
+
+
+@pytest.mark.parametrize("est", [PAPER_ESTIMATE, hexa_estimate(), octa_estimate()])
+def test_plain_float_gram_inverse_and_right_inverse_match_numpy(est):
+    """The law's plain-float linear algebra against numpy on random 4 x N estimates."""
+    a0 = nominal_matrix(est)
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        a = a0 * rng.uniform(0.3, 3.0, a0.shape) + rng.normal(0.0, 0.5, a0.shape)
+        columns = a.T.ravel().tolist()
+        gram = a @ a.T
+        assert np.allclose(gram_upper(columns), _upper(gram), rtol=1e-13, atol=0.0)
+        inv = np.linalg.inv(gram)
+        assert np.allclose(inverse_sym4(_upper(gram)), _upper(inv), rtol=1e-8, atol=1e-12)
+        b = right_inverse(columns, _upper(inv))
+        assert np.allclose(b, np.linalg.pinv(a), rtol=1e-8, atol=1e-12)
+        m = rng.normal(size=(4, 4))
+        m = m + m.T
+        assert sum(g * w for g, w in zip(_upper(gram), trace_weights(m), strict=True)) == (
+            pytest.approx(float(np.trace(gram @ m)), rel=1e-10)
+        )
+
+
+def test_estimate_views_agree_and_never_change_under_a_reader():
+    """a_hat (numpy, 4 x N) and a_hat_flat (row by row) are the same estimate, and both are
+    new objects: a reader's copy (the telemetry thread's) never changes under it."""
+    ctl = AdaptiveController(nominal_matrix(hexa_estimate()), adapting=True)
+    ctl.update((0.1, 0.02, -0.03, 0.01), (0.0, 0.1, 0.0, 0.0))
+    a, flat = ctl.a_hat, ctl.a_hat_flat
+    assert a.shape == (4, 6) and a.ravel().tolist() == flat
+    assert not np.allclose(a, ctl.a0)
+    a[0, 0] = 99.0
+    assert ctl.a_hat[0, 0] != 99.0
+    ctl.update((0.1, 0.02, -0.03, 0.01), (0.0, 0.1, 0.0, 0.0))
+    assert ctl.a_hat_flat != flat and a.ravel().tolist()[1:] == flat[1:]
+
+
+def test_plain_float_inverse_is_none_when_singular_or_not_finite():
+    gram = _upper(A0 @ A0.T)
+    assert inverse_sym4(gram) is not None
+    assert inverse_sym4(_upper(np.zeros((4, 4)))) is None
+    assert inverse_sym4(_upper(np.ones((4, 4)))) is None  # rank 1: determinant exactly 0
+    for bad in (math.nan, math.inf, -math.inf):
+        assert inverse_sym4((bad, *gram[1:])) is None
+    with pytest.raises(ValueError):  # a column list that is not 4 x N
+        gram_upper([1.0] * 6)
 
 
 def test_saturated_command_is_limited_and_update_uses_applied():
@@ -273,10 +314,10 @@ def test_regressor_is_the_low_passed_applied_command():
     ctl = AdaptiveController(A0, robust=robust, rate_hz=rate, adapting=True)
     first = ctl.update((-0.1, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
     assert np.array_equal(ctl.u_filtered, first.u)  # seeded by the first applied command
-    before, uf0 = ctl.a_hat.copy(), ctl.u_filtered.copy()
+    before, uf0 = ctl.a_hat.copy(), np.array(ctl.u_filtered)
     out = ctl.update((0.05, 0.02, -0.01, 0.0), (0.1, 0.0, 0.0, 0.0))
     alpha = (1.0 / rate) / (tau + 1.0 / rate)
-    uf = uf0 + alpha * (out.u - uf0)
+    uf = uf0 + alpha * (np.array(out.u) - uf0)
     assert np.allclose(ctl.u_filtered, uf)
     lam = np.array(ctl.gains.lam)[:, None]
     assert np.allclose(ctl.a_hat, before + lam / rate * np.outer(out.s, uf))

@@ -86,7 +86,7 @@ def _refusal(tmp_path, make) -> str:
     path = tmp_path / "model.json"
     make(path)
     ctl = _controller()
-    ctl.a_hat = LEARNED.copy()  # whatever it had before
+    ctl.reset(LEARNED)  # whatever it had before
     start = start_estimate(path, EST, ctl)
     assert not start.loaded
     assert "refused" in start.message and "A_hat_0" in start.message
@@ -201,9 +201,11 @@ def test_saver_periodic_in_background_and_only_when_changed(tmp_path):
     path = tmp_path / "model.json"
     saver = ModelSaver(path, EST, A0, interval=10.0)
     try:
+        assert saver.due(0.0)
         assert not saver.maybe_save(0.0, A0)  # first call starts the clock
-        assert not saver.maybe_save(5.0, LEARNED)
-        assert saver.maybe_save(10.0, LEARNED)
+        assert not saver.due(5.0) and not saver.maybe_save(5.0, LEARNED)
+        assert saver.due(10.0) and saver.maybe_save(10.0, LEARNED)
+        assert not saver.due(15.0)
         assert _wait(lambda: saver.saves == 1)
         np.testing.assert_array_equal(load_model(path, EST, A0), LEARNED)
         assert not saver.maybe_save(30.0, LEARNED), "unchanged: no rewrite"

@@ -163,7 +163,8 @@ def test_state_message_round_trips_through_json():
     assert back == json.loads(json.dumps(msg))
     assert back["v"] == SCHEMA_VERSION and back["vehicle"] == "uav7" and back["seq"] == 12
     assert back["beta"] == list(out.beta) and back["mode"] == "takeoff"
-    a = a_hat_message("uav7", 12, out.t, core.controller.a_hat * 1.1, core.a0, True)
+    scaled = [1.1 * x for x in core.controller.a_hat_flat]
+    a = a_hat_message("uav7", 12, out.t, scaled, core.a0.ravel().tolist(), True)
     back = decode(encode(a))
     np.testing.assert_allclose(np.reshape(back["a_hat"], back["shape"]), core.a0 * 1.1)
     assert back["rel_dev"] == pytest.approx(0.1)
