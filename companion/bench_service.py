@@ -8,22 +8,24 @@ Each function starts the two processes on free loopback ports, flies, and return
   its SET_ACTUATOR_CONTROL_TARGET sent: the companion's whole reaction time), p50 / p99;
 * :func:`bench_io_floor` -- for reference, the CPU of the service's I/O alone at 50 Hz (wake,
   drain both sockets, send one frame), on the same core;
-* :func:`bench_realtime_hover` -- a realtime hover at 50 Hz: period jitter (|send-to-send
-  period - 20 ms|) p50 / p99, the service's CPU (% of one core, from /proc over the hover), its
-  resident memory, and the age of the newest ATTITUDE when the setpoint goes out, from its kernel
-  receive stamp (p50 / p99; the loop reads its sockets at the cycle's deadline, so with a 100 Hz
-  stream and a timer-driven loop that is up to 10 ms plus the cycle's time by construction).
-  ``ground=True`` adds a ground station (a Zenoh subscriber to all of the vehicle's
-  telemetry): the service then publishes every cycle at once, and Zenoh transmits it.
-  ``pin=True`` (the default) runs the service on a core of its own, as ``deploy/install.sh``
-  configures it (``CPUAffinity=``), and ``sitl serve`` -- on a vehicle the Pixhawk, a separate
-  board -- on the others; ``pin=False`` lets the scheduler place both.  An unpinned service
-  migrates between cores and starts cycles on cold caches; on the 2-core VM every cycle starts
-  cold anyway (a 4x4 inverse that takes 3 us warm took 60 us as a cycle's first numpy call: the
-  idle vCPU halts, guest_halt_poll_ns = 0).  Paired runs there (README, Benchmarks): pinned
-  2.7-3.2 % and jitter p99 0.31-0.38 ms against 2.9-4.3 % and 0.5-1.2 ms unpinned while the
-  host was quiet; later the same code measured 4.2-5.4 % pinned -- the host's state moves
-  these figures more than pinning does.
+* :func:`bench_realtime_hover` -- a realtime hover at 50 Hz, adapting (eq. 6 switched on
+  ``ADAPT_AFTER_S`` after take-off, as the paper's experiment does mid-flight): period jitter
+  (|send-to-send period - 20 ms|) p50 / p99, the service's CPU (% of one core, from /proc over
+  the hover), its resident memory, and the age of the newest ATTITUDE when the setpoint goes
+  out, from its kernel receive stamp (p50 / p99; the loop reads its sockets at the cycle's
+  deadline, so with a 100 Hz stream and a timer-driven loop that is up to 10 ms plus the
+  cycle's time by construction).  ``ground=True`` adds a ground station (a Zenoh subscriber to
+  all of the vehicle's telemetry): the service then publishes every cycle at once, and Zenoh
+  transmits it.  ``pin=True`` (the default) runs the service on a core of its own, as
+  ``deploy/install.sh`` configures it (``CPUAffinity=``), and ``sitl serve`` -- on a vehicle
+  the Pixhawk, a separate board -- on the others; ``pin=False`` lets the scheduler place both.
+  An unpinned service migrates between cores and starts cycles on cold caches; on the 2-core
+  VM every cycle starts cold anyway (the idle vCPU halts, guest_halt_poll_ns = 0, and the host
+  gives its core to other work: a 4x4 inverse that took 3 us warm took 60 us as a cycle's
+  first numpy call, which is why the law is in plain floats).  Paired runs there (README,
+  Benchmarks): pinned 2.7-3.2 % and jitter p99 0.31-0.38 ms against 2.9-4.3 % and 0.5-1.2 ms
+  unpinned while the host was quiet (session 3, numpy law, not adapting); the host's state
+  moves these figures more than pinning does.
 
 Targets (issue 3): latency p99 <= 1 ms, jitter p99 <= 0.5 ms, CPU <= 3 %, RSS <= 100 MB,
 lockstep >= 30x real time.
@@ -40,6 +42,10 @@ import numpy as np
 
 from companion.experiment import _spawn, _stop, fly_over_mavlink, free_udp_ports, sitl_args
 from companion.state_log import read_state_log
+
+#: s after take-off at which the realtime hover switches the adaptive update on (8 s of link-up,
+#: OFFBOARD, arming and climb pass before the measured hover starts)
+ADAPT_AFTER_S = 1.0
 
 
 def _pct(values, scale: float = 1.0) -> dict[str, float]:
@@ -117,6 +123,7 @@ def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True, ground: bool =
             f'[commands]\nlisten = "127.0.0.1:{ports["commands"]}"\n'
             f'[telemetry]\nlisten = ["{zenoh_endpoint}"]\n'
             f'[logging]\ndirectory = "{out / "logs"}"\nlevel = "warning"\n'
+            f"[sequence]\nadapt_after = {ADAPT_AFTER_S}\n"
         )
         args = sitl_args(ports, lockstep=False, vehicle="paper", seed=1)
         companion, cfh = _spawn(
@@ -155,6 +162,7 @@ def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True, ground: bool =
         "period_mean_us": float(np.mean(periods) * 1e6),
         "jitter_us": _pct(np.abs(periods - 0.02), 1e6),
         "attitude_age_us": _pct(r["latency_us"] for r in records),
+        "adapting_fraction": float(np.mean([bool(r.get("adapting")) for r in records])),
     }
 
 
