@@ -386,10 +386,9 @@ class AdaptiveController:
             raise ConfigError(
                 "a0", "nominal matrix is singular: the rotor layout cannot control all four axes"
             )
-        gram0 = a0 @ a0.T
-        self._gram0, self._gram0_inv = gram0, np.linalg.inv(gram0)
-        self._gram0_weights = trace_weights(self._gram0)
-        self._gram0_inv_weights = trace_weights(self._gram0_inv)
+        gram0 = a0 @ a0.T  # constant: the guard reads the estimate's Gram matrix through it
+        self._gram0_weights = trace_weights(gram0)
+        self._gram0_inv_weights = trace_weights(np.linalg.inv(gram0))
         # X = R^-1 A_hat with R R^T = A_hat_0 A_hat_0^T: A_hat in the unit-free input space
         self._unit_free = np.linalg.inv(np.linalg.cholesky(gram0))
         self._max_condition_sq = self.robust.max_condition**2
