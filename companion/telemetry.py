@@ -336,6 +336,8 @@ class TelemetryStats:
     queue_drops: int = 0
     published: int = 0
     put_errors: int = 0
+    #: cycle messages not built at all because no subscriber matched their topic
+    unsubscribed_skips: int = 0
     commands_received: int = 0
     commands_malformed: int = 0
     commands_busy: int = 0
@@ -655,17 +657,32 @@ class _Worker:
         tm = self.tm
         tm.stats.cycles += 1
         self.timing.add(stamp, compute_s, cost)
+        wanted = self.wanted
         if n % tm.cfg.decimation == 0:
-            self.put("state", state_message(self.vid, n, out, time.time()))
-            self.put("command_u", command_message(self.vid, n, out))
-            self.put("a_hat", self.a_hat(n, out.t, a_hat, self._a0_flat(core)))
+            if wanted("state"):
+                self.put("state", state_message(self.vid, n, out, time.time()))
+            if wanted("command_u"):
+                self.put("command_u", command_message(self.vid, n, out))
+            if wanted("a_hat"):
+                self.put("a_hat", self.a_hat(n, out.t, a_hat, self._a0_flat(core)))
         mode = (str(out.mode), out.adapting, bool(core.adaptation_enabled))
-        if mode != self.last_mode or out.t - self.last_mode_t >= MODE_REPEAT_S:
+        changed = mode != self.last_mode or out.t - self.last_mode_t >= MODE_REPEAT_S
+        if changed and wanted("mode"):  # unwanted: sent as soon as someone listens
             self.last_mode, self.last_mode_t = mode, out.t
             self.put("mode", self.mode_message(out.t, mode))
         if n % tm._status_every == 0:
-            self.put("health", self.health(out, core))
-            self.put("timing", self.timing_message(out.t))
+            if wanted("health"):
+                self.put("health", self.health(out, core))
+            if wanted("timing"):
+                self.put("timing", self.timing_message(out.t))
+
+    def wanted(self, topic: str) -> bool:
+        """Whether a subscriber matches ``topic`` (always, without Zenoh's matching API).  A
+        message nobody would receive is not built: a put without a match goes nowhere."""
+        if self.tm._matching[topic]:
+            return True
+        self.tm.stats.unsubscribed_skips += 1
+        return False
 
     def note_link(self, ev: Event) -> None:
         """Link status for ``health`` from the service's events (``link`` / ``failsafe`` /

@@ -329,6 +329,39 @@ def test_unsubscribed_batches_never_fill_a_small_queue(vehicle_port):
         tm.close()
 
 
+def test_messages_nobody_subscribes_to_are_not_built(vehicle_port):
+    """With no subscriber matching a topic its cycle messages are neither built nor put (the
+    cycles are still counted); a topic that gains a subscriber is published from then on."""
+    tm = ZenohTelemetry(TelemetryConfig(listen=(endpoint(vehicle_port),)), rate_hz=RATE)
+
+    class Recorder:
+        def __init__(self) -> None:
+            self.payloads: list[bytes] = []
+
+        def put(self, payload) -> None:
+            self.payloads.append(payload)
+
+        def undeclare(self) -> None:
+            pass
+
+    real, tm._pubs = tm._pubs, {topic: Recorder() for topic in TOPICS}
+    try:
+        assert not tm.subscribed
+        core = hovering_core()
+        queue_cycles(tm, core, range(1, 31))
+        assert wait_for(lambda: tm.stats.cycles == 30, 2.0)
+        assert all(not pub.payloads for pub in tm._pubs.values())
+        assert tm.stats.published == 0 and tm.stats.unsubscribed_skips >= 3 * 30
+        tm._on_matching("state", True)
+        queue_cycles(tm, core, range(31, 36))
+        assert wait_for(lambda: len(tm._pubs["state"].payloads) == 5, 2.0)
+        assert [decode(p)["seq"] for p in tm._pubs["state"].payloads] == list(range(31, 36))
+        assert not tm._pubs["command_u"].payloads and not tm._pubs["a_hat"].payloads
+    finally:
+        tm._pubs = real
+        tm.close()
+
+
 def test_without_the_matching_api_every_cycle_wakes_the_publisher():
     """A Zenoh whose publishers have no matching status: the loop wakes the publisher every
     cycle (as if a ground station were subscribed), and everything is put."""
@@ -381,6 +414,8 @@ def test_loop_keeps_its_rate_when_the_network_blocks(vehicle_port):
             pass
 
     tm._pubs = {topic: Stuck() for topic in TOPICS}
+    for topic in TOPICS:  # a ground station subscribed (else nothing is built or put)
+        tm._on_matching(topic, True)
     try:
         res = run_loop(tm, hovering_core(), 100)
         assert_kept_rate(res, 100)
