@@ -452,7 +452,7 @@ class AdaptiveController:
 
     def _checked_inverse(self, a_hat: np.ndarray) -> list[tuple[float, ...]] | None:
         """:meth:`_checked_right_inverse` of a 4 x N ``a_hat`` (N x 4, one row per rotor)."""
-        return self._checked_right_inverse(_columns(np.asarray(a_hat, dtype=float)))
+        return self._checked_right_inverse(_columns(a_hat))
 
     def _checked_right_inverse(self, columns: list[float]) -> list[tuple[float, ...]] | None:
         """The right inverse A_hat^T (A_hat A_hat^T)^-1 (A_hat^-1 for N = 4) of the estimate

@@ -94,6 +94,19 @@ def queue_cycles(tm, core: FlightCore, ks, pause: float = 0.0) -> None:
             time.sleep(pause)
 
 
+class RecordingPublisher:
+    """A stand-in Zenoh publisher: a put that records the payload, and an undeclare."""
+
+    def __init__(self) -> None:
+        self.payloads: list[bytes] = []
+
+    def put(self, payload) -> None:
+        self.payloads.append(payload)
+
+    def undeclare(self) -> None:
+        pass
+
+
 def count_wakes(tm) -> list:
     """Record every wake of ``tm``'s publisher thread (one entry each) in the returned list."""
     wakes: list[float] = []
@@ -334,17 +347,7 @@ def test_messages_nobody_subscribes_to_are_not_built(vehicle_port):
     cycles are still counted); a topic that gains a subscriber is published from then on."""
     tm = ZenohTelemetry(TelemetryConfig(listen=(endpoint(vehicle_port),)), rate_hz=RATE)
 
-    class Recorder:
-        def __init__(self) -> None:
-            self.payloads: list[bytes] = []
-
-        def put(self, payload) -> None:
-            self.payloads.append(payload)
-
-        def undeclare(self) -> None:
-            pass
-
-    real, tm._pubs = tm._pubs, {topic: Recorder() for topic in TOPICS}
+    real, tm._pubs = tm._pubs, {topic: RecordingPublisher() for topic in TOPICS}
     try:
         assert not tm.subscribed
         core = hovering_core()
@@ -366,22 +369,12 @@ def test_without_the_matching_api_every_cycle_wakes_the_publisher():
     """A Zenoh whose publishers have no matching status: the loop wakes the publisher every
     cycle (as if a ground station were subscribed), and everything is put."""
 
-    class Publisher:  # a put and an undeclare, nothing else
-        def __init__(self) -> None:
-            self.payloads: list[bytes] = []
-
-        def put(self, payload) -> None:
-            self.payloads.append(payload)
-
-        def undeclare(self) -> None:
-            pass
-
     class Session:
         def __init__(self) -> None:
-            self.pubs: dict[str, Publisher] = {}
+            self.pubs: dict[str, RecordingPublisher] = {}
 
         def declare_publisher(self, key, **_):
-            return self.pubs.setdefault(key.rsplit("/", 1)[-1], Publisher())
+            return self.pubs.setdefault(key.rsplit("/", 1)[-1], RecordingPublisher())
 
     session = Session()
     tm = ZenohTelemetry(TelemetryConfig(), rate_hz=RATE, session=session)
