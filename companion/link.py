@@ -3,9 +3,9 @@
 The exchange is docs/mavlink.md's: MAVLink 2, the companion is (1, 191), the autopilot (1, 1).
 :class:`AutopilotLink` wraps a pymavlink ``mavutil.mavlink_connection`` but reads and parses the
 bytes itself, so that a receive never blocks, every message of a datagram is seen, and bad input
-is counted instead of raised.  Valid unsigned ATTITUDE frames are decoded straight from the bytes
-by :mod:`companion.mavlink_fast` (unless signing is on), everything else by pymavlink, which
-rejects and counts:
+is counted instead of raised.  Valid unsigned ATTITUDE frames become samples straight from their
+wire values (:func:`companion.mavlink_fast.hot_frame`; unless signing is on), everything else
+is decoded by pymavlink, which rejects and counts:
 
 * BAD_DATA (random bytes, CRC errors) -> ``counters.bad_data``; a frame of an id pymavlink
   cannot decode (``UNKNOWN_<id>``, which random bytes produce now and then) -> ``unknown_id``;
@@ -46,9 +46,9 @@ from typing import Any, Protocol
 
 from companion import rx_stamps
 from companion.clock import Clock
-from companion.frames import frd_to_flu, ned_euler_to_ctrl
+from companion.frames import ned_attitude_to_ctrl
 from companion.mavlink_env import mavlink, mavutil  # sets MAVLINK20 before pymavlink
-from companion.mavlink_fast import decode_hot_prefix, pack_frame
+from companion.mavlink_fast import fast_message, hot_frame, pack_frame
 from companion.measurements import AttitudeSample
 from companion.service_config import LinkConfig
 
@@ -135,11 +135,11 @@ class LinkEvent:
     detail: str
 
 
-def attitude_sample(msg: Any, t: float) -> AttitudeSample:
-    """An ATTITUDE message (NED / FRD) as the controller's sample at time ``t``."""
-    phi, theta, psi = ned_euler_to_ctrl(msg.roll, msg.pitch, msg.yaw)
-    p, q, r = frd_to_flu((msg.rollspeed, msg.pitchspeed, msg.yawspeed))
-    return AttitudeSample(t, phi, theta, psi, p, q, r)
+def attitude_sample(t: float, values: tuple) -> AttitudeSample:
+    """ATTITUDE's wire values ``(time_boot_ms, roll, pitch, yaw, rollspeed, pitchspeed,
+    yawspeed)`` (FRD in NED) as the controller's sample at time ``t``."""
+    _, roll, pitch, yaw, p, q, r = values
+    return AttitudeSample(t, *ned_attitude_to_ctrl(roll, pitch, yaw, p, q, r))
 
 
 class TlogSink(Protocol):
@@ -310,13 +310,11 @@ class AutopilotLink:
 
     def _parse(self, data: bytes, out: list[AttitudeSample]) -> None:
         mav = self._conn.mav
-        hot, rest = decode_hot_prefix(mav, data)  # the hot frames (companion.mavlink_fast)
-        for msg in hot:
-            self._handle(msg, out)
-        if rest is None:
-            return
-        data = rest  # the rest as ever: pymavlink decodes, rejects and counts
-        try:
+        if mav.buf_len() == 0 and mav.signing.secret_key is None:
+            data = self._parse_hot(data, out)
+            if not data:
+                return
+        try:  # the rest as ever: pymavlink decodes, rejects and counts
             msgs = mav.parse_buffer(data) or []
         except Exception:  # a decoder bug must not take the loop down
             msgs = []
@@ -327,6 +325,22 @@ class AutopilotLink:
         if self._udp and mav.buf_len() > 0:
             self.counters.truncated += 1
             self._reset_parser()
+
+    def _parse_hot(self, data: bytes, out: list[AttitudeSample]) -> bytes:
+        """The valid hot frames at the start of ``data`` (:func:`~companion.mavlink_fast.
+        hot_frame`), ATTITUDE straight from its wire values; returns the bytes pymavlink must
+        still parse.  Only while pymavlink holds no partial frame and checks no signatures (it
+        also applies the unsigned-frame policy)."""
+        i, n = 0, len(data)
+        while (hot := hot_frame(data, i)) is not None:
+            layout, values, _, sysid, compid, end = hot
+            if layout.msgid == _ATTITUDE_ID:
+                if self._accept(sysid, compid, data if end - i == n else data[i:end]):
+                    self._attitude(values, out)
+            else:  # a hot type the autopilot does not send: the generic path
+                self._handle(fast_message(data, i, hot), out)
+            i = end
+        return data[i:] if i else data
 
     def _reset_parser(self) -> None:
         mav = self._conn.mav
@@ -342,18 +356,24 @@ class AutopilotLink:
         if kind.startswith("UNKNOWN_"):  # pymavlink's MAVLink_unknown: an id it cannot decode
             self.counters.unknown_id += 1
             return
-        if self._tlog is not None:
-            self._tlog.write(msg.get_msgbuf())
-        self.counters.received += 1
-        if msg.get_srcSystem() != self.cfg.target_system:
-            self.counters.other_system += 1
-            return
-        if msg.get_srcComponent() != self.cfg.target_component:
-            self.counters.other_component += 1
+        if not self._accept(msg.get_srcSystem(), msg.get_srcComponent(), msg.get_msgbuf()):
             return
         handler = _HANDLERS.get(kind)
         if handler is not None:
             handler(self, msg, out)
+
+    def _accept(self, sysid: int, compid: int, frame: bytes) -> bool:
+        """Log and count a valid frame; True if it comes from the autopilot."""
+        if self._tlog is not None:
+            self._tlog.write(frame)
+        self.counters.received += 1
+        if sysid != self.cfg.target_system:
+            self.counters.other_system += 1
+            return False
+        if compid != self.cfg.target_component:
+            self.counters.other_component += 1
+            return False
+        return True
 
     def _on_heartbeat(self, msg: Any, out: list[AttitudeSample]) -> None:
         st = self.status
@@ -375,12 +395,18 @@ class AutopilotLink:
             self.request_streams()
 
     def _on_attitude(self, msg: Any, out: list[AttitudeSample]) -> None:
+        values = (msg.time_boot_ms, msg.roll, msg.pitch, msg.yaw,
+                  msg.rollspeed, msg.pitchspeed, msg.yawspeed)  # fmt: skip
+        self._attitude(values, out)
+
+    def _attitude(self, values: tuple, out: list[AttitudeSample]) -> None:
+        """ATTITUDE's wire values (see :func:`attitude_sample`) -> a stamped sample in ``out``."""
         # NaN / infinity propagate through the sum (float32 fields: it cannot overflow)
-        total = msg.roll + msg.pitch + msg.yaw + msg.rollspeed + msg.pitchspeed + msg.yawspeed
-        if not math.isfinite(total):
+        time_boot_ms, roll, pitch, yaw, p, q, r = values
+        if not math.isfinite(roll + pitch + yaw + p + q + r):
             self.counters.bad_attitude += 1
             return
-        t_msg = msg.time_boot_ms * 1e-3
+        t_msg = time_boot_ms * 1e-3
         self.clock.observe(t_msg)
         age_ns = self._rx_age_ns
         if self._boot_arrivals is not None:  # serial, read late: from the autopilot's clock
@@ -392,7 +418,7 @@ class AutopilotLink:
         else:
             t = self.clock.stamp(t_msg)
         self.last_attitude_ns = time.perf_counter_ns() - age_ns
-        out.append(attitude_sample(msg, t))
+        out.append(attitude_sample(t, values))
 
     def _on_ack(self, msg: Any, out: list[AttitudeSample]) -> None:
         self.acks[msg.command] = (msg.result, self.clock.now())
@@ -587,6 +613,10 @@ def _describe(msg: Any) -> str:
 
 
 _ACTUATOR_TARGET = mavlink.MAVLink_set_actuator_control_target_message
+_ATTITUDE_ID = mavlink.MAVLINK_MSG_ID_ATTITUDE
+assert mavlink.MAVLink_attitude_message.ordered_fieldnames == [
+    "time_boot_ms", "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed",
+], "ATTITUDE's wire order, as _attitude unpacks it"  # fmt: skip
 
 _HANDLERS = {
     "HEARTBEAT": AutopilotLink._on_heartbeat,

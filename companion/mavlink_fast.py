@@ -5,17 +5,19 @@ SET_ACTUATOR_CONTROL_TARGET (which ``sitl serve`` receives); pymavlink parses by
 builds a message object per frame.  This module handles exactly those frames with the checks
 pymavlink makes, and nothing else -- everything it does not accept goes to pymavlink unchanged:
 
-* :func:`decode_frames` walks a datagram frame by frame and decodes a frame only if it is a
-  complete, unsigned MAVLink 2 frame (``0xFD``, no incompatibility flag set) of one of
-  :data:`HOT_MESSAGES` whose CRC (with the message's CRC_EXTRA) is right.  It stops at the first
-  frame it does not take and returns that offset, so the caller hands the rest of the datagram to
-  pymavlink, whose parser then starts exactly where it would have been after the frames before
-  (each of them valid): garbage, CRC errors, truncation, signed frames and all other messages
-  are decoded, rejected and counted by pymavlink as before.
-* The payload is zero-padded to the full length (MAVLink 2 truncates trailing zeros) and
-  unpacked with pymavlink's own ``struct`` layout of the message; arrays become lists and the
-  fields carry pymavlink's names, so a :class:`FastMessage` reads like the pymavlink message
-  (``msg.roll``, ``msg.get_type()``, ``msg.get_srcSystem()``, ``msg.get_msgbuf()``).
+* :func:`hot_frame` takes one frame only if it is a complete, unsigned MAVLink 2 frame
+  (``0xFD``, no incompatibility flag set) of one of :data:`HOT_MESSAGES` whose CRC (with the
+  message's CRC_EXTRA) is right, and returns its wire values: the payload zero-padded to the
+  full length (MAVLink 2 truncates trailing zeros) and unpacked with pymavlink's own ``struct``
+  layout of the message.  The link and the mocap receiver read an ATTITUDE or a position from
+  these values directly, with no message object (the service's hot path).
+* A caller walks a datagram frame by frame with it and stops at the first frame it does not
+  take, handing the rest of the datagram to pymavlink, whose parser then starts exactly where
+  it would have been after the frames before (each of them valid): garbage, CRC errors,
+  truncation, signed frames and all other messages are decoded, rejected and counted by
+  pymavlink as before.  :func:`decode_frames` does this walk and gives :class:`FastMessage`
+  objects, which read like pymavlink's messages (arrays as lists, pymavlink's field names:
+  ``msg.roll``, ``msg.get_type()``, ``msg.get_srcSystem()``, ``msg.get_msgbuf()``).
 * :func:`pack_frame` builds an unsigned MAVLink 2 frame byte for byte as pymavlink's
   ``MAVLink_message._pack`` does (trailing zeros stripped, CRC_EXTRA), :func:`pack_message` the
   same from a pymavlink message object of a hot type; a signing link must use pymavlink, which
@@ -130,11 +132,20 @@ class _Layout:
             msg_class.unpacker, tuple(fields), wire,
         )  # fmt: skip
 
-    def unpack(self, payload: bytes) -> dict[str, Any]:
-        if len(payload) < self.size:
-            payload = payload + bytes(self.size - len(payload))
-        t = self.unpacker.unpack_from(payload)
-        return {name: list(t[i : i + n]) if n else t[i] for name, i, n in self.fields}
+    def values(self, data: bytes, offset: int, plen: int) -> tuple:
+        """The wire values of the payload of ``plen`` bytes at ``data[offset]`` (zero-padded
+        to the full length: MAVLink 2 truncates trailing zeros)."""
+        if plen == self.size:
+            return self.unpacker.unpack_from(data, offset)
+        return self.unpacker.unpack(data[offset : offset + plen] + bytes(self.size - plen))
+
+    def named(self, values: tuple) -> dict[str, Any]:
+        """Wire values by pymavlink's field names (arrays as lists)."""
+        return {name: list(values[i : i + n]) if n else values[i] for name, i, n in self.fields}
+
+    def index(self, name: str) -> int:
+        """The position of scalar field ``name`` in the wire values."""
+        return next(i for field, i, n in self.fields if field == name and not n)
 
 
 LAYOUTS: dict[int, _Layout] = {i: _Layout.of(mavlink.mavlink_map[i]) for i in HOT_MESSAGES}
@@ -145,6 +156,37 @@ assert not any(
 ), "a hot message with a char[] field would need pymavlink's string handling"
 
 
+HotFrame = tuple[_Layout, tuple, int, int, int, int]
+
+
+def hot_frame(data: bytes, i: int = 0) -> HotFrame | None:
+    """The frame at ``data[i]`` if it is a complete, valid, unsigned MAVLink 2 frame of
+    :data:`HOT_MESSAGES`: ``(layout, wire values, seq, sysid, compid, end)``, ``end`` the offset
+    just after it; None for anything else (pymavlink's to decode or reject).
+
+    The primitive of this module: the link and the mocap receiver take an ATTITUDE or position
+    straight from the wire values, without a message object (the service's hot path)."""
+    n = len(data)
+    if i + HEADER_LEN > n or data[i] != STX:
+        return None
+    _, plen, incompat, _, seq, sysid, compid, lo, hi = _HEADER.unpack_from(data, i)
+    layout = LAYOUTS.get(lo | hi << 16)
+    end = i + HEADER_LEN + plen + CRC_LEN
+    if layout is None or incompat or end > n or plen > layout.size:
+        return None
+    if _CRC.unpack_from(data, end - CRC_LEN)[0] != crc16(
+        data[i + 1 : end - CRC_LEN], layout.crc_extra
+    ):
+        return None
+    return layout, layout.values(data, i + HEADER_LEN, plen), seq, sysid, compid, end
+
+
+def fast_message(data: bytes, i: int, hot: HotFrame) -> FastMessage:
+    """The :class:`FastMessage` of the frame :func:`hot_frame` found at ``data[i]``."""
+    layout, values, seq, sysid, compid, end = hot
+    return FastMessage(layout, data[i:end], seq, sysid, compid, layout.named(values))
+
+
 def decode_frames(data: bytes, start: int = 0) -> tuple[list[FastMessage], int]:
     """The hot frames at the start of ``data`` (from ``start``), and where pymavlink must go on.
 
@@ -152,20 +194,10 @@ def decode_frames(data: bytes, start: int = 0) -> tuple[list[FastMessage], int]:
     frame of :data:`HOT_MESSAGES`; ``offset == len(data)`` when the datagram held nothing else.
     """
     out: list[FastMessage] = []
-    n = len(data)
     i = start
-    while i + HEADER_LEN <= n and data[i] == STX:
-        _, plen, incompat, _, seq, sysid, compid, lo, hi = _HEADER.unpack_from(data, i)
-        layout = LAYOUTS.get(lo | hi << 16)
-        end = i + HEADER_LEN + plen + CRC_LEN
-        if layout is None or incompat or end > n or plen > layout.size:
-            break
-        body = data[i + 1 : end - CRC_LEN]
-        if _CRC.unpack_from(data, end - CRC_LEN)[0] != crc16(body, layout.crc_extra):
-            break
-        payload = body[HEADER_LEN - 1 :]
-        out.append(FastMessage(layout, data[i:end], seq, sysid, compid, layout.unpack(payload)))
-        i = end
+    while (hot := hot_frame(data, i)) is not None:
+        out.append(fast_message(data, i, hot))
+        i = hot[5]
     return out, i
 
 

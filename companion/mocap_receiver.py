@@ -30,7 +30,7 @@ from typing import Any
 from companion import rx_stamps
 from companion.frames import ned_to_ctrl
 from companion.mavlink_env import mavlink  # sets MAVLINK20 before pymavlink
-from companion.mavlink_fast import decode_frames
+from companion.mavlink_fast import LAYOUTS, hot_frame
 from companion.measurements import PositionSample
 from companion.service_config import MocapConfig, _host_port
 
@@ -63,30 +63,63 @@ class MocapCounters:
         }
 
 
-def _decode(data: bytes) -> list[Any] | None:
-    """The frames of one datagram, or None if it is not entirely valid MAVLink.
+#: A position: (sender time in us, NED x, y, z); None for a message that is not one.
+NedPosition = tuple[int, float, float, float]
 
-    Position frames are decoded by :func:`companion.mavlink_fast.decode_frames`; whatever it
-    does not take (anything else, or anything invalid) goes to a fresh pymavlink parser."""
-    fast, start = decode_frames(data)
-    if fast and start == len(data):
-        return fast
+#: message id -> where (time, x) are in the wire values of the position messages (y, z follow x)
+_POSITION_FIELDS = {
+    layout.msgid: (
+        layout.index("time_usec" if layout.name == "ATT_POS_MOCAP" else "usec"),
+        layout.index("x"),
+    )  # fmt: skip
+    for layout in LAYOUTS.values()
+    if layout.name in POSITION_TYPES
+}
+assert all(
+    (LAYOUTS[m].index("y"), LAYOUTS[m].index("z")) == (x + 1, x + 2)
+    for m, (_, x) in _POSITION_FIELDS.items()
+), "x, y, z follow one another on the wire"
+
+
+def _decode(data: bytes) -> list[tuple[str, NedPosition | None]] | None:
+    """The frames of one datagram as (message type, position or None), or None if the
+    datagram is not entirely valid MAVLink.
+
+    Hot frames (:func:`companion.mavlink_fast.hot_frame`) give their position straight from
+    the wire values; whatever is not one (anything else, or anything invalid) goes to a fresh
+    pymavlink parser."""
+    out: list[tuple[str, NedPosition | None]] = []
+    i = 0
+    while (hot := hot_frame(data, i)) is not None:
+        layout, values, end = hot[0], hot[1], hot[5]
+        where = _POSITION_FIELDS.get(layout.msgid)
+        if where is None:
+            out.append((layout.name, None))
+        else:
+            t, x = where
+            out.append((layout.name, (values[t], values[x], values[x + 1], values[x + 2])))
+        i = end
+    if out and i == len(data):
+        return out
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
     try:
-        msgs = parser.parse_buffer(data[start:]) or []
+        msgs = parser.parse_buffer(data[i:]) or []
     except Exception:
         return None
     bad = any(m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN_") for m in msgs)
     if not msgs or parser.buf_len() > 0 or bad:
         return None
-    return fast + msgs
+    return out + [(m.get_type(), _ned_position(m)) for m in msgs]
 
 
-def _ned_position(msg: Any) -> tuple[int, tuple[float, float, float]]:
-    """(sender time in us, NED position) of a position message."""
-    stamp = msg.time_usec if msg.get_type() == "ATT_POS_MOCAP" else msg.usec
-    return int(stamp), (float(msg.x), float(msg.y), float(msg.z))
+def _ned_position(msg: Any) -> NedPosition | None:
+    """(sender time in us, NED x, y, z) of a pymavlink position message; None for another."""
+    kind = msg.get_type()
+    if kind not in POSITION_TYPES:
+        return None
+    stamp = msg.time_usec if kind == "ATT_POS_MOCAP" else msg.usec
+    return int(stamp), float(msg.x), float(msg.y), float(msg.z)
 
 
 class MocapReceiver:
@@ -156,17 +189,16 @@ class MocapReceiver:
             c.undecodable += 1
             return None
         sample = None
-        for msg in msgs:
-            sample = self._position(msg, now) or sample
+        for _, position in msgs:
+            if position is None:
+                c.wrong_type += 1
+            else:
+                sample = self._position(position, now) or sample
         return sample
 
-    def _position(self, msg: Any, now: float) -> PositionSample | None:
+    def _position(self, position: NedPosition, now: float) -> PositionSample | None:
         c = self.counters
-        if msg.get_type() not in POSITION_TYPES:
-            c.wrong_type += 1
-            return None
-        usec, ned = _ned_position(msg)
-        x, y, z = ned
+        usec, x, y, z = position
         if not math.isfinite(x + y + z):  # NaN / infinity propagate (float32: cannot overflow)
             c.non_finite += 1
             return None
@@ -182,5 +214,5 @@ class MocapReceiver:
         self._backwards = 0
         self._last_usec = usec
         c.accepted += 1
-        x, y, z = ned_to_ctrl(ned)
+        x, y, z = ned_to_ctrl((x, y, z))
         return PositionSample(now - self.cfg.latency, x, y, z)

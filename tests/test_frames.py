@@ -60,6 +60,13 @@ def test_rates_flip_q_and_r():
     assert frames.flu_to_frd(frames.frd_to_flu((0.1, 0.2, 0.3))) == (0.1, 0.2, 0.3)
 
 
+def test_attitude_in_one_call_is_the_angles_and_the_rates_converted_apart():
+    rng = np.random.default_rng(4)
+    for roll, pitch, yaw, p, q, r in rng.uniform(-3, 3, (50, 6)):
+        both = frames.ned_euler_to_ctrl(roll, pitch, yaw) + frames.frd_to_flu((p, q, r))
+        assert frames.ned_attitude_to_ctrl(roll, pitch, yaw, p, q, r) == both
+
+
 angles = st.floats(-1.4, 1.4)
 
 

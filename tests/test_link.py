@@ -20,9 +20,7 @@ from tests.e2e_helpers import encoder, free_udp_port, pack, wait_for
 
 
 def test_attitude_sample_converts_frd_ned_to_controller_frames():
-    mav = encoder(1, 1)
-    msg = mav.attitude_encode(1234, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
-    s = attitude_sample(msg, 7.0)
+    s = attitude_sample(7.0, (1234, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6))
     assert s.t == 7.0
     assert (s.phi, s.theta, s.psi) == pytest.approx((0.1, -0.2, -0.3))
     assert (s.p, s.q, s.r) == pytest.approx((0.4, -0.5, -0.6))

@@ -156,10 +156,8 @@ def test_pack_message_equals_pymavlink_on_random_hot_messages():
 
 # -- the link and the mocap receiver: the same results and counters as pymavlink alone -----------
 def pymavlink_only(monkeypatch, module) -> None:
-    if hasattr(module, "decode_hot_prefix"):  # the link (and the SITL)
-        monkeypatch.setattr(module, "decode_hot_prefix", lambda mav, data: ([], data))
-    else:  # the mocap receiver's fresh parser per datagram
-        monkeypatch.setattr(module, "decode_frames", lambda data, start=0: ([], start))
+    """Turn the fast path of the link or the mocap receiver off: every frame to pymavlink."""
+    monkeypatch.setattr(module, "hot_frame", lambda data, i=0: None)
 
 
 def offline_link(signing: bool = False) -> AutopilotLink:
@@ -212,6 +210,42 @@ def test_link_counts_and_samples_as_with_pymavlink_alone(monkeypatch, signing):
     assert c.received and c.bad_data and c.truncated and fast[1]  # every path was exercised
     if not signing:  # (with signing on, only the signed frames are accepted)
         assert c.other_system and c.other_component
+
+
+def test_the_link_takes_attitude_past_pymavlink_and_hands_it_the_rest(monkeypatch):
+    link = offline_link()
+    parsed: list[bytes] = []
+    real = link._conn.mav.parse_buffer
+    monkeypatch.setattr(link._conn.mav, "parse_buffer", lambda d: parsed.append(d) or real(d))
+    ap = encoder(1, 1)
+    att = pack(ap, ap.attitude_encode(10, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6))
+    hb = pack(ap, ap.heartbeat_encode(2, 12, 0, 0, 3))
+    samples: list = []
+    link._parse(att, samples)
+    link._parse(att + att, samples)
+    assert parsed == [] and len(samples) == 3  # the hot path alone
+    assert (samples[0].phi, samples[0].theta, samples[0].r) == pytest.approx((0.1, -0.2, -0.6))
+    link._parse(att + hb, samples)
+    assert parsed == [hb] and len(samples) == 4 and link.status.heartbeats == 1
+    assert link.counters.received == 5
+
+
+def test_the_mocap_receiver_takes_positions_past_pymavlink(monkeypatch):
+    rx = MocapReceiver(MocapConfig(listen=f"127.0.0.1:{free_udp_port()}"))
+    mav = encoder(255, 197)
+    try:
+        monkeypatch.setattr(mocap_module.mavlink, "MAVLink", None)  # no parser to be had
+        for i, m in enumerate((
+            mav.att_pos_mocap_encode(1000, [1.0, 0.0, 0.0, 0.0], 1.0, 2.0, -3.0),
+            mav.vision_position_estimate_encode(2000, 1.5, 2.5, -3.5, 0.0, 0.0, 0.0),
+        )):  # fmt: skip
+            got = rx.accept(pack(mav, m), "127.0.0.1", 1.0 + i)
+            assert (got.x, got.y, got.z) == pytest.approx(
+                (1.0 + 0.5 * i, -2.0 - 0.5 * i, 3.0 + 0.5 * i)
+            )
+    finally:
+        rx.close()
+    assert rx.counters.accepted == 2
 
 
 def test_mocap_counts_and_positions_as_with_pymavlink_alone(monkeypatch):
