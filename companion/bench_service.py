@@ -19,6 +19,8 @@ Each function starts the two processes on free loopback ports, flies, and return
   transmits it.  ``pin=True`` (the default) runs the service on a core of its own, as
   ``deploy/install.sh`` configures it (``CPUAffinity=``), and ``sitl serve`` -- on a vehicle
   the Pixhawk, a separate board -- on the others; ``pin=False`` lets the scheduler place both.
+  ``realtime_priority`` sets ``scheduling.realtime_priority`` (:mod:`companion.scheduling`);
+  the bench flies it at 50, as the deployed example configuration does, beside the default.
   An unpinned service migrates between cores and starts cycles on cold caches; on the 2-core
   VM every cycle starts cold anyway (the idle vCPU halts, guest_halt_poll_ns = 0, and the host
   gives its core to other work: a 4x4 inverse that took 3 us warm took 60 us as a cycle's
@@ -99,12 +101,16 @@ def core_split(available: set[int] | None = None) -> tuple[set[int], set[int]] |
     return {cpus[-1]}, set(cpus[:-1])
 
 
-def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True, ground: bool = False) -> dict:
+def bench_realtime_hover(
+    hover_s: float = 10.0, pin: bool = True, ground: bool = False, realtime_priority: int = 0
+) -> dict:
     """CPU, RSS, period jitter and attitude age of the realtime service in hover (``pin``: on
     a core of its own, see the module docstring).  ``ground``: a Zenoh subscriber to all of
     the vehicle's telemetry in this process (a ground station), so that the service publishes
     every cycle as it is produced; without one it publishes in batches (docs/telemetry.md).
-    ``telemetry_per_s``: the samples that subscriber received per second of the hover."""
+    ``telemetry_per_s``: the samples that subscriber received per second of the hover.
+    ``realtime_priority``: ``scheduling.realtime_priority`` of the service; whether it was
+    granted is ``realtime_applied`` (from the service's ``scheduling`` event)."""
     from companion.bench_telemetry import free_tcp_port
     from companion.telemetry import open_session, session_config
 
@@ -124,6 +130,7 @@ def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True, ground: bool =
             f'[telemetry]\nlisten = ["{zenoh_endpoint}"]\n'
             f'[logging]\ndirectory = "{out / "logs"}"\nlevel = "warning"\n'
             f"[sequence]\nadapt_after = {ADAPT_AFTER_S}\n"
+            f"[scheduling]\nrealtime_priority = {realtime_priority}\n"
         )
         args = sitl_args(ports, lockstep=False, vehicle="paper", seed=1)
         companion, cfh = _spawn(
@@ -150,8 +157,10 @@ def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True, ground: bool =
             _stop(sitl)
             cfh.close()
             sfh.close()
-        records = [r for r in read_state_log(out / "logs" / "latest.state.jsonl").records
-                   if r.get("mode") == "hold" and r.get("sent")]  # fmt: skip
+        log = read_state_log(out / "logs" / "latest.state.jsonl")
+        records = [r for r in log.records if r.get("mode") == "hold" and r.get("sent")]
+        applied = any(e["event"] == "scheduling" and "SCHED_FIFO" in e["detail"]
+                      for e in log.events)  # fmt: skip
     periods = np.diff([r["wall"] for r in records])
     return {
         "hover_s": hover_s,
@@ -163,6 +172,8 @@ def bench_realtime_hover(hover_s: float = 10.0, pin: bool = True, ground: bool =
         "jitter_us": _pct(np.abs(periods - 0.02), 1e6),
         "attitude_age_us": _pct(r["latency_us"] for r in records),
         "adapting_fraction": float(np.mean([bool(r.get("adapting")) for r in records])),
+        "realtime_priority": realtime_priority,
+        "realtime_applied": applied,
     }
 
 
@@ -246,22 +257,25 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
     }
 
 
-REALTIME_VARIANTS = {  # key: (pin, ground subscriber, the bench table's label)
-    "service_realtime": (True, False, "own core"),
-    "service_realtime_ground": (True, True, "own core + ground"),
-    "service_realtime_unpinned": (False, False, "unpinned"),
+#: key: (pin, ground subscriber, scheduling.realtime_priority, the bench table's label)
+REALTIME_VARIANTS = {
+    "service_realtime": (True, False, 0, "own core"),
+    "service_realtime_fifo": (True, False, 50, "own core, SCHED_FIFO"),
+    "service_realtime_ground": (True, True, 0, "own core + ground"),
+    "service_realtime_unpinned": (False, False, 0, "unpinned"),
 }
 
 
 def bench_realtime_pinned_and_unpinned(hover_s: float = 10.0, runs: int = 3) -> dict:
-    """:func:`bench_realtime_hover` pinned, pinned with a ground subscriber, and unpinned,
-    ``runs`` times each, interleaved (the host's state drifts between runs on a shared VM):
-    ``{key: ...}`` for each key of :data:`REALTIME_VARIANTS`, the run of median CPU with every
-    run's CPU and jitter p99 beside it (``runs_cpu_percent``, ``runs_jitter_p99_us``)."""
+    """:func:`bench_realtime_hover` in each of :data:`REALTIME_VARIANTS` (pinned, pinned on
+    SCHED_FIFO, pinned with a ground subscriber, unpinned), ``runs`` times each, interleaved
+    (the host's state drifts between runs on a shared VM): ``{key: ...}`` for each key, the
+    run of median CPU with every run's CPU and jitter p99 beside it (``runs_cpu_percent``,
+    ``runs_jitter_p99_us``)."""
     results: dict[str, list[dict]] = {key: [] for key in REALTIME_VARIANTS}
     for _ in range(runs):
-        for key, (pin, ground, _) in REALTIME_VARIANTS.items():
-            results[key].append(bench_realtime_hover(hover_s, pin=pin, ground=ground))
+        for key, (pin, ground, priority, _) in REALTIME_VARIANTS.items():
+            results[key].append(bench_realtime_hover(hover_s, pin, ground, priority))
     out = {}
     for key, runs_of in results.items():
         rs = sorted(runs_of, key=lambda r: r["cpu_percent"])

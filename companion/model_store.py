@@ -40,6 +40,7 @@ import numpy as np
 
 from companion.dynamic_matrix import RotorEstimate
 from companion.errors import ConfigError
+from companion.scheduling import normal_priority
 
 SCHEMA = "adaptive-flight/model"
 VERSION = 1
@@ -284,6 +285,7 @@ class ModelSaver:
             self._thread.start()
 
     def _run(self) -> None:
+        normal_priority()  # started by the control loop: not with its real-time priority
         while not self._stop:
             self._wake.wait()
             self._wake.clear()

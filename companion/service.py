@@ -66,6 +66,7 @@ from companion.log_files import (
 )
 from companion.mocap_receiver import MocapReceiver
 from companion.model_store import ModelSaver, start_estimate
+from companion.scheduling import set_fifo
 from companion.service_config import ServiceConfig, _host_port
 from companion.signing import SignedAutopilotLink, load_key
 from companion.state_log import cycle_record
@@ -247,6 +248,7 @@ class ServiceStats:
     sent: int = 0
     overruns: int = 0
     commands: int = 0
+    realtime_priority: int = 0  # the loop's SCHED_FIFO priority; 0: normal scheduling
 
 
 @dataclass
@@ -428,6 +430,7 @@ class Service:
         # collector's reach: a full collection over them took 8-16 ms, a missed cycle.
         gc.collect()
         gc.freeze()
+        self._start_realtime()
         self.link.open()
         try:
             while self.exit_code is None:
@@ -437,6 +440,20 @@ class Service:
             self.close()
         log.info("companion stopped (exit %d): %s", self.exit_code, self.summary())
         return self.exit_code
+
+    def _start_realtime(self) -> None:
+        """``scheduling.realtime_priority``: this thread (the loop's) on SCHED_FIFO; refused,
+        the loop runs at normal priority and says so (:mod:`companion.scheduling`)."""
+        priority = self.cfg.scheduling.realtime_priority
+        if priority <= 0:
+            return
+        why = set_fifo(priority)
+        if why is None:
+            self.stats.realtime_priority = priority
+            self._event(self.clock.now(), "scheduling", f"control loop on SCHED_FIFO {priority}")
+        else:
+            log.warning("scheduling.realtime_priority = %d refused: %s", priority, why)
+            self._event(self.clock.now(), "scheduling", f"normal priority: {why}")
 
     def iterate(self) -> None:
         """One pass: wait for the next cycle (polling I/O), maybe a cycle, housekeeping."""
@@ -585,6 +602,7 @@ class Service:
             "sent": self.stats.sent,
             "overruns": self.stats.overruns,
             "commands": self.stats.commands,
+            "realtime_priority": self.stats.realtime_priority,
             "mode": self.core.mode.value,
             "link": asdict(self.link.counters),
             "mocap_accepted": self.mocap.counters.accepted,

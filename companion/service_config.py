@@ -4,7 +4,7 @@ Top-level tables: ``[estimate]``, ``[control]`` (with ``[control.gains]``,
 ``[control.robustness]``, ``[control.lateral]``), ``[mission]``, ``[failsafe]`` -- the flight
 core's, see :mod:`companion.config` -- and the service's own ``[link]``, ``[mocap]``,
 ``[sequence]``, ``[commands]``, ``[telemetry]``, ``[logging]``, ``[model]``, ``[signing]``,
-``[debug]``.
+``[scheduling]``, ``[debug]``.
 Every key has a default; the defaults fly the SITL (``sitl serve`` with no flags).
 :func:`load_service_config` refuses an unknown key, a wrong type or an out-of-range value with
 an error naming the key.
@@ -342,6 +342,19 @@ class SigningConfig:
 
 
 @dataclass(frozen=True)
+class SchedulingConfig:
+    """The control thread's scheduling (:mod:`companion.scheduling`)."""
+
+    realtime_priority: int = 0  # SCHED_FIFO priority of the control loop, 1..99; 0: normal
+
+    def validate(self, prefix: str = "scheduling") -> None:
+        if not (0 <= self.realtime_priority <= 99):
+            raise ConfigError(
+                f"{prefix}.realtime_priority", f"must be in 0..99, got {self.realtime_priority}"
+            )
+
+
+@dataclass(frozen=True)
 class DebugConfig:
     """Test-only fault injection; keep it off on a vehicle.
 
@@ -371,6 +384,7 @@ class ServiceConfig:
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     signing: SigningConfig = field(default_factory=SigningConfig)
+    scheduling: SchedulingConfig = field(default_factory=SchedulingConfig)
     debug: DebugConfig = field(default_factory=DebugConfig)
 
     def flight(self) -> FlightConfig:
@@ -387,6 +401,7 @@ class ServiceConfig:
             "logging",
             "model",
             "signing",
+            "scheduling",
             "debug",
         ):
             getattr(self, name).validate(name)

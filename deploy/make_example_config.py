@@ -31,6 +31,7 @@ EXAMPLE_VALUES: dict[str, Any] = {
     "link.url": "/dev/serial0",
     "mocap.listen": "0.0.0.0:14600",
     "mocap.allowed_sources": ("192.168.1.10",),
+    "scheduling.realtime_priority": 50,
 }
 
 SECTIONS = {
@@ -52,6 +53,8 @@ SECTIONS = {
     "logging": "Logs under the state directory (/var/lib/adaptive-companion under systemd).",
     "model": "The learned A_hat kept between flights.",
     "signing": "MAVLink 2 signing on the autopilot link (deploy/README.md, 'Signing').",
+    "scheduling": "The control loop's thread on SCHED_FIFO (deploy/README.md, 'Real-time "
+    "scheduling'); the unit's LimitRTPRIO=50 allows up to 50.",
     "debug": "Test-only switches: keep them off on a vehicle.",
 }
 

@@ -129,6 +129,16 @@ def test_unit_has_the_required_settings():
     assert "LoadCredential" in _unit_settings(DROPIN.read_text())
 
 
+def test_unit_lets_the_example_configs_realtime_priority_through():
+    s = _unit_settings(UNIT.read_text())
+    example = load_service_config(EXAMPLE)
+    assert 0 < example.scheduling.realtime_priority <= int(s["LimitRTPRIO"][0])
+    assert s["RestrictRealtime"] == ["no"]
+    filters = s["SystemCallFilter"]  # later lines add to / take from the first (an allow-list)
+    deny = next(i for i, f in enumerate(filters) if f.startswith("~"))
+    assert "@resources" in filters[deny] and filters[deny + 1 :] == ["sched_setscheduler"]
+
+
 def test_systemd_analyze_verify(tmp_path):
     """``systemd-analyze verify`` (Debian package ``systemd``) accepts the unit and drop-in.
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import os
 import socket
 import threading
 import time
@@ -215,6 +216,38 @@ def test_link_loss_stops_the_stream_and_reconnect_does_not_take_off(tmp_path):
             run.stop()
     kinds = [e["event"] for e in read_state_log(tmp_path / "latest.state.jsonl").events]
     assert "failsafe" in kinds and kinds.count("link") == 2
+
+
+@pytest.mark.parametrize("refused", [False, True])
+def test_realtime_priority_is_the_loops_alone_and_a_refusal_still_flies(
+    tmp_path, monkeypatch, refused
+):
+    if refused:  # as for a user without CAP_SYS_NICE or LimitRTPRIO
+        monkeypatch.setattr("companion.service.set_fifo", lambda p: f"no right to priority {p}")
+    ports = free_udp_ports(3)
+    cfg = replace(
+        service_config(tmp_path, ports),
+        scheduling=service_config_from_mapping(
+            {"scheduling": {"realtime_priority": 20}}
+        ).scheduling,
+    )
+    with FakeAutopilot(ports[0], mocap_port=ports[1]):
+        run = Running(cfg)
+        try:
+            assert wait_for(lambda: run.service.core.mode.value == "hold", 10.0)
+            loop = os.sched_getscheduler(run.thread.native_id)
+            applied = run.service.stats.realtime_priority
+        finally:
+            assert run.stop() == 0
+    assert os.sched_getscheduler(0) != os.SCHED_FIFO  # the test's own thread: untouched
+    (event,) = [e for e in read_state_log(tmp_path / "latest.state.jsonl").events
+                if e["event"] == "scheduling"]  # fmt: skip
+    if applied:  # granted (root, or LimitRTPRIO >= 20)
+        assert not refused and applied == 20 and loop == os.SCHED_FIFO
+        assert event["detail"] == "control loop on SCHED_FIFO 20"
+    else:
+        assert loop != os.SCHED_FIFO and event["detail"].startswith("normal priority: ")
+        assert "priority 20" in event["detail"]
 
 
 def test_commands_applied_between_cycles(tmp_path):
