@@ -260,7 +260,7 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
 #: key: (pin, ground subscriber, scheduling.realtime_priority, the bench table's label)
 REALTIME_VARIANTS = {
     "service_realtime": (True, False, 0, "own core"),
-    "service_realtime_fifo": (True, False, 50, "own core, SCHED_FIFO"),
+    "service_realtime_fifo": (True, False, 50, "own core, FIFO"),
     "service_realtime_ground": (True, True, 0, "own core + ground"),
     "service_realtime_unpinned": (False, False, 0, "unpinned"),
 }
