@@ -36,7 +36,9 @@ from companion.service_config import MocapConfig, _host_port
 
 log = logging.getLogger("companion.mocap")
 
-POSITION_TYPES = ("ATT_POS_MOCAP", "VISION_POSITION_ESTIMATE")
+#: the position messages, each with the field that carries its sender time (us)
+STAMP_FIELDS = {"ATT_POS_MOCAP": "time_usec", "VISION_POSITION_ESTIMATE": "usec"}
+POSITION_TYPES = tuple(STAMP_FIELDS)
 MAX_DATAGRAMS_PER_POLL = 512
 RECV_BUFFER = 65536
 #: this many consecutive out-of-order frames means the sender restarted its clock: resync
@@ -68,10 +70,7 @@ NedPosition = tuple[int, float, float, float]
 
 #: message id -> where (time, x) are in the wire values of the position messages (y, z follow x)
 _POSITION_FIELDS = {
-    layout.msgid: (
-        layout.index("time_usec" if layout.name == "ATT_POS_MOCAP" else "usec"),
-        layout.index("x"),
-    )  # fmt: skip
+    layout.msgid: (layout.index(STAMP_FIELDS[layout.name]), layout.index("x"))
     for layout in LAYOUTS.values()
     if layout.name in POSITION_TYPES
 }
@@ -81,23 +80,23 @@ assert all(
 ), "x, y, z follow one another on the wire"
 
 
-def _decode(data: bytes) -> list[tuple[str, NedPosition | None]] | None:
-    """The frames of one datagram as (message type, position or None), or None if the
-    datagram is not entirely valid MAVLink.
+def _decode(data: bytes) -> list[NedPosition | None] | None:
+    """The frames of one datagram, each as its position (None: not a position message), or
+    None if the datagram is not entirely valid MAVLink.
 
     Hot frames (:func:`companion.mavlink_fast.hot_frame`) give their position straight from
     the wire values; whatever is not one (anything else, or anything invalid) goes to a fresh
     pymavlink parser."""
-    out: list[tuple[str, NedPosition | None]] = []
+    out: list[NedPosition | None] = []
     i = 0
     while (hot := hot_frame(data, i)) is not None:
         layout, values, end = hot[0], hot[1], hot[5]
         where = _POSITION_FIELDS.get(layout.msgid)
         if where is None:
-            out.append((layout.name, None))
+            out.append(None)
         else:
             t, x = where
-            out.append((layout.name, (values[t], values[x], values[x + 1], values[x + 2])))
+            out.append((values[t], values[x], values[x + 1], values[x + 2]))
         i = end
     if out and i == len(data):
         return out
@@ -110,16 +109,15 @@ def _decode(data: bytes) -> list[tuple[str, NedPosition | None]] | None:
     bad = any(m.get_type() == "BAD_DATA" or m.get_type().startswith("UNKNOWN_") for m in msgs)
     if not msgs or parser.buf_len() > 0 or bad:
         return None
-    return out + [(m.get_type(), _ned_position(m)) for m in msgs]
+    return out + [_ned_position(m) for m in msgs]
 
 
 def _ned_position(msg: Any) -> NedPosition | None:
     """(sender time in us, NED x, y, z) of a pymavlink position message; None for another."""
-    kind = msg.get_type()
-    if kind not in POSITION_TYPES:
+    stamp = STAMP_FIELDS.get(msg.get_type())
+    if stamp is None:
         return None
-    stamp = msg.time_usec if kind == "ATT_POS_MOCAP" else msg.usec
-    return int(stamp), float(msg.x), float(msg.y), float(msg.z)
+    return int(getattr(msg, stamp)), float(msg.x), float(msg.y), float(msg.z)
 
 
 class MocapReceiver:
@@ -189,7 +187,7 @@ class MocapReceiver:
             c.undecodable += 1
             return None
         sample = None
-        for _, position in msgs:
+        for position in msgs:
             if position is None:
                 c.wrong_type += 1
             else:
