@@ -57,10 +57,9 @@ def ned_attitude_to_ctrl(
     roll: float, pitch: float, yaw: float, rollspeed: float, pitchspeed: float, yawspeed: float
 ) -> tuple[float, float, float, float, float, float]:
     """ATTITUDE's angles (FRD in NED) and body rates (FRD) -> the controller's
-    (phi, theta, psi, p, q, r): :func:`ned_euler_to_ctrl` and :func:`frd_to_flu` in one call,
-    for the link's hot path."""
-    return (float(roll), -float(pitch), -float(yaw),
-            float(rollspeed), -float(pitchspeed), -float(yawspeed))  # fmt: skip
+    (phi, theta, psi, p, q, r): :func:`ned_euler_to_ctrl` and :func:`frd_to_flu` together, so
+    that each sign convention stays written once."""
+    return ned_euler_to_ctrl(roll, pitch, yaw) + frd_to_flu((rollspeed, pitchspeed, yawspeed))
 
 
 def ctrl_euler_to_ned(phi: float, theta: float, psi: float) -> Vec3:
