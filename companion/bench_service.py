@@ -180,10 +180,10 @@ def bench_realtime_hover(
 def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
     """The CPU of the service's I/O alone, for reference: this process, on the core the service
     would have, wakes at 50 Hz as the service does (1 ns timer slack, one blocking wait per
-    cycle), drains the link and mocap sockets with their kernel receive stamps and sends one
-    pre-packed SET_ACTUATOR_CONTROL_TARGET per cycle to a realtime ``sitl serve`` -- no
-    decoding, no control law, no logs, no telemetry.  What ``companion run`` costs above this
-    is the Python work of the cycle."""
+    cycle), drains the link and mocap sockets as the service does (poll, then read, with kernel
+    receive stamps) and sends one pre-packed SET_ACTUATOR_CONTROL_TARGET per cycle to a
+    realtime ``sitl serve`` -- no decoding, no control law, no logs, no telemetry.  What
+    ``companion run`` costs above this is the Python work of the cycle."""
     import select
     import socket
 
@@ -205,6 +205,7 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
         sock.setblocking(False)
         rx_stamps.enable(sock)
         socks.append(sock)
+    drains = [(sock, rx_stamps.waiting(sock).poll) for sock in socks]  # as the service drains
     autopilot = ("127.0.0.1", ports["offboard_bind"])
     mav = mavlink.MAVLink(None, srcSystem=245, srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
     unused = LinkConfig().unused_streams  # the streams the service switches off
@@ -232,12 +233,9 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
             while deadline - w0 < duration_s:
                 deadline += 0.02
                 select.select([], [], [], max(0.0, deadline - time.monotonic()))
-                for sock in socks:
-                    while True:
-                        try:
-                            rx_stamps.recv_stamped(sock, 65535)
-                        except BlockingIOError:
-                            break
+                for sock, waiting in drains:
+                    while waiting(0):
+                        rx_stamps.recv_stamped(sock, 65535)
                         received += 1
                 socks[0].sendto(frame, autopilot)
                 cycles += 1

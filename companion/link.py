@@ -166,6 +166,7 @@ class AutopilotLink:
         self.autopilot_version: Any = None
         self.last_attitude_ns: int = 0  # perf_counter_ns() when the newest ATTITUDE arrived
         self._stamped = False  # UDP with kernel receive stamps
+        self._waiting: Callable[[int], list] | None = None  # poll(0) on the stamped UDP socket
         self._boot_arrivals: rx_stamps.BootClockArrivals | None = None  # serial, read late
         self._serial_fd: int | None = None  # a POSIX serial port, read with os.read
         self._rx_age_ns = 0  # age of the datagram being handled (kernel stamps), else 0
@@ -209,6 +210,7 @@ class AutopilotLink:
         port = getattr(self._conn, "port", None)
         realtime = not self.clock.lockstep
         self._stamped = realtime and self._udp and port is not None and rx_stamps.enable(port)
+        self._waiting = rx_stamps.waiting(port).poll if self._stamped else None
         serial = not self._udp and not self.cfg.url.startswith("tcp")
         self._boot_arrivals = rx_stamps.BootClockArrivals() if realtime and serial else None
         fd = getattr(self._conn, "fd", None)  # pymavlink's mavserial: pyserial's non-blocking fd
@@ -279,9 +281,11 @@ class AutopilotLink:
         """:meth:`poll` on a UDP link with kernel receive stamps: pymavlink's ``mavudp.recv``
         (the same peer bookkeeping) through ``recvmsg``, each datagram handled at its arrival
         time."""
-        conn = self._conn
+        conn, waiting = self._conn, self._waiting
         try:
             for _ in range(MAX_READS_PER_POLL):
+                if not waiting(0):
+                    break
                 try:
                     data, addr, age_ns = rx_stamps.recv_stamped(conn.port, 65535)
                 except OSError as exc:

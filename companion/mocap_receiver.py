@@ -137,6 +137,7 @@ class MocapReceiver:
         self.address = self.sock.getsockname()
         #: arrival times from the kernel's receive stamps (False: the time of the read)
         self.kernel_stamps = kernel_stamps and rx_stamps.enable(self.sock)
+        self._waiting = rx_stamps.waiting(self.sock).poll
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -150,7 +151,10 @@ class MocapReceiver:
         out: list[PositionSample] = []
         stamped = self.kernel_stamps
         arrival = now
+        waiting = self._waiting
         for _ in range(MAX_DATAGRAMS_PER_POLL):
+            if not waiting(0):
+                break
             try:
                 if stamped:
                     data, addr, age_ns = rx_stamps.recv_stamped(self.sock, RECV_BUFFER)

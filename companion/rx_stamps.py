@@ -18,6 +18,7 @@ message's boot time and its read.
 from __future__ import annotations
 
 import math
+import select
 import socket
 import struct
 import sys
@@ -38,6 +39,15 @@ def enable(sock: socket.socket) -> bool:
     except OSError:
         return False
     return True
+
+
+def waiting(sock: socket.socket) -> select.poll:
+    """A ``poll`` object on ``sock``: ``waiting(sock).poll(0)`` is empty when no datagram is
+    waiting.  The drain loops ask it before each read instead of reading until EAGAIN, whose
+    exception costs more than the extra system call on a cycle's cold caches."""
+    poller = select.poll()
+    poller.register(sock.fileno(), select.POLLIN)
+    return poller
 
 
 def recv_stamped(sock: socket.socket, bufsize: int) -> tuple[bytes, object, int]:

@@ -10,6 +10,7 @@ import time
 
 import pytest
 
+from companion import rx_stamps
 from companion.clock import LockstepClock, RealtimeClock
 from companion.link import AutopilotLink, attitude_sample
 from companion.log_files import LogDirectory, RotatingTlog
@@ -343,6 +344,22 @@ def test_realtime_udp_link_read_late_keeps_the_kernel_arrival_time(udp_link):
     assert link.status.last_heartbeat_t <= before_read - 0.1 + 0.005
     assert time.perf_counter_ns() - link.last_attitude_ns >= 95_000_000
     assert link.status.connected
+
+
+def test_read_late_link_reads_each_waiting_datagram_once_and_no_more(udp_link, monkeypatch):
+    """The drain asks poll(2) before each read: one read per datagram waiting, none when the
+    socket is empty (no read that fails with EAGAIN, whose exception is the costlier part)."""
+    link, peer = udp_link
+    reads = []
+    real = rx_stamps.recv_stamped
+    monkeypatch.setattr(rx_stamps, "recv_stamped", lambda *a: reads.append(1) or real(*a))
+    for i in range(3):
+        peer.send(peer.mav.attitude_encode(5000 + 10 * i, 0.1 * i, 0.0, 0.0, 0.0, 0.0, 0.0))
+    wait_for(lambda: link._waiting(0), 2.0)
+    time.sleep(0.05)  # all three are in
+    samples = link.poll()
+    assert [s.phi for s in samples] == pytest.approx([0.0, 0.1, 0.2]) and len(reads) == 3
+    assert link.poll() == [] and len(reads) == 3
 
 
 def test_lockstep_link_is_read_on_arrival(tmp_path):

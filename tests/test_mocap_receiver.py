@@ -131,3 +131,33 @@ def test_kernel_stamps_give_each_datagram_its_arrival_time():
         assert second.t <= now - 0.01 - 0.05 + 0.005
     finally:
         rx.close()
+
+
+@pytest.mark.parametrize("kernel_stamps", [False, True])
+def test_drain_reads_each_waiting_datagram_once_and_no_more(kernel_stamps):
+    """poll(2) before each read: one read per datagram, none on an empty socket (no read that
+    fails with EAGAIN, whose exception is the costlier part)."""
+    rx = MocapReceiver(MocapConfig(listen=f"127.0.0.1:{free_udp_port()}"), kernel_stamps)
+    sock, reads = rx.sock, []
+
+    class Counting:  # the receiver's socket, its reads counted
+        def recvfrom(self, n):
+            reads.append(1)
+            return sock.recvfrom(n)
+
+        def recvmsg(self, n, ancillary):
+            reads.append(1)
+            return sock.recvmsg(n, ancillary)
+
+    try:
+        rx.sock = Counting()
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            for i in range(3):
+                tx.sendto(mocap(1000 * (i + 1), float(i), 0.0, 0.0), sock.getsockname())
+            time.sleep(0.05)
+            samples = rx.poll(100.0)
+            assert len(reads) == 3 and [s.x for s in samples][-1] == 2.0
+            assert rx.poll(101.0) == [] and len(reads) == 3
+    finally:
+        rx.sock = sock
+        rx.close()
