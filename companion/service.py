@@ -54,6 +54,7 @@ from typing import Any, Protocol
 
 from companion.clock import Clock, make_clock, precise_timers
 from companion.commands import Command, CommandError, apply_command, parse_command
+from companion.cpu_usage import CpuUsage
 from companion.fault_injection import FaultInjector
 from companion.flight import FLYING, CycleOutput, Event, FlightCore, Mode
 from companion.link import AutopilotLink, LinkEvent
@@ -312,6 +313,7 @@ class Service:
         self.commands = LocalCommands(cfg.commands.listen) if cfg.commands.enabled else None
         self.seq = SequenceState(takeoff_pending=cfg.sequence.auto_takeoff)
         self.stats = ServiceStats()
+        self.cpu = CpuUsage()  # restarted when the loop starts
         self.exit_code: int | None = None
         self.state_log = self._open_state_log()
         self._next_t: float | None = None
@@ -431,6 +433,7 @@ class Service:
         gc.collect()
         gc.freeze()
         self._start_realtime()
+        self.cpu.restart()  # the loop's CPU from here on (issue 3's figure), in the summary
         self.link.open()
         try:
             while self.exit_code is None:
@@ -603,6 +606,7 @@ class Service:
             "overruns": self.stats.overruns,
             "commands": self.stats.commands,
             "realtime_priority": self.stats.realtime_priority,
+            "cpu_percent": self.cpu.since_start(),
             "mode": self.core.mode.value,
             "link": asdict(self.link.counters),
             "mocap_accepted": self.mocap.counters.accepted,

@@ -10,7 +10,8 @@ What is published (docs/telemetry.md has the full, versioned schema) under
                and every few seconds (every decimated cycle)
 ``mode``       mode, adapting, adaptation enabled (on change and at 1 Hz)
 ``health``     failsafe, sensor ages, rejected samples, link status, telemetry drops (status rate)
-``timing``     loop period p50/p99/max, compute time, publish cost on the loop (status rate)
+``timing``     loop period p50/p99/max, compute time, publish cost on the loop, the
+               process's CPU % of one core since the previous one (status rate)
 ``events``     every :class:`~companion.flight.Event` of the core or the service
 =============  ===============================================================================
 
@@ -54,6 +55,7 @@ from typing import Any
 import numpy as np
 
 from companion.commands import Command, CommandError, parse_command
+from companion.cpu_usage import CpuUsage
 from companion.flight import CycleOutput, Event, FlightCore, Mode
 from companion.service_config import TelemetryConfig
 from companion.state_log import cycle_record, json_bytes
@@ -609,6 +611,7 @@ class _Worker:
         self.tm = tm
         self.vid = tm.cfg.vehicle_id
         self.timing = _Timing()
+        self.cpu = CpuUsage()  # the process's CPU between timing messages
         self.last_mode: tuple | None = None
         self.last_mode_t = -math.inf
         self.last_a0: list[float] | None = None
@@ -744,6 +747,7 @@ class _Worker:
             "cycles": self.tm.stats.cycles,
             "queue_drops": self.tm.stats.queue_drops,
             **self.timing.summary(),
+            "cpu_percent": self.cpu.since_last(),
         }
 
 

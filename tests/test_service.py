@@ -189,6 +189,8 @@ def test_sequence_offboard_arm_takeoff_and_hooks(tmp_path):
     assert log.header["clock"] == "lockstep" and log.records[0]["t"] >= t_first
     assert any(e["event"] == "shutdown" for e in log.events)
     assert all(r["c"] == [0.0] * 4 for r in log.records if r["mode"] == "idle")
+    (summary,) = [json.loads(e["detail"]) for e in log.events if e["event"] == "summary"]
+    assert 0.0 < summary["cpu_percent"] < 100.0 * os.cpu_count()  # the loop's CPU, over the run
 
 
 def test_link_loss_stops_the_stream_and_reconnect_does_not_take_off(tmp_path):

@@ -251,6 +251,7 @@ def test_every_topic_arrives_with_contiguous_state_samples(telemetry, ground):
     assert col.topic("events")[-1]["kind"] == "adaptation"
     timing = col.topic("timing")[-1]
     assert timing["period_p50_ms"] == pytest.approx(20.0, abs=5.0)
+    assert 0.0 < timing["cpu_percent"] < 100.0 * os.cpu_count()  # this process's CPU
     assert col.topic("health")[-1]["failsafe"] is None
     assert col.bad == 0
     costs = np.asarray(res["costs"]) * 1e6

@@ -126,6 +126,7 @@ def vehicle_lines(view: VehicleView, now: float) -> list[str]:
         f"   loop     period p50 {_num(tm.get('period_p50_ms'), '.2f')} ms  "
         f"p99 {_num(tm.get('period_p99_ms'), '.2f')} ms  "
         f"compute p99 {_num(tm.get('compute_p99_ms'), '.2f')} ms  "
+        f"cpu {_num(tm.get('cpu_percent'), '.1f')} %  "
         f"drops {tm.get('queue_drops', '-')}  received {_num(ratio, '.1%')}",
         f"   event    {event}",
     ]
