@@ -303,13 +303,13 @@ def bench_rows(r: dict) -> list[str]:
         )
     from companion.bench_service import REALTIME_VARIANTS
 
-    for key, (_, _, priority, where) in REALTIME_VARIANTS.items():
+    for key, variant in REALTIME_VARIANTS.items():
         if key not in r:
             continue
-        rt = r[key]
-        if key == "service_realtime" and not rt.get("service_cpus"):
+        rt, where = r[key], variant.label
+        if variant.pin and not rt.get("service_cpus"):
             where = "unpinned: < 2 CPUs"
-        if priority and not rt.get("realtime_applied"):
+        if variant.realtime_priority and not rt.get("realtime_applied"):
             where += " refused, normal priority"
         runs_cpu = rt.get("runs_cpu_percent", [rt["cpu_percent"]])
         runs_p99 = rt.get("runs_jitter_p99_us", [rt["jitter_us"]["p99"]])

@@ -35,10 +35,15 @@ lockstep >= 30x real time.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import subprocess
+import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -101,8 +106,32 @@ def core_split(available: set[int] | None = None) -> tuple[set[int], set[int]] |
     return {cpus[-1]}, set(cpus[:-1])
 
 
+#: a busy loop that yields to anything else on its CPU (SCHED_IDLE): see :func:`keep_awake`
+_SPIN = "import os; os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))\nwhile True: pass"
+
+
+@contextlib.contextmanager
+def keep_awake(cpus: set[int]) -> Iterator[subprocess.Popen]:
+    """A process on ``cpus`` that spins at SCHED_IDLE priority for the duration, so the CPU
+    never goes idle: a diagnostic, not a configuration.  Anything runnable there preempts it
+    at once, but the vCPU no longer halts between the service's cycles, and the host no longer
+    empties its caches meanwhile; the service's CPU with and without it splits the figure into
+    the loop's own work and the cost of coming back to cold caches (README, Benchmarks)."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SPIN], preexec_fn=lambda: os.sched_setaffinity(0, cpus)
+    )
+    try:
+        yield proc
+    finally:
+        _stop(proc, timeout=1.0)
+
+
 def bench_realtime_hover(
-    hover_s: float = 10.0, pin: bool = True, ground: bool = False, realtime_priority: int = 0
+    hover_s: float = 10.0,
+    pin: bool = True,
+    ground: bool = False,
+    realtime_priority: int = 0,
+    awake: bool = False,
 ) -> dict:
     """CPU, RSS, period jitter and attitude age of the realtime service in hover (``pin``: on
     a core of its own, see the module docstring).  ``ground``: a Zenoh subscriber to all of
@@ -110,7 +139,8 @@ def bench_realtime_hover(
     every cycle as it is produced; without one it publishes in batches (docs/telemetry.md).
     ``telemetry_per_s``: the samples that subscriber received per second of the hover.
     ``realtime_priority``: ``scheduling.realtime_priority`` of the service; whether it was
-    granted is ``realtime_applied`` (from the service's ``scheduling`` event)."""
+    granted is ``realtime_applied`` (from the service's ``scheduling`` event).  ``awake``
+    (with ``pin``): the service's core kept from idling by :func:`keep_awake`."""
     from companion.bench_telemetry import free_tcp_port
     from companion.telemetry import open_session, session_config
 
@@ -138,7 +168,10 @@ def bench_realtime_hover(
         )
         sitl, sfh = _spawn(args, out / "s.out", sitl_cpus)
         session = None
+        spinner = contextlib.ExitStack()
         try:
+            if awake and service_cpus:
+                spinner.enter_context(keep_awake(service_cpus))
             if ground:
                 session = open_session(session_config(connect=[zenoh_endpoint]))
                 session.declare_subscriber("adaptive/**", lambda _: received.__setitem__(
@@ -153,6 +186,7 @@ def bench_realtime_hover(
         finally:
             if session is not None:
                 session.close()
+            spinner.close()
             _stop(companion)
             _stop(sitl)
             cfh.close()
@@ -174,6 +208,7 @@ def bench_realtime_hover(
         "adapting_fraction": float(np.mean([bool(r.get("adapting")) for r in records])),
         "realtime_priority": realtime_priority,
         "realtime_applied": applied,
+        "awake": bool(awake and service_cpus),
     }
 
 
@@ -255,25 +290,38 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
     }
 
 
-#: key: (pin, ground subscriber, scheduling.realtime_priority, the bench table's label)
+class HoverVariant(NamedTuple):
+    """One configuration of :func:`bench_realtime_hover` and its label in the bench table."""
+
+    pin: bool
+    ground: bool
+    realtime_priority: int
+    awake: bool
+    label: str
+
+
 REALTIME_VARIANTS = {
-    "service_realtime": (True, False, 0, "own core"),
-    "service_realtime_fifo": (True, False, 50, "own core, FIFO"),
-    "service_realtime_ground": (True, True, 0, "own core + ground"),
-    "service_realtime_unpinned": (False, False, 0, "unpinned"),
+    "service_realtime": HoverVariant(True, False, 0, False, "own core"),
+    "service_realtime_fifo": HoverVariant(True, False, 50, False, "own core, FIFO"),
+    "service_realtime_ground": HoverVariant(True, True, 0, False, "own core + ground"),
+    "service_realtime_unpinned": HoverVariant(False, False, 0, False, "unpinned"),
+    "service_realtime_awake": HoverVariant(True, False, 0, True, "own core kept awake"),
 }
 
 
 def bench_realtime_pinned_and_unpinned(hover_s: float = 10.0, runs: int = 3) -> dict:
     """:func:`bench_realtime_hover` in each of :data:`REALTIME_VARIANTS` (pinned, pinned on
-    SCHED_FIFO, pinned with a ground subscriber, unpinned), ``runs`` times each, interleaved
+    SCHED_FIFO, pinned with a ground subscriber, unpinned, pinned with its core kept awake),
+    ``runs`` times each, interleaved
     (the host's state drifts between runs on a shared VM): ``{key: ...}`` for each key, the
     run of median CPU with every run's CPU and jitter p99 beside it (``runs_cpu_percent``,
     ``runs_jitter_p99_us``)."""
     results: dict[str, list[dict]] = {key: [] for key in REALTIME_VARIANTS}
     for _ in range(runs):
-        for key, (pin, ground, priority, _) in REALTIME_VARIANTS.items():
-            results[key].append(bench_realtime_hover(hover_s, pin, ground, priority))
+        for key, v in REALTIME_VARIANTS.items():
+            results[key].append(
+                bench_realtime_hover(hover_s, v.pin, v.ground, v.realtime_priority, v.awake)
+            )
     out = {}
     for key, runs_of in results.items():
         rs = sorted(runs_of, key=lambda r: r["cpu_percent"])

@@ -65,3 +65,25 @@ def test_a_refusal_names_the_priority_and_what_would_allow_it(monkeypatch):
 def test_priority_out_of_range_is_a_config_error_naming_the_key(bad):
     with pytest.raises(ConfigError, match="scheduling.realtime_priority"):
         service_config_from_mapping({"scheduling": {"realtime_priority": bad}})
+
+
+def test_bench_keep_awake_spins_at_idle_priority_on_the_cpu_and_stops():
+    """The bench's diagnostic spinner (companion.bench_service.keep_awake): SCHED_IDLE, on the
+    CPUs it was given, burning CPU while it runs, and gone afterwards."""
+    import time
+
+    from companion.bench_service import _cpu_seconds, keep_awake
+
+    cpu = max(os.sched_getaffinity(0))
+    with keep_awake({cpu}) as proc:
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:  # the policy is set by the child's first line
+            if os.sched_getscheduler(proc.pid) == os.SCHED_IDLE:
+                break
+            time.sleep(0.01)
+        assert os.sched_getscheduler(proc.pid) == os.SCHED_IDLE
+        assert os.sched_getaffinity(proc.pid) == {cpu}
+        cpu0 = _cpu_seconds(proc.pid)
+        time.sleep(0.3)
+        assert _cpu_seconds(proc.pid) > cpu0, "the spinner used no CPU"
+    assert proc.poll() is not None
