@@ -10,7 +10,8 @@ are shared and noisy.  The figures:
 * the service over MAVLink against ``sitl serve``: sensor-to-actuator latency and real-time
   factor of the lockstep paper flight (:mod:`companion.bench_service`), 50 Hz period jitter,
   CPU and RSS of ``companion run`` in a realtime hover, on a core of its own as deployed (with
-  and without a ground station subscribed to its telemetry) and unpinned, three runs of each
+  and without a ground station subscribed to its telemetry, on SCHED_FIFO, and with the core
+  polling when idle instead of halting: root only) and unpinned, three runs of each
   interleaved (the median-CPU run shown, every run's figures beside it), and the CPU of its
   I/O alone for reference;
 * ``sitl serve`` alone in lockstep with a minimal client (:mod:`sitl.bench_server`);
@@ -307,6 +308,9 @@ def bench_rows(r: dict) -> list[str]:
         if key not in r:
             continue
         rt, where = r[key], variant.label
+        if "skipped" in rt:
+            rows.append(_row(f"companion run CPU at 50 Hz, {where}", "-", "", rt["skipped"]))
+            continue
         if variant.pin and not rt.get("service_cpus"):
             where = "unpinned: < 2 CPUs"
         if variant.realtime_priority and not rt.get("realtime_applied"):

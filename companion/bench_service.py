@@ -37,8 +37,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Iterator
@@ -106,24 +104,33 @@ def core_split(available: set[int] | None = None) -> tuple[set[int], set[int]] |
     return {cpus[-1]}, set(cpus[:-1])
 
 
-#: a busy loop that yields to anything else on its CPU (SCHED_IDLE): see :func:`keep_awake`
-_SPIN = "import os; os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))\nwhile True: pass"
+#: the per-CPU PM QoS resume-latency limit (Linux sysfs); what ``install.sh --idle-latency``
+#: sets for the service's cores while it runs
+PM_QOS_RESUME_LATENCY = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
 
 
 @contextlib.contextmanager
-def keep_awake(cpus: set[int]) -> Iterator[subprocess.Popen]:
-    """A process on ``cpus`` that spins at SCHED_IDLE priority for the duration, so the CPU
-    never goes idle: a diagnostic, not a configuration.  Anything runnable there preempts it
-    at once, but the vCPU no longer halts between the service's cycles, and the host no longer
-    empties its caches meanwhile; the service's CPU with and without it splits the figure into
-    the loop's own work and the cost of coming back to cold caches (README, Benchmarks)."""
-    proc = subprocess.Popen(
-        [sys.executable, "-c", _SPIN], preexec_fn=lambda: os.sched_setaffinity(0, cpus)
-    )
+def idle_latency(
+    cpus: set[int], limit: str = "n/a", path: str = PM_QOS_RESUME_LATENCY
+) -> Iterator[None]:
+    """``cpus``' resume-latency limit set to ``limit`` for the duration, then put back as it
+    was ("n/a": no idle state but polling; a number: µs; "0": no limit).  Raises
+    :class:`OSError` naming the file when it cannot be read or written (it needs root)."""
+    files = [Path(path.format(cpu=cpu)) for cpu in sorted(cpus)]
+    written: list[tuple[Path, str]] = []
     try:
-        yield proc
+        for f in files:
+            try:
+                old = f.read_text().strip()
+                f.write_text(limit + "\n")
+            except OSError as exc:
+                raise OSError(exc.errno, f"cannot set {f} to {limit!r}: {exc.strerror}") from None
+            written.append((f, old))
+        yield
     finally:
-        _stop(proc, timeout=1.0)
+        for f, old in written:
+            with contextlib.suppress(OSError):
+                f.write_text(old + "\n")
 
 
 def bench_realtime_hover(
@@ -131,7 +138,7 @@ def bench_realtime_hover(
     pin: bool = True,
     ground: bool = False,
     realtime_priority: int = 0,
-    awake: bool = False,
+    idle_polled: bool = False,
 ) -> dict:
     """CPU, RSS, period jitter and attitude age of the realtime service in hover (``pin``: on
     a core of its own, see the module docstring).  ``ground``: a Zenoh subscriber to all of
@@ -139,8 +146,11 @@ def bench_realtime_hover(
     every cycle as it is produced; without one it publishes in batches (docs/telemetry.md).
     ``telemetry_per_s``: the samples that subscriber received per second of the hover.
     ``realtime_priority``: ``scheduling.realtime_priority`` of the service; whether it was
-    granted is ``realtime_applied`` (from the service's ``scheduling`` event).  ``awake``
-    (with ``pin``): the service's core kept from idling by :func:`keep_awake`."""
+    granted is ``realtime_applied`` (from the service's ``scheduling`` event).  ``idle_polled``
+    (with ``pin``): the service's core limited to polling when idle (:func:`idle_latency`
+    "n/a"), so the vCPU never halts between cycles and the host does not empty its caches
+    meanwhile: the service's CPU with and without it splits the figure into the loop's own
+    work and the cost of coming back to cold caches (README, Benchmarks)."""
     from companion.bench_telemetry import free_tcp_port
     from companion.telemetry import open_session, session_config
 
@@ -168,10 +178,10 @@ def bench_realtime_hover(
         )
         sitl, sfh = _spawn(args, out / "s.out", sitl_cpus)
         session = None
-        spinner = contextlib.ExitStack()
+        idle = contextlib.ExitStack()
         try:
-            if awake and service_cpus:
-                spinner.enter_context(keep_awake(service_cpus))
+            if idle_polled and service_cpus:
+                idle.enter_context(idle_latency(service_cpus))
             if ground:
                 session = open_session(session_config(connect=[zenoh_endpoint]))
                 session.declare_subscriber("adaptive/**", lambda _: received.__setitem__(
@@ -186,7 +196,7 @@ def bench_realtime_hover(
         finally:
             if session is not None:
                 session.close()
-            spinner.close()
+            idle.close()
             _stop(companion)
             _stop(sitl)
             cfh.close()
@@ -208,7 +218,7 @@ def bench_realtime_hover(
         "adapting_fraction": float(np.mean([bool(r.get("adapting")) for r in records])),
         "realtime_priority": realtime_priority,
         "realtime_applied": applied,
-        "awake": bool(awake and service_cpus),
+        "idle_polled": bool(idle_polled and service_cpus),
     }
 
 
@@ -296,7 +306,7 @@ class HoverVariant(NamedTuple):
     pin: bool
     ground: bool
     realtime_priority: int
-    awake: bool
+    idle_polled: bool
     label: str
 
 
@@ -305,24 +315,26 @@ REALTIME_VARIANTS = {
     "service_realtime_fifo": HoverVariant(True, False, 50, False, "own core, FIFO"),
     "service_realtime_ground": HoverVariant(True, True, 0, False, "own core + ground"),
     "service_realtime_unpinned": HoverVariant(False, False, 0, False, "unpinned"),
-    "service_realtime_awake": HoverVariant(True, False, 0, True, "own core kept awake"),
+    "service_realtime_polled": HoverVariant(True, False, 0, True, "own core, polled"),
 }
 
 
 def bench_realtime_pinned_and_unpinned(hover_s: float = 10.0, runs: int = 3) -> dict:
     """:func:`bench_realtime_hover` in each of :data:`REALTIME_VARIANTS` (pinned, pinned on
-    SCHED_FIFO, pinned with a ground subscriber, unpinned, pinned with its core kept awake),
-    ``runs`` times each, interleaved
+    SCHED_FIFO, pinned with a ground subscriber, unpinned, pinned with its core polling when
+    idle), ``runs`` times each, interleaved
     (the host's state drifts between runs on a shared VM): ``{key: ...}`` for each key, the
     run of median CPU with every run's CPU and jitter p99 beside it (``runs_cpu_percent``,
     ``runs_jitter_p99_us``)."""
-    results: dict[str, list[dict]] = {key: [] for key in REALTIME_VARIANTS}
+    skipped = _unavailable_variants()
+    results: dict[str, list[dict]] = {key: [] for key in REALTIME_VARIANTS if key not in skipped}
     for _ in range(runs):
-        for key, v in REALTIME_VARIANTS.items():
+        for key in results:
+            v = REALTIME_VARIANTS[key]
             results[key].append(
-                bench_realtime_hover(hover_s, v.pin, v.ground, v.realtime_priority, v.awake)
+                bench_realtime_hover(hover_s, v.pin, v.ground, v.realtime_priority, v.idle_polled)
             )
-    out = {}
+    out: dict[str, dict] = {key: {"skipped": why} for key, why in skipped.items()}
     for key, runs_of in results.items():
         rs = sorted(runs_of, key=lambda r: r["cpu_percent"])
         out[key] = {
@@ -331,6 +343,20 @@ def bench_realtime_pinned_and_unpinned(hover_s: float = 10.0, runs: int = 3) -> 
             "runs_jitter_p99_us": [r["jitter_us"]["p99"] for r in runs_of],
         }
     return out
+
+
+def _unavailable_variants() -> dict[str, str]:
+    """{key: why} for the variants this machine cannot fly: the polled idle needs a core of
+    its own and a writable PM QoS limit (root)."""
+    split = core_split()
+    if split is None:
+        return {"service_realtime_polled": "fewer than two CPUs"}
+    try:
+        with idle_latency(split[0]):
+            pass
+    except OSError as exc:
+        return {"service_realtime_polled": str(exc)}
+    return {}
 
 
 def run_service_bench(quick: bool = False) -> dict:

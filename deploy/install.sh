@@ -2,12 +2,14 @@
 # Install adaptive-companion as a systemd service (idempotent: run it again to upgrade).
 #
 #   sudo deploy/install.sh [--enable] [--start] [--signing-key FILE] [--cpu LIST]
+#                          [--idle-latency US]
 #
 # Installs: a virtual environment with the package in /opt/NAME/venv, the unit in
 # /etc/systemd/system/NAME.service, the example configuration in /etc/NAME/ (companion.toml is
 # written only if it does not exist yet: an existing configuration is always kept), and with
 # --signing-key the key (root only, 0600) plus a drop-in that loads it as a systemd credential,
-# and a drop-in that pins the service to a core of its own (CPUAffinity=, see --cpu).
+# a drop-in that pins the service to a core of its own (CPUAffinity=, see --cpu), and with
+# --idle-latency one that keeps that core out of deep idle states while the service runs.
 #
 # Options:
 #   --root DIR        install under DIR instead of / (tests, images); never runs systemctl
@@ -19,6 +21,9 @@
 #   --signing-key F   install F as the MAVLink signing key and the LoadCredential= drop-in
 #   --cpu LIST        CPUs for the service (CPUAffinity=, e.g. 3 or 2-3); "auto" (default):
 #                     this machine's highest-numbered CPU if it has two or more; "none": unpinned
+#   --idle-latency US while the service runs, its CPUs' PM QoS resume-latency limit: a whole
+#                     number of µs (1 or more), or n/a (no idle state: the cores poll, which
+#                     costs power); default: no drop-in, the kernel's own idle states
 #   --no-systemctl    do not call systemctl (implied by --root other than /)
 #   --enable          systemctl enable the service
 #   --start           systemctl restart the service now
@@ -32,11 +37,12 @@ SOURCE=$(dirname "$HERE")
 PIP_ARGS=
 SIGNING_KEY=
 CPUS=auto
+IDLE_LATENCY=
 SYSTEMCTL=yes
 ENABLE=no
 START=no
 
-usage() { sed -n '2,24p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'; }
 die() { echo "install.sh: $*" >&2; exit 1; }
 
 while [ $# -gt 0 ]; do
@@ -48,6 +54,7 @@ while [ $# -gt 0 ]; do
         --pip-args) PIP_ARGS=${2-}; shift 2 ;;
         --signing-key) SIGNING_KEY=${2:?--signing-key needs a file}; shift 2 ;;
         --cpu) CPUS=${2:?--cpu needs a CPU list, auto or none}; shift 2 ;;
+        --idle-latency) IDLE_LATENCY=${2:?--idle-latency needs µs or n/a}; shift 2 ;;
         --no-systemctl) SYSTEMCTL=no; shift ;;
         --enable) ENABLE=yes; shift ;;
         --start) START=yes; shift ;;
@@ -67,6 +74,20 @@ if [ "$CPUS" = auto ]; then
     N=$(getconf _NPROCESSORS_ONLN 2>/dev/null || echo 1)
     if [ "$N" -ge 2 ]; then CPUS=$((N - 1)); else CPUS=none; fi
 fi
+case "$IDLE_LATENCY" in
+    ''|n/a) ;;
+    *[!0-9]*|0*) die "--idle-latency must be a whole number of µs from 1, or n/a (got '$IDLE_LATENCY')" ;;
+esac
+[ -z "$IDLE_LATENCY" ] || [ "$CPUS" != none ] ||
+    die "--idle-latency needs the service on CPUs of its own (--cpu LIST): it limits those CPUs"
+
+# "0-1,3" -> "0 1 3"
+cpu_numbers() {
+    echo "$1" | tr ',' '\n' | while IFS=- read -r first last; do
+        i=$first
+        while [ "$i" -le "${last:-$first}" ]; do printf '%s ' "$i"; i=$((i + 1)); done
+    done
+}
 ROOT=${ROOT%/}
 [ -z "$ROOT" ] || SYSTEMCTL=no  # a staging root: never touch the running system
 case "$SOURCE" in
@@ -129,6 +150,20 @@ if [ "$CPUS" != none ]; then
     say "pinned the service to CPU $CPUS (drop-in cpu-affinity.conf; --cpu none to leave it out)"
 else
     rm -f "$DROPIN/cpu-affinity.conf"
+fi
+if [ -n "$IDLE_LATENCY" ]; then
+    install -d -m 0755 "$DROPIN"
+    TEMPLATE=$HERE/adaptive-companion.service.d/idle-latency.conf
+    {
+        grep -v '@CPU@' "$TEMPLATE"
+        for c in $(cpu_numbers "$CPUS"); do
+            grep '@CPU@' "$TEMPLATE" | sed "s|@CPU@|$c|; s|@LATENCY@|$IDLE_LATENCY|"
+        done
+    } > "$DROPIN/idle-latency.conf"
+    chmod 0644 "$DROPIN/idle-latency.conf"
+    say "CPU $CPUS: idle latency limited to $IDLE_LATENCY while the service runs (idle-latency.conf)"
+else
+    rm -f "$DROPIN/idle-latency.conf"
 fi
 
 # 4. systemd

@@ -29,6 +29,7 @@ DEPLOY = ROOT / "deploy"
 UNIT = DEPLOY / "adaptive-companion.service"
 DROPIN = DEPLOY / "adaptive-companion.service.d" / "signing.conf"
 CPU_DROPIN = DEPLOY / "adaptive-companion.service.d" / "cpu-affinity.conf"
+IDLE_DROPIN = DEPLOY / "adaptive-companion.service.d" / "idle-latency.conf"
 EXAMPLE = DEPLOY / "companion.example.toml"
 NAME = "adaptive-companion"
 
@@ -157,6 +158,8 @@ def test_systemd_analyze_verify(tmp_path):
     shutil.copy(DROPIN, tmp_path / f"{NAME}.service.d" / "signing.conf")
     cpu_conf = CPU_DROPIN.read_text().replace("@CPUS@", "0")  # as install.sh --cpu 0 writes it
     (tmp_path / f"{NAME}.service.d" / "cpu-affinity.conf").write_text(cpu_conf)
+    idle_conf = IDLE_DROPIN.read_text().replace("@CPU@", "0").replace("@LATENCY@", "n/a")
+    (tmp_path / f"{NAME}.service.d" / "idle-latency.conf").write_text(idle_conf)
     r = subprocess.run(
         [tool, "verify", "--man=no", str(unit)],
         capture_output=True,
@@ -244,7 +247,7 @@ def test_install_twice_keeps_config_then_uninstall(tmp_path, fake_systemctl):
         "--signing-key",
         str(key),
     ]
-    first = _run("install.sh", *args, "--cpu", "1", env=env)
+    first = _run("install.sh", *args, "--cpu", "1", "--idle-latency", "20", env=env)
     etc = root / "etc" / NAME
     unit = root / "etc" / "systemd" / "system" / f"{NAME}.service"
     venv_py = root / "opt" / NAME / "venv" / "bin" / "python"
@@ -254,6 +257,11 @@ def test_install_twice_keeps_config_then_uninstall(tmp_path, fake_systemctl):
     cpu_conf = unit.parent / f"{NAME}.service.d" / "cpu-affinity.conf"
     assert _unit_settings(cpu_conf.read_text())["CPUAffinity"] == ["1"]
     assert "pinned the service to CPU 1" in first.stdout
+    idle_conf = unit.parent / f"{NAME}.service.d" / "idle-latency.conf"
+    pm_qos = "/sys/devices/system/cpu/cpu{}/power/pm_qos_resume_latency_us"
+    idle = _unit_settings(idle_conf.read_text())
+    assert idle["ExecStartPre"] == [f"-+/bin/sh -c 'echo 20 > {pm_qos.format(1)}'"]
+    assert idle["ExecStopPost"] == [f"-+/bin/sh -c 'echo 0 > {pm_qos.format(1)}'"]
     assert (etc / "companion.toml").read_text() == EXAMPLE.read_text()
     assert (etc / "signing.key").stat().st_mode & 0o777 == 0o600
     assert (root / "opt" / NAME / "README.md").is_file()
@@ -263,6 +271,7 @@ def test_install_twice_keeps_config_then_uninstall(tmp_path, fake_systemctl):
     (etc / "companion.toml").write_text("[link]\nurl = '/dev/ttyAMA0'\n")  # the operator's edit
     second = _run("install.sh", *args, "--cpu", "none", env=env)
     assert not cpu_conf.exists(), "--cpu none takes the pinning drop-in out"
+    assert not idle_conf.exists(), "no --idle-latency: no idle-latency drop-in"
     assert "reusing the virtual environment" in second.stdout
     assert "kept the existing configuration" in second.stdout
     assert (etc / "companion.toml").read_text() == "[link]\nurl = '/dev/ttyAMA0'\n"
@@ -274,6 +283,14 @@ def test_install_twice_keeps_config_then_uninstall(tmp_path, fake_systemctl):
         assert _unit_settings(cpu_conf.read_text())["CPUAffinity"] == [str(n - 1)]
     else:
         assert not cpu_conf.exists() and "pinned" not in third.stdout
+    _run("install.sh", *args, "--cpu", "0-1,3", "--idle-latency", "n/a", env=env)
+    idle = _unit_settings(idle_conf.read_text())
+    assert idle["ExecStartPre"] == [
+        f"-+/bin/sh -c 'echo n/a > {pm_qos.format(c)}'" for c in (0, 1, 3)
+    ]
+    assert idle["ExecStopPost"] == [
+        f"-+/bin/sh -c 'echo 0 > {pm_qos.format(c)}'" for c in (0, 1, 3)
+    ]
 
     (root / "var" / "lib" / NAME).mkdir(parents=True)
     (root / "var" / "lib" / NAME / "model.json").write_text("{}")
@@ -289,7 +306,8 @@ def test_install_twice_keeps_config_then_uninstall(tmp_path, fake_systemctl):
 def test_install_refuses_bad_options(tmp_path, fake_systemctl):
     env, calls = fake_systemctl
     bad = (["--bogus"], ["--name", "a b"], ["--source", str(tmp_path)], ["--cpu", "x"],
-           ["--cpu", "-1"], ["--cpu", ""])  # fmt: skip
+           ["--cpu", "-1"], ["--cpu", ""], ["--idle-latency", "0"], ["--idle-latency", "x"],
+           ["--idle-latency", "-5"], ["--idle-latency", "10", "--cpu", "none"])  # fmt: skip
     for args in bad:
         r = subprocess.run(
             ["sh", str(DEPLOY / "install.sh"), "--root", str(tmp_path / "r"), *args],
@@ -299,7 +317,7 @@ def test_install_refuses_bad_options(tmp_path, fake_systemctl):
             timeout=30,
         )
         assert r.returncode != 0, args
-        if args[0] == "--cpu":
-            assert "--cpu" in r.stderr, r.stderr  # the error names the option
+        if args[0] in ("--cpu", "--idle-latency"):
+            assert args[0] in r.stderr, r.stderr  # the error names the option
     assert not (tmp_path / "r").exists()
     assert not calls.exists()

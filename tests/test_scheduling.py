@@ -67,23 +67,24 @@ def test_priority_out_of_range_is_a_config_error_naming_the_key(bad):
         service_config_from_mapping({"scheduling": {"realtime_priority": bad}})
 
 
-def test_bench_keep_awake_spins_at_idle_priority_on_the_cpu_and_stops():
-    """The bench's diagnostic spinner (companion.bench_service.keep_awake): SCHED_IDLE, on the
-    CPUs it was given, burning CPU while it runs, and gone afterwards."""
-    import time
+def test_bench_idle_latency_sets_each_cpus_limit_and_puts_it_back(tmp_path):
+    """The bench's polled-idle variant (companion.bench_service.idle_latency), on a stand-in
+    for sysfs: each CPU's limit is written for the duration and restored after, an error
+    included; an unwritable file is an OSError that names it."""
+    from companion.bench_service import idle_latency
 
-    from companion.bench_service import _cpu_seconds, keep_awake
-
-    cpu = max(os.sched_getaffinity(0))
-    with keep_awake({cpu}) as proc:
-        deadline = time.monotonic() + 10.0
-        while time.monotonic() < deadline:  # the policy is set by the child's first line
-            if os.sched_getscheduler(proc.pid) == os.SCHED_IDLE:
-                break
-            time.sleep(0.01)
-        assert os.sched_getscheduler(proc.pid) == os.SCHED_IDLE
-        assert os.sched_getaffinity(proc.pid) == {cpu}
-        cpu0 = _cpu_seconds(proc.pid)
-        time.sleep(0.3)
-        assert _cpu_seconds(proc.pid) > cpu0, "the spinner used no CPU"
-    assert proc.poll() is not None
+    for cpu, old in ((1, "0"), (3, "25")):
+        (tmp_path / f"cpu{cpu}").mkdir()
+        (tmp_path / f"cpu{cpu}" / "lat").write_text(old + "\n")
+    path = str(tmp_path / "cpu{cpu}" / "lat")
+    read = lambda cpu: (tmp_path / f"cpu{cpu}" / "lat").read_text().strip()  # noqa: E731
+    with idle_latency({1, 3}, path=path):
+        assert (read(1), read(3)) == ("n/a", "n/a")
+    assert (read(1), read(3)) == ("0", "25")
+    with pytest.raises(RuntimeError), idle_latency({3}, "10", path=path):
+        assert read(3) == "10"
+        raise RuntimeError("the hover failed")
+    assert read(3) == "25"
+    with pytest.raises(OSError, match="cpu2"), idle_latency({1, 2}, path=path):
+        pass  # cpu2 has no file: nothing flies, and cpu1 is put back
+    assert read(1) == "0"
