@@ -21,6 +21,10 @@ Each function starts the two processes on free loopback ports, flies, and return
   the Pixhawk, a separate board -- on the others; ``pin=False`` lets the scheduler place both.
   ``realtime_priority`` sets ``scheduling.realtime_priority`` (:mod:`companion.scheduling`);
   the bench flies it at 50, as the deployed example configuration does, beside the default.
+  ``idle_polled`` (root only) sets the service's core's PM QoS resume-latency limit to "n/a"
+  for the hover (:func:`companion.scheduling.idle_latency`, what ``install.sh --idle-latency
+  n/a`` sets): the core polls instead of halting, which splits the service's CPU into the
+  loop's own work and the cost of coming back to cold caches.
   An unpinned service migrates between cores and starts cycles on cold caches; on the 2-core
   VM every cycle starts cold anyway (the idle vCPU halts, guest_halt_poll_ns = 0, and the host
   gives its core to other work: a 4x4 inverse that took 3 us warm took 60 us as a cycle's
@@ -39,13 +43,13 @@ import contextlib
 import os
 import tempfile
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from companion.experiment import _spawn, _stop, fly_over_mavlink, free_udp_ports, sitl_args
+from companion.scheduling import idle_latency
 from companion.state_log import read_state_log
 
 #: s after take-off at which the realtime hover switches the adaptive update on (8 s of link-up,
@@ -102,35 +106,6 @@ def core_split(available: set[int] | None = None) -> tuple[set[int], set[int]] |
     if len(cpus) < 2:
         return None
     return {cpus[-1]}, set(cpus[:-1])
-
-
-#: the per-CPU PM QoS resume-latency limit (Linux sysfs); what ``install.sh --idle-latency``
-#: sets for the service's cores while it runs
-PM_QOS_RESUME_LATENCY = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
-
-
-@contextlib.contextmanager
-def idle_latency(
-    cpus: set[int], limit: str = "n/a", path: str = PM_QOS_RESUME_LATENCY
-) -> Iterator[None]:
-    """``cpus``' resume-latency limit set to ``limit`` for the duration, then put back as it
-    was ("n/a": no idle state but polling; a number: µs; "0": no limit).  Raises
-    :class:`OSError` naming the file when it cannot be read or written (it needs root)."""
-    files = [Path(path.format(cpu=cpu)) for cpu in sorted(cpus)]
-    written: list[tuple[Path, str]] = []
-    try:
-        for f in files:
-            try:
-                old = f.read_text().strip()
-                f.write_text(limit + "\n")
-            except OSError as exc:
-                raise OSError(exc.errno, f"cannot set {f} to {limit!r}: {exc.strerror}") from None
-            written.append((f, old))
-        yield
-    finally:
-        for f, old in written:
-            with contextlib.suppress(OSError):
-                f.write_text(old + "\n")
 
 
 def bench_realtime_hover(

@@ -21,7 +21,10 @@ fly.
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
+from pathlib import Path
 
 _RT_POLICIES = tuple(getattr(os, name) for name in ("SCHED_FIFO", "SCHED_RR") if hasattr(os, name))
 
@@ -54,3 +57,47 @@ def normal_priority() -> None:
     (a thread starts with its creator's policy).  Lowering needs no privilege."""
     if is_realtime():
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+#: the per-CPU PM QoS resume-latency limit (Linux sysfs): what ``install.sh --idle-latency``
+#: sets for the service's cores while it runs (deploy/README.md, "Shallow idle on that core")
+PM_QOS_RESUME_LATENCY = "/sys/devices/system/cpu/cpu{cpu}/power/pm_qos_resume_latency_us"
+
+
+@contextlib.contextmanager
+def idle_latency(
+    cpus: set[int], limit: str = "n/a", path: str = PM_QOS_RESUME_LATENCY
+) -> Iterator[None]:
+    """``cpus``' resume-latency limit set to ``limit`` for the duration, then put back as it
+    was ("n/a": no idle state but polling; a number: µs; "0": no limit).  Raises
+    :class:`OSError` naming the file when it cannot be read or written (it needs root)."""
+    files = [Path(path.format(cpu=cpu)) for cpu in sorted(cpus)]
+    written: list[tuple[Path, str]] = []
+    try:
+        for f in files:
+            try:
+                old = f.read_text().strip()
+                f.write_text(limit + "\n")
+            except OSError as exc:
+                raise OSError(exc.errno, f"cannot set {f} to {limit!r}: {exc.strerror}") from None
+            written.append((f, old))
+        yield
+    finally:
+        for f, old in written:
+            with contextlib.suppress(OSError):
+                f.write_text(old + "\n")
+
+
+def idle_latency_limits(
+    cpus: set[int] | list[int], path: str = PM_QOS_RESUME_LATENCY
+) -> dict[str, str]:
+    """Each CPU's resume-latency limit as the kernel shows it ("0": none, "n/a": no idle state
+    but polling, else µs), keyed by the CPU's number as a string (JSON); "?" where it cannot
+    be read (no such file: not Linux, or an old kernel)."""
+    out = {}
+    for cpu in sorted(cpus):
+        try:
+            out[str(cpu)] = Path(path.format(cpu=cpu)).read_text().strip()
+        except OSError:
+            out[str(cpu)] = "?"
+    return out

@@ -67,7 +67,7 @@ from companion.log_files import (
 )
 from companion.mocap_receiver import MocapReceiver
 from companion.model_store import ModelSaver, start_estimate
-from companion.scheduling import set_fifo
+from companion.scheduling import idle_latency_limits, set_fifo
 from companion.service_config import ServiceConfig, _host_port
 from companion.signing import SignedAutopilotLink, load_key
 from companion.state_log import cycle_record
@@ -314,6 +314,9 @@ class Service:
         self.seq = SequenceState(takeoff_pending=cfg.sequence.auto_takeoff)
         self.stats = ServiceStats()
         self.cpu = CpuUsage()  # restarted when the loop starts
+        #: the CPUs the service may run on (CPUAffinity=): with their idle-latency limits, the
+        #: context of cpu_percent in the summary (deploy/README.md, "The CPU budget")
+        self._cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
         self.exit_code: int | None = None
         self.state_log = self._open_state_log()
         self._next_t: float | None = None
@@ -426,6 +429,7 @@ class Service:
         for what, p in (("tlog", self.paths.tlog), ("state log", self.paths.state_log)):
             if p is not None:
                 log.info("%s: %s", what, p)
+        log.info("CPUs %s, idle-latency limits %s", self._cpus, idle_latency_limits(self._cpus))
         if not self.clock.lockstep and not precise_timers():
             log.debug("timer slack unchanged (not Linux): waits may overshoot by ~0.1 ms")
         # Start-up objects (pymavlink's ~400 message classes, numpy, Zenoh: ~45k) out of the
@@ -607,6 +611,8 @@ class Service:
             "commands": self.stats.commands,
             "realtime_priority": self.stats.realtime_priority,
             "cpu_percent": self.cpu.since_start(),
+            "cpus": self._cpus,
+            "idle_latency": idle_latency_limits(self._cpus),
             "mode": self.core.mode.value,
             "link": asdict(self.link.counters),
             "mocap_accepted": self.mocap.counters.accepted,

@@ -67,11 +67,11 @@ def test_priority_out_of_range_is_a_config_error_naming_the_key(bad):
         service_config_from_mapping({"scheduling": {"realtime_priority": bad}})
 
 
-def test_bench_idle_latency_sets_each_cpus_limit_and_puts_it_back(tmp_path):
-    """The bench's polled-idle variant (companion.bench_service.idle_latency), on a stand-in
-    for sysfs: each CPU's limit is written for the duration and restored after, an error
-    included; an unwritable file is an OSError that names it."""
-    from companion.bench_service import idle_latency
+def test_idle_latency_sets_each_cpus_limit_and_puts_it_back(tmp_path):
+    """scheduling.idle_latency (the bench's polled variant), on a stand-in for sysfs: each
+    CPU's limit is written for the duration and restored after, an error included; an
+    unwritable file is an OSError that names it.  idle_latency_limits reads them back."""
+    from companion.scheduling import idle_latency, idle_latency_limits
 
     for cpu, old in ((1, "0"), (3, "25")):
         (tmp_path / f"cpu{cpu}").mkdir()
@@ -80,6 +80,7 @@ def test_bench_idle_latency_sets_each_cpus_limit_and_puts_it_back(tmp_path):
     read = lambda cpu: (tmp_path / f"cpu{cpu}" / "lat").read_text().strip()  # noqa: E731
     with idle_latency({1, 3}, path=path):
         assert (read(1), read(3)) == ("n/a", "n/a")
+        assert idle_latency_limits([3, 1, 2], path) == {"1": "n/a", "2": "?", "3": "n/a"}
     assert (read(1), read(3)) == ("0", "25")
     with pytest.raises(RuntimeError), idle_latency({3}, "10", path=path):
         assert read(3) == "10"

@@ -191,6 +191,9 @@ def test_sequence_offboard_arm_takeoff_and_hooks(tmp_path):
     assert all(r["c"] == [0.0] * 4 for r in log.records if r["mode"] == "idle")
     (summary,) = [json.loads(e["detail"]) for e in log.events if e["event"] == "summary"]
     assert 0.0 < summary["cpu_percent"] < 100.0 * os.cpu_count()  # the loop's CPU, over the run
+    cpus = sorted(os.sched_getaffinity(0))  # and its context: where it ran, how those CPUs idle
+    assert summary["cpus"] == cpus and list(summary["idle_latency"]) == [str(c) for c in cpus]
+    assert all(v == "?" or v == "n/a" or v.isdigit() for v in summary["idle_latency"].values())
 
 
 def test_link_loss_stops_the_stream_and_reconnect_does_not_take_off(tmp_path):
