@@ -297,10 +297,10 @@ REALTIME_VARIANTS = {
 def bench_realtime_pinned_and_unpinned(hover_s: float = 10.0, runs: int = 3) -> dict:
     """:func:`bench_realtime_hover` in each of :data:`REALTIME_VARIANTS` (pinned, pinned on
     SCHED_FIFO, pinned with a ground subscriber, unpinned, pinned with its core polling when
-    idle), ``runs`` times each, interleaved
-    (the host's state drifts between runs on a shared VM): ``{key: ...}`` for each key, the
-    run of median CPU with every run's CPU and jitter p99 beside it (``runs_cpu_percent``,
-    ``runs_jitter_p99_us``)."""
+    idle), ``runs`` times each, interleaved (the host's state drifts between runs on a shared
+    VM): ``{key: ...}`` for each key, the run of median CPU with every run's CPU and jitter
+    p99 beside it (``runs_cpu_percent``, ``runs_jitter_p99_us``); ``{key: {"skipped": why}}``
+    for a variant this machine cannot fly."""
     skipped = _unavailable_variants()
     results: dict[str, list[dict]] = {key: [] for key in REALTIME_VARIANTS if key not in skipped}
     for _ in range(runs):
