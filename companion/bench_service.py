@@ -325,12 +325,12 @@ def _unavailable_variants() -> dict[str, str]:
     its own and a writable PM QoS limit (root)."""
     split = core_split()
     if split is None:
-        return {"service_realtime_polled": "fewer than two CPUs"}
+        return {"service_realtime_polled": "not measured: fewer than two CPUs"}
     try:
         with idle_latency(split[0]):
             pass
     except OSError as exc:
-        return {"service_realtime_polled": str(exc)}
+        return {"service_realtime_polled": f"not measured (needs root): {exc.strerror}"}
     return {}
 
 
