@@ -155,13 +155,13 @@ if [ -n "$IDLE_LATENCY" ]; then
     install -d -m 0755 "$DROPIN"
     TEMPLATE=$HERE/adaptive-companion.service.d/idle-latency.conf
     {
-        grep -v '@CPU@' "$TEMPLATE"
+        grep -v '^Exec' "$TEMPLATE"
         for c in $(cpu_numbers "$CPUS"); do
-            grep '@CPU@' "$TEMPLATE" | sed "s|@CPU@|$c|; s|@LATENCY@|$IDLE_LATENCY|"
+            grep '^Exec' "$TEMPLATE" | sed "s|@CPU@|$c|; s|@LATENCY@|$IDLE_LATENCY|"
         done
     } > "$DROPIN/idle-latency.conf"
     chmod 0644 "$DROPIN/idle-latency.conf"
-    say "CPU $CPUS: idle latency limited to $IDLE_LATENCY while the service runs (idle-latency.conf)"
+    say "CPU $CPUS: resume latency limited to $IDLE_LATENCY (µs) while the service runs (idle-latency.conf)"
 else
     rm -f "$DROPIN/idle-latency.conf"
 fi

@@ -260,6 +260,9 @@ def test_install_twice_keeps_config_then_uninstall(tmp_path, fake_systemctl):
     idle_conf = unit.parent / f"{NAME}.service.d" / "idle-latency.conf"
     pm_qos = "/sys/devices/system/cpu/cpu{}/power/pm_qos_resume_latency_us"
     idle = _unit_settings(idle_conf.read_text())
+    header = [line for line in IDLE_DROPIN.read_text().splitlines() if not line.startswith("Exec")]
+    assert idle_conf.read_text().splitlines()[: len(header)] == header  # comments kept, once
+    assert "@" not in idle_conf.read_text()
     assert idle["ExecStartPre"] == [f"-+/bin/sh -c 'echo 20 > {pm_qos.format(1)}'"]
     assert idle["ExecStopPost"] == [f"-+/bin/sh -c 'echo 0 > {pm_qos.format(1)}'"]
     assert (etc / "companion.toml").read_text() == EXAMPLE.read_text()
