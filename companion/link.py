@@ -170,6 +170,7 @@ class AutopilotLink:
         self._boot_arrivals: rx_stamps.BootClockArrivals | None = None  # serial, read late
         self._serial_fd: int | None = None  # a POSIX serial port, read with os.read
         self._rx_age_ns = 0  # age of the datagram being handled (kernel stamps), else 0
+        self._heartbeat_unstamped = False  # lockstep: stamp the HEARTBEAT at the next ATTITUDE
         self._pending: dict[int, PendingCommand] = {}
         self._requested: dict[int, list[float]] = {}  # command -> its params, for the ACK
         self._conn: Any = None
@@ -391,6 +392,10 @@ class AutopilotLink:
         st.system_status = msg.system_status
         st.last_heartbeat_t = self._arrival()
         st.last_heartbeat_wall = time.monotonic() - self._rx_age_ns * 1e-9
+        # The lockstep clock moves only with ATTITUDE: a HEARTBEAT that arrives ahead of the
+        # first ATTITUDE after a gap would carry the time before the gap, and the next
+        # ATTITUDE would then declare the link lost again at once.
+        self._heartbeat_unstamped = self.clock.lockstep
         if not st.connected:
             st.connected = True
             if st.heartbeats > 1 or self.counters.heartbeat_losses:
@@ -412,6 +417,9 @@ class AutopilotLink:
             return
         t_msg = time_boot_ms * 1e-3
         self.clock.observe(t_msg)
+        if self._heartbeat_unstamped:
+            self._heartbeat_unstamped = False
+            self.status.last_heartbeat_t = max(self.status.last_heartbeat_t, self.clock.now())
         age_ns = self._rx_age_ns
         if self._boot_arrivals is not None:  # serial, read late: from the autopilot's clock
             now = self.clock.now()

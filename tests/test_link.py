@@ -362,6 +362,36 @@ def test_read_late_link_reads_each_waiting_datagram_once_and_no_more(udp_link, m
     assert link.poll() == [] and len(reads) == 3
 
 
+def test_lockstep_heartbeat_ahead_of_the_first_attitude_after_a_gap_keeps_the_link():
+    """Lockstep: the clock is the autopilot's ATTITUDE time, so a HEARTBEAT read before the
+    first ATTITUDE after a gap (the autopilot ran on while the link was silent) is stamped with
+    that ATTITUDE's time, not the time before the gap; the sim-time timeout still holds."""
+    port = free_udp_port()
+    clock = LockstepClock()
+    link = AutopilotLink(LinkConfig(url=f"udpin:127.0.0.1:{port}", heartbeat_timeout=1.2), clock)
+    link.open()
+    peer = Peer(port)
+    try:
+        peer.send(peer.heartbeat())
+        peer.send(peer.mav.attitude_encode(5000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        pump(link, 0.05)
+        assert link.status.connected
+        peer.send(peer.heartbeat())  # 2 s of autopilot time later, then its ATTITUDE
+        peer.send(peer.mav.attitude_encode(7000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        pump(link, 0.05)
+        assert link.status.connected and link.counters.heartbeat_losses == 0
+        assert link.status.last_heartbeat_t == pytest.approx(7.0)
+        peer.send(peer.mav.attitude_encode(8000, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        pump(link, 0.05)
+        assert link.status.connected
+        peer.send(peer.mav.attitude_encode(8300, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        pump(link, 0.05)  # 1.3 s of autopilot time without a HEARTBEAT
+        assert not link.status.connected and link.counters.heartbeat_losses == 1
+    finally:
+        link.close()
+        peer.close()
+
+
 def test_lockstep_link_is_read_on_arrival(tmp_path):
     port = free_udp_port()
     link = AutopilotLink(LinkConfig(url=f"udpin:127.0.0.1:{port}"), LockstepClock())
