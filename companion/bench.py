@@ -14,6 +14,8 @@ are shared and noisy.  The figures:
   polling when idle instead of halting: root only) and unpinned, three runs of each
   interleaved (the median-CPU run shown, every run's figures beside it), and the CPU of its
   I/O alone for reference;
+* how late a 50 Hz timer wake comes on each CPU, all measured at once (which CPU to give the
+  service);
 * ``sitl serve`` alone in lockstep with a minimal client (:mod:`sitl.bench_server`);
 * telemetry: publish cost on the loop and delivery latency (:mod:`companion.bench_telemetry`);
 * campaign throughput: batch vehicle-flights (:mod:`sitl.batch`).
@@ -197,6 +199,7 @@ def bench_campaign_throughput(
 def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
     """Measure everything (``quick``: fewer samples, shorter flights), print one table."""
     from companion.bench_service import (
+        bench_cpu_wakes,
         bench_io_floor,
         bench_lockstep_paper,
         bench_realtime_pinned_and_unpinned,
@@ -217,6 +220,7 @@ def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
             lambda: bench_realtime_pinned_and_unpinned(5.0 if quick else 10.0, 1 if quick else 3),
         ),
         ("service_io_floor", lambda: bench_io_floor(5.0 if quick else 10.0)),
+        ("cpu_wakes", lambda: bench_cpu_wakes(10.0 if quick else 30.0)),
         ("sitl_lockstep", lambda: asdict(lockstep_rtf(15.0 if quick else 75.0))),
         ("telemetry", lambda: bench_telemetry(quick=quick)),
         ("campaign_throughput", lambda: bench_campaign_throughput(1000, 15.0 if quick else 75.0)),
@@ -355,6 +359,15 @@ def bench_rows(r: dict) -> list[str]:
                 f"{io['cpu_percent']:.2f}%",
                 "",
                 f"(reference: wake, drain {io['datagrams_per_cycle']:.1f} datagrams, send 1)",
+            )
+        )
+    for cpu, w in r.get("cpu_wakes", {}).items():
+        rows.append(
+            _row(
+                f"50 Hz timer wake, idle CPU {cpu}, lateness (ms)",
+                f"{w['p50']:.2f}",
+                f"{w['p99']:.2f}",
+                f"(reference: max {w['max_ms']:.1f} ms, {w['over_5ms']} of {w['n']} over 5 ms)",
             )
         )
     if "sitl_lockstep" in r:

@@ -40,6 +40,7 @@ lockstep >= 30x real time.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import tempfile
 import time
@@ -273,6 +274,45 @@ def bench_io_floor(duration_s: float = 10.0, pin: bool = True) -> dict:
         "datagrams_per_cycle": received / max(cycles, 1),
         "service_cpus": sorted(split[0]) if split else None,
     }
+
+
+#: a 50 Hz sleeper on one CPU (argv: its seconds): how late each wake is, as JSON in ms
+_WAKE_PROBE = """
+import json, sys, time
+from companion.clock import precise_timers
+precise_timers()
+late, t = [], time.monotonic()
+end = t + float(sys.argv[1])
+while t < end:
+    t += 0.02
+    time.sleep(max(0.0, t - time.monotonic()))
+    late.append((time.monotonic() - t) * 1e3)
+print(json.dumps(late))
+"""
+
+
+def bench_cpu_wakes(duration_s: float = 20.0) -> dict:
+    """For each CPU, how late a 50 Hz timer wake-up comes when nothing else runs there: one
+    sleeper process pinned to each CPU, all at once, for ``duration_s`` (the service does this
+    at every cycle).  A CPU that stalls for milliseconds now and then (interrupts, kernel work,
+    or on a VM the host) is one to keep the service off: ``install.sh --cpu``.  ``{cpu: {p50,
+    p99 (ms), max_ms, over_5ms}}``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        procs = {
+            cpu: _spawn(["-c", _WAKE_PROBE, str(duration_s)], Path(tmp) / f"cpu{cpu}.out", {cpu})
+            for cpu in sorted(os.sched_getaffinity(0))
+        }
+        out = {}
+        for cpu, (proc, fh) in procs.items():
+            proc.wait(timeout=duration_s + 30.0)
+            fh.close()
+            late = json.loads((Path(tmp) / f"cpu{cpu}.out").read_text())
+            out[str(cpu)] = {
+                **_pct(late),
+                "max_ms": max(late),
+                "over_5ms": sum(x > 5.0 for x in late),
+            }
+    return out
 
 
 class HoverVariant(NamedTuple):
