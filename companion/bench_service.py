@@ -302,10 +302,15 @@ def bench_cpu_wakes(duration_s: float = 20.0) -> dict:
             cpu: _spawn(["-c", _WAKE_PROBE, str(duration_s)], Path(tmp) / f"cpu{cpu}.out", {cpu})
             for cpu in sorted(os.sched_getaffinity(0))
         }
+        try:
+            for proc, _ in procs.values():
+                proc.wait(timeout=duration_s + 30.0)
+        finally:
+            for proc, fh in procs.values():
+                _stop(proc)
+                fh.close()
         out = {}
-        for cpu, (proc, fh) in procs.items():
-            proc.wait(timeout=duration_s + 30.0)
-            fh.close()
+        for cpu in procs:
             late = json.loads((Path(tmp) / f"cpu{cpu}.out").read_text())
             out[str(cpu)] = {
                 **_pct(late),

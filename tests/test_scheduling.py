@@ -71,8 +71,7 @@ def test_idle_latency_sets_each_cpus_limit_and_puts_it_back(tmp_path):
     """scheduling.idle_latency (the bench's polled variant), on a stand-in for sysfs: each
     CPU's limit is written for the duration and restored after, an error included; an
     unwritable file is an OSError that names it.  idle_latency_limits reads them back."""
-    from companion.scheduling import idle_latency, idle_latency_limits
-
+    idle_latency, idle_latency_limits = scheduling.idle_latency, scheduling.idle_latency_limits
     for cpu, old in ((1, "0"), (3, "25")):
         (tmp_path / f"cpu{cpu}").mkdir()
         (tmp_path / f"cpu{cpu}" / "lat").write_text(old + "\n")
