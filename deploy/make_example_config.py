@@ -39,8 +39,8 @@ SECTIONS = {
     "metres from the assumed centre of mass.",
     "control": "The adaptive law (eq. 6) and the lateral PD (Sec. III-C).",
     "control.gains": "K and Lambda of eq. 6 per axis [z, phi, theta, psi]; Lambda = lam / |u_h|^2 "
-    "with u_h the nominal hover command (docs/vehicle-bring-up.md): time constant ~ K / lam s "
-    "on any vehicle; keep lam < 0.4 K^2.",
+    "with u_h the hover command of the current estimate (docs/vehicle-bring-up.md): time "
+    "constant ~ K / lam s on any vehicle and from any crude estimate; keep lam < 0.5 K^2.",
     "control.robustness": "What a real vehicle needs beyond the proof: limits, projection, "
     "conditioning guard, dead-zone, leakage, gain schedule.",
     "control.lateral": "Position PD -> attitude set-points; kp and kd must stay below the "
@@ -100,6 +100,8 @@ DESCRIPTIONS = {
     "control.shadow.min_seconds": "s airborne before an identification, >= 1",
     "control.gains.k": "K, all > 0",
     "control.gains.lam": "lam, Lambda per unit hover command, 1/s^2, all > 0",
+    "control.gains.lam_scale": "whose hover command lam is per unit of: 'estimate' (the current "
+    "A_hat's) or 'nominal' (A_hat_0's: eq. 6's constant Lambda, as the paper's experiment flies)",
     "control.robustness.c_min": "lowest motor command while flying, 0 <= c_min < c_max",
     "control.robustness.c_max": "highest motor command, <= 1",
     "control.robustness.projection": "keep every A_hat entry in a box around A_hat_0",

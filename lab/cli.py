@@ -178,18 +178,28 @@ def add_campaign(sub) -> None:
 
 
 def _scaling(args: argparse.Namespace) -> int:
+    from companion.core.adaptive import LamScale
     from lab.scaling import run_scaling
 
-    flights = run_scaling(tuple(args.ratios), tuple(args.seeds), normalised=not args.unnormalised)
+    flights = run_scaling(
+        tuple(args.ratios), tuple(args.seeds), normalised=not args.unnormalised,
+        k_errors=tuple(args.k_errors),
+        lam_scale=None if args.lam_scale is None else LamScale(args.lam_scale),
+    )  # fmt: skip
     return 1 if any(f.crashed for f in flights) else 0
 
 
 def add_scaling(sub) -> None:
     p = sub.add_parser(
         "scaling",
-        help="adaptation convergence time on vehicles of thrust-to-weight 1.5 to 10, in-process",
+        help="adaptation convergence time on vehicles of thrust-to-weight 1.5 to 10 and estimates "
+        "of their k too strong or too weak, in-process",
     )
     p.add_argument("--ratios", type=float, nargs="+", default=[1.5, 2.5, 4.0, 6.0, 10.0])
+    p.add_argument("--k-errors", type=float, nargs="+", default=[0.88], metavar="K",
+                   help="true k / the estimate's k (default 0.88)")  # fmt: skip
+    p.add_argument("--lam-scale", choices=["estimate", "nominal"],
+                   help="whose hover command lam is per unit of (default: the gains')")  # fmt: skip
     p.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     p.add_argument("--unnormalised", action="store_true",
                    help="eq. (6)'s constant Lambda (4, 20, 20, 2), for comparison")  # fmt: skip

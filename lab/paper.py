@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from companion.core.adaptive import LamScale
 from companion.core.config import PAPER_LAM, ControlConfig, FlightConfig
 from companion.ground.paper_report import FlightSeries, before_after, format_table, write_figures
 from sitl.plant.vehicle import VehicleParams, load_vehicle
@@ -31,9 +32,11 @@ class PaperFlight:
 
 def paper_config(vehicle: VehicleParams) -> FlightConfig:
     """The paper's experiment's flight core: the vehicle's crude estimate and the paper's gains
-    (:data:`~companion.core.config.PAPER_LAM`), everything else the defaults."""
+    (:data:`~companion.core.config.PAPER_LAM` per unit of the nominal hover command, i.e. eq. 6's
+    constant Lambda), everything else the defaults."""
     control = ControlConfig()
-    control = replace(control, gains=replace(control.gains, lam=PAPER_LAM))
+    gains = replace(control.gains, lam=PAPER_LAM, lam_scale=LamScale.NOMINAL)
+    control = replace(control, gains=gains)
     return FlightConfig(estimate=vehicle.estimate, control=control).validate()
 
 

@@ -88,33 +88,56 @@ class Leakage(StrEnum):
     E_MOD = "e"
 
 
+class LamScale(StrEnum):
+    """Whose hover command ``lam`` is per unit of (AdaptiveGains)."""
+
+    ESTIMATE = "estimate"
+    NOMINAL = "nominal"
+
+
 @dataclass(frozen=True)
 class AdaptiveGains:
     """K and Lambda of eq. (6), per axis [z, phi, theta, psi].
 
-    ``lam`` is Lambda per unit of the nominal hover command, in 1/s^2 as K^2: the update is
-    A_hat_dot = (lam / |u_h|^2) s u^T with u_h = A_hat_0^+ [g, 0, 0, 0] (:func:`hover_norm_sq`),
-    so that near hover the model error's projection on the command, A_tilde u, obeys
-    d(A_tilde u)/dt = -lam s whatever the vehicle: with s_dot = -K s + A_tilde u this is
-    s_dd + K s_dot + lam s = 0, a time constant of about K / lam seconds while lam < K^2 / 4,
-    the same on a vehicle with thrust-to-weight 1.5 or 10 (eq. 6's own Lambda s u^T learns
-    ~|u_h|^2 faster on a weak vehicle than on a strong one).  The right factor 1/|u_h|^2 is a
-    constant positive scaling of eq. (6): the proof holds with V's trace term scaled by it.
-    Stability bound, in the same terms: lam up to about 0.4 K^2 (the limit cycle through motor
-    lag and sampling delay appears near Lambda ~ K^2 on the paper's vehicle, whose |u_h|^2 is
-    0.39; docs/controller.md, Gains).  The defaults keep lam <= 0.35 K^2 on every axis, and
-    schedule_max x lam for the gain schedule's transients (Robustness); the paper's own Lambda
-    (4, 20, 20, 2) on its vehicle is :data:`companion.core.config.PAPER_LAM`, which the paper's
-    experiment flies.  Yaw adapts slowest: it is the weakest axis
-    per unit u, so its row of A_hat moves most per unit of noise, and every rotor's command
-    carries that noise into thrust and roll/pitch through the (unlearned) yaw column of the
-    crude model.
+    ``lam`` is Lambda per unit of the hover command, in 1/s^2 as K^2: the update is
+    A_hat_dot = (lam / |u_h|^2) s u^T with u_h = A_hat^+ [g, 0, 0, 0] the hover command of the
+    current estimate (``lam_scale = "estimate"``, the default) or of A_hat_0 (``"nominal"``)
+    (:func:`hover_norm_sq`, :func:`estimate_hover_norm_sq`), so that near hover the model
+    error's projection on the command, A_tilde u, obeys d(A_tilde u)/dt = -lam s |u|^2/|u_h|^2:
+    with s_dot = -K s + A_tilde u this is s_dd + K s_dot + lam' s = 0, lam' = lam |u|^2/|u_h|^2,
+    a time constant of about K / lam' seconds (damped while lam' < K^2 / 4).  Eq. (6)'s own
+    Lambda s u^T learns ~|u|^2 faster on a weak vehicle than on a strong one.  Scaled by the
+    nominal hover command, lam' still carries (true / nominal effectiveness)^-2 of a crude
+    A_hat_0 (a vehicle 1.5 x stronger than its estimate adapts 2.3 x slower); scaled by the
+    estimate's, |u_h| follows the hover command the vehicle really needs as A_hat learns it, so
+    lam' -> lam whatever the vehicle and however crude its estimate.  The factor is clamped to
+    [1/4, 4] x the nominal one (the projection box bounds it about as much).  With "nominal" the
+    factor is a constant positive scaling of eq. (6) and the proof holds with V's trace term
+    scaled by it; with "estimate" it changes only as fast as A_hat does, and V_dot gains
+    1/2 sum_i (d|u_h|^2/dt / lam_i) |A_tilde_i|^2, which vanishes as A_hat settles (measured in
+    the campaign, not proven).
+    Bound, in the same terms: lam below about 0.5 K^2 on z and K^2 / 3 on the attitude axes, and
+    schedule_max x lam for the gain schedule's transients (Robustness).  Hover alone does not
+    find it (no limit cycle at 1.4 K^2 on z, 0.9 K^2 on roll and pitch, gain schedule off); the
+    transients do: the payload flight's recovery is what a faster z lam spoils first
+    (docs/vehicle-bring-up.md, Adaptation speed).  The defaults (3, 20, 20, 2) are 0.48 K^2 on
+    z and 0.31 and 0.13 K^2 on the attitude axes.  The paper's own Lambda (4, 20, 20, 2) on its
+    vehicle is :data:`companion.core.config.PAPER_LAM` with ``lam_scale = "nominal"``, which the
+    paper's experiment flies.  Yaw adapts slowest: it is the weakest axis per unit u, so its
+    row of A_hat moves most per unit of noise, and every rotor's command carries that noise
+    into thrust and roll/pitch through the (unlearned) yaw column of the crude model.
     """
 
     k: tuple[float, float, float, float] = (2.5, 8.0, 8.0, 4.0)
-    lam: tuple[float, float, float, float] = (2.2, 10.0, 10.0, 1.0)
+    lam: tuple[float, float, float, float] = (3.0, 20.0, 20.0, 2.0)
+    lam_scale: LamScale = LamScale.ESTIMATE
 
     def validate(self, prefix: str = "control.gains") -> None:
+        if not isinstance(self.lam_scale, LamScale):
+            raise ConfigError(
+                f"{prefix}.lam_scale",
+                f"must be one of {[x.value for x in LamScale]}, not {self.lam_scale!r}",
+            )
         for name, values in (("k", self.k), ("lam", self.lam)):
             if len(values) != 4:
                 raise ConfigError(
@@ -245,6 +268,19 @@ def hover_norm_sq(a0: np.ndarray) -> float:
     u = np.clip(u[..., 0], 0.0, 1.0)
     norm = np.maximum((u * u).sum(axis=-1), 1e-12)
     return float(norm[0]) if a0.ndim == 2 else norm
+
+
+def estimate_hover_norm_sq(b_rows: list[tuple[float, ...]], nominal: float) -> float:
+    """|u_h|^2 of the estimate's hover command u_h = A_hat^+ [g, 0, 0, 0], from A_hat's right
+    inverse given one 4-tuple per rotor (each entry of u_h clipped to [0, 1] as
+    :func:`hover_norm_sq` does), clamped to [nominal / 4, 4 nominal] (AdaptiveGains)."""
+    total = 0.0
+    for row in b_rows:
+        x = G * row[0]
+        x = 0.0 if x < 0.0 else 1.0 if x > 1.0 else x
+        total += x * x
+    lo, hi = 0.25 * nominal, 4.0 * nominal
+    return lo if total < lo else hi if total > hi else total
 
 
 def projection_box(a0: np.ndarray, robust: Robustness) -> tuple[np.ndarray, np.ndarray]:
@@ -401,10 +437,8 @@ class AdaptiveController:
             raise ConfigError(
                 "a0", "nominal matrix is singular: the rotor layout cannot control all four axes"
             )
-        self.hover_norm_sq = hover_norm_sq(a0)
-        #: eq. (6)'s Lambda, per axis: lam per unit of the nominal hover command (AdaptiveGains)
-        self.lam = tuple(float(x) / self.hover_norm_sq for x in self.gains.lam)
-        self._lam_dt = tuple(x * self.dt for x in self.lam)
+        #: |u_h|^2 of A_hat_0's hover command (AdaptiveGains)
+        self.nominal_hover_norm_sq = hover_norm_sq(a0)
         gram0 = a0 @ a0.T  # constant: the guard reads the estimate's Gram matrix through it
         self._gram0_weights = trace_weights(gram0)
         self._gram0_inv_weights = trace_weights(np.linalg.inv(gram0))
@@ -442,6 +476,7 @@ class AdaptiveController:
             raise ConfigError("a_hat", "estimate is ill-conditioned relative to A_hat_0")
         self._a_columns = columns
         self._b_rows = inverse
+        self._scale_lam(inverse)
         self.u_filtered: list[float] | None = None  # the regressor's low-pass (seeded by u)
         self.s_filtered = [0.0, 0.0, 0.0, 0.0]  # the gain schedule's low-pass of s
 
@@ -626,8 +661,22 @@ class AdaptiveController:
             return False
         self._a_columns = candidate
         self._b_rows = inverse
+        if self.gains.lam_scale is LamScale.ESTIMATE:
+            self._scale_lam(inverse)
         self.stats.updates += 1
         return True
+
+    def _scale_lam(self, b_rows: list[tuple[float, ...]]) -> None:
+        """Set eq. (6)'s Lambda = lam / |u_h|^2 per axis for the estimate whose right inverse is
+        ``b_rows`` (``lam_scale = "estimate"``) or for A_hat_0 (AdaptiveGains)."""
+        nominal = self.nominal_hover_norm_sq
+        if self.gains.lam_scale is LamScale.ESTIMATE:
+            self.hover_norm_sq = estimate_hover_norm_sq(b_rows, nominal)
+        else:
+            self.hover_norm_sq = nominal
+        #: eq. (6)'s Lambda, per axis: lam per unit of the hover command (AdaptiveGains)
+        self.lam = tuple(float(x) / self.hover_norm_sq for x in self.gains.lam)
+        self._lam_dt = tuple(x * self.dt for x in self.lam)
 
     def lyapunov(self, s: tuple[float, ...], a_true: np.ndarray) -> float:
         """The full V = 1/2 s^T s + 1/2 trace(A_tilde^T Lambda^-1 A_tilde) (needs the true A)."""

@@ -11,6 +11,7 @@ import numpy as np
 
 from companion.core.adaptive import (
     AdaptiveGains,
+    LamScale,
     Leakage,
     Robustness,
     hover_norm_sq,
@@ -38,11 +39,10 @@ class BatchAdaptive:
         self.r = robust
         self.dt = 1.0 / rate_hz
         self.k = np.array(gains.k, dtype=float)
-        # eq. (6)'s Lambda: lam per unit of each vehicle's nominal hover command (AdaptiveGains)
-        norm = hover_norm_sq(self.a0)  # (M,)
-        self.lam_dt = (
-            np.array(gains.lam, dtype=float)[None, :, None] * self.dt / norm[:, None, None]
-        )
+        # eq. (6)'s Lambda: lam per unit of each vehicle's hover command (AdaptiveGains)
+        self.lam_scale = gains.lam_scale
+        self.nominal_norm = hover_norm_sq(self.a0)  # (M,)
+        self.lam0_dt = np.array(gains.lam, dtype=float)[None, :, None] * self.dt
         self.gram0 = self.a0 @ np.swapaxes(self.a0, 1, 2)  # (M, 4, 4)
         self.gram0_inv = np.linalg.inv(self.gram0)
         self.lo, self.hi = projection_box(self.a0, robust)
@@ -52,6 +52,7 @@ class BatchAdaptive:
         if not ok.all():
             raise ValueError("a nominal matrix is ill-conditioned")
         self.b_hat = b
+        self._scale_lam()
         self.updates = np.zeros(self.m, dtype=int)
         tau = robust.regressor_tau
         self.reg_alpha = 1.0 if tau == 0.0 else self.dt / (tau + self.dt)
@@ -135,3 +136,14 @@ class BatchAdaptive:
         self.a_hat = np.where(ok[:, None, None], cand, self.a_hat)
         self.b_hat = np.where(ok[:, None, None], b, self.b_hat)
         self.updates += ok
+        if self.lam_scale is LamScale.ESTIMATE:
+            self._scale_lam()
+
+    def _scale_lam(self) -> None:
+        """dt Lambda = dt lam / |u_h|^2 (M, 4, 1) for the current estimates or A_hat_0
+        (AdaptiveController._scale_lam, batched)."""
+        norm = self.nominal_norm
+        if self.lam_scale is LamScale.ESTIMATE:
+            uh = np.clip(G * self.b_hat[:, :, 0], 0.0, 1.0)
+            norm = np.clip((uh * uh).sum(axis=1), 0.25 * norm, 4.0 * norm)
+        self.lam_dt = self.lam0_dt / norm[:, None, None]

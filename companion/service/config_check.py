@@ -68,7 +68,8 @@ def summary(cfg: ServiceConfig) -> list[str]:
         f"vehicle estimate: {n} rotors ({LAYOUTS.get(n, 'multirotor')}), mass {est.mass} kg, "
         f"cond(row-scaled A_hat_0) = {cond:.2f}",
         f"control: {ctl.rate_hz:g} Hz, K = {list(ctl.gains.k)}, "
-        f"lam = {list(ctl.gains.lam)} (per unit hover command), "
+        f"lam = {list(ctl.gains.lam)} (per unit of the {ctl.gains.lam_scale.value} hover "
+        "command), "
         f"lateral kp = {ctl.lateral.kp}, kd = {ctl.lateral.kd}, "
         f"tilt_max = {math.degrees(ctl.lateral.tilt_max):.1f} deg",
         f"robustness: projection {'on' if ctl.robustness.projection else 'off'}, "

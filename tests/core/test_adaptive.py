@@ -10,9 +10,11 @@ from hypothesis import strategies as st
 from companion.core.adaptive import (
     AdaptiveController,
     AdaptiveGains,
+    LamScale,
     Leakage,
     Robustness,
     gram_upper,
+    hover_norm_sq,
     inverse_sym4,
     right_inverse,
     trace_weights,
@@ -58,9 +60,8 @@ def test_hexa_command_is_the_minimum_norm_right_inverse():
 def test_update_is_lambda_s_u_transposed_dt():
     # eq. 6's constant Lambda (the gain schedule off; its own tests are below)
     ctl = AdaptiveController(A0, robust=EQ6, rate_hz=50.0, adapting=True)
-    before = ctl.a_hat.copy()
+    before, lam = ctl.a_hat.copy(), np.array(ctl.lam)[:, None]  # the Lambda of this update
     out = ctl.update((-0.1, 0.01, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
-    lam = np.array(ctl.lam)[:, None]
     expected = before + 0.02 * lam * np.outer(out.s, out.u)
     assert out.adapted
     assert np.allclose(ctl.a_hat, expected)
@@ -219,14 +220,42 @@ def test_plain_float_inverse_is_none_when_singular_or_not_finite():
         gram_upper([1.0] * 6)
 
 
+def test_lambda_is_lam_per_unit_of_the_estimates_hover_command():
+    """AdaptiveGains.lam_scale: Lambda = lam / |u_h|^2 of the current estimate (clamped to
+    [1/4, 4] x the nominal |u_h|^2), or of A_hat_0 throughout."""
+    lam = np.array(AdaptiveGains().lam)
+    ctl = AdaptiveController(A0, adapting=True)
+    assert ctl.gains.lam_scale is LamScale.ESTIMATE
+    assert np.allclose(ctl.lam, lam / hover_norm_sq(A0))
+    ctl.reset(0.7 * A0)  # a weaker estimate hovers at a larger command: a smaller Lambda
+    assert hover_norm_sq(0.7 * A0) > 1.9 * hover_norm_sq(A0)
+    assert np.allclose(ctl.lam, lam / hover_norm_sq(0.7 * A0))
+    ctl.reset(0.1 * A0)  # its hover command clipped at 1 and the factor at 4 x nominal
+    assert np.allclose(ctl.lam, lam / (4.0 * hover_norm_sq(A0)))
+    ctl.reset()
+    assert np.allclose(ctl.lam, lam / hover_norm_sq(A0))
+    # an update moves Lambda with the estimate: s_z < 0 weakens the thrust row, Lambda falls
+    before = ctl.lam
+    for _ in range(50):
+        ctl.update((-0.2, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    assert np.allclose(ctl.lam, lam / hover_norm_sq(ctl.a_hat))
+    assert all(after < b for after, b in zip(ctl.lam, before, strict=True))
+    fixed = AdaptiveController(A0, gains=AdaptiveGains(lam_scale=LamScale.NOMINAL), adapting=True)
+    fixed.reset(0.7 * A0)
+    for _ in range(50):
+        fixed.update((-0.2, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    assert np.allclose(fixed.lam, lam / hover_norm_sq(A0))
+    with pytest.raises(ConfigError, match=r"^control\.gains\.lam_scale"):
+        AdaptiveGains(lam_scale="fast").validate()
+
+
 def test_saturated_command_is_limited_and_update_uses_applied():
     robust = Robustness(c_min=0.1, c_max=0.9, gain_schedule=False)
     ctl = AdaptiveController(A0, robust=robust, adapting=True)
-    before = ctl.a_hat.copy()
+    before, lam = ctl.a_hat.copy(), np.array(ctl.lam)[:, None]
     out = ctl.update((-5.0, 1.0, 0.0, 0.0), (-3.0, 5.0, 0.0, 0.0))
     assert out.saturated
     assert min(out.c) >= 0.1 - 1e-12 and max(out.c) <= 0.9 + 1e-12
-    lam = np.array(ctl.lam)[:, None]
     assert np.allclose(
         ctl.a_hat, np.clip(before + 0.02 * lam * np.outer(out.s, out.u), ctl._lo, ctl._hi)
     )
@@ -321,11 +350,11 @@ def test_regressor_is_the_low_passed_applied_command():
     first = ctl.update((-0.1, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
     assert np.array_equal(ctl.u_filtered, first.u)  # seeded by the first applied command
     before, uf0 = ctl.a_hat.copy(), np.array(ctl.u_filtered)
+    lam = np.array(ctl.lam)[:, None]
     out = ctl.update((0.05, 0.02, -0.01, 0.0), (0.1, 0.0, 0.0, 0.0))
     alpha = (1.0 / rate) / (tau + 1.0 / rate)
     uf = uf0 + alpha * (np.array(out.u) - uf0)
     assert np.allclose(ctl.u_filtered, uf)
-    lam = np.array(ctl.lam)[:, None]
     assert np.allclose(ctl.a_hat, before + lam / rate * np.outer(out.s, uf))
     assert not np.allclose(ctl.a_hat, before + lam / rate * np.outer(out.s, out.u))
     ctl.reset()
@@ -337,8 +366,8 @@ def test_regressor_is_the_low_passed_applied_command():
 def test_gain_schedule_scales_lambda_by_rho_of_the_low_passed_s():
     rate = 50.0
     robust = Robustness(gain_schedule=True, schedule_tau=0.5, schedule_min=0.1, schedule_max=1.25)
-    ctl = AdaptiveController(A0, robust=robust, rate_hz=rate, adapting=True)
-    lam = np.array(ctl.lam)[:, None] / rate
+    gains = AdaptiveGains(lam=(2.2, 10.0, 10.0, 1.0))  # slow enough to stay inside the box
+    ctl = AdaptiveController(A0, gains=gains, robust=robust, rate_hz=rate, adapting=True)
     alpha = (1.0 / rate) / (0.5 + 1.0 / rate)
     s_ref = np.array(robust.schedule_s_ref)
     s_bar = np.zeros(4)
@@ -347,7 +376,7 @@ def test_gain_schedule_scales_lambda_by_rho_of_the_low_passed_s():
         for _ in range(40):
             e = tuple(rng.normal(0.0, scale, 4))
             e_dot = tuple(rng.normal(0.0, scale, 4))
-            before = ctl.a_hat.copy()
+            before, lam = ctl.a_hat.copy(), np.array(ctl.lam)[:, None] / rate
             out = ctl.update(e, e_dot)
             s_bar += alpha * (np.array(out.s) - s_bar)
             x = (s_bar / s_ref) ** 2

@@ -66,9 +66,8 @@ def test_adaptive_law_keeps_roll_torque_at_full_throttle_only_with_desaturation(
 def test_update_uses_the_desaturated_command() -> None:
     # eq. 6's constant Lambda, so the step is Lambda s u^T dt exactly
     ctl = AdaptiveController(A0, robust=Robustness(gain_schedule=False), adapting=True)
-    before = ctl.a_hat.copy()
+    before, lam = ctl.a_hat.copy(), np.array(ctl.lam)[:, None]  # the Lambda of this update
     out = ctl.update((-3.0, 0.05, 0.0, 0.0), (-2.0, 0.0, 0.0, 0.0))
-    lam = np.array(ctl.lam)[:, None]
     expected = np.clip(before + ctl.dt * lam * np.outer(out.s, out.u), ctl._lo, ctl._hi)
     assert np.allclose(ctl.a_hat, expected)
 

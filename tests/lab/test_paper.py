@@ -21,17 +21,21 @@ def test_companion_default_estimate_is_the_paper_preset_estimate():
 
 def test_the_experiment_flies_the_papers_gains_in_process_and_over_mavlink(flight, tmp_path):
     """The paper's Lambda on its vehicle, not the (faster) defaults, on both paths."""
+    from companion.core.adaptive import LamScale
     from companion.core.config import PAPER_LAM, FlightConfig
     from companion.io.files import load_toml
     from companion.service.config import service_config_from_mapping
     from lab.experiment import service_toml
 
-    assert flight.result.core.controller.gains.lam == PAPER_LAM != FlightConfig().control.gains.lam
+    gains = flight.result.core.controller.gains
+    assert gains.lam == PAPER_LAM != FlightConfig().control.gains.lam
+    assert gains.lam_scale is LamScale.NOMINAL is not FlightConfig().control.gains.lam_scale
     ports = {"offboard_target": 14540, "mocap": 14600}
     path = tmp_path / "companion.toml"
     path.write_text(service_toml(ports, tmp_path / "logs", lockstep=True, duration=75.0, t_on=23.0))
     cfg = service_config_from_mapping(dict(load_toml(path)))
     assert cfg.control.gains.lam == PAPER_LAM
+    assert cfg.control.gains.lam_scale is LamScale.NOMINAL
 
 
 def test_before_activation_errors_are_biased_as_in_the_paper(flight):
