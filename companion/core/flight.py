@@ -439,7 +439,8 @@ class FlightCore:
         check = self._liftoff
         if check is None or check.done:
             return out
-        v = check.update(t, out.position[2], att.phi, att.theta, out.u, (att.p, att.q, att.r))
+        rates = (att.p, att.q, att.r)
+        v = check.update(t, out.position[2], att.phi, att.theta, out.u, rates, out.e[1:])
         if v is None:
             return out
         if v.ok:

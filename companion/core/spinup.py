@@ -61,7 +61,7 @@ class SpinUpConfig:
     window's end)."""
 
     enabled: bool = True
-    ground_tilt_max: float = math.radians(30.0)
+    ground_tilt_max: float = math.radians(35.0)
     tilt_max: float = math.radians(35.0)
     rate_max: float = 3.5
     lift_height: float = 0.01
@@ -264,11 +264,19 @@ class LiftOffCheck:
         return self.verdict is not None
 
     def update(
-        self, t: float, z: float, phi: float, theta: float, u, rates: tuple[float, float, float]
+        self,
+        t: float,
+        z: float,
+        phi: float,
+        theta: float,
+        u,
+        rates: tuple[float, float, float],
+        errors: tuple[float, float, float] | None = None,
     ) -> SpinUpVerdict | None:
         """One cycle at time ``t`` (s): altitude ``z`` (m, up), roll and pitch (rad), the
-        applied ``u`` and the body rates (rad/s, FLU).  Returns the verdict once judged (``ok``
-        False: stop), else None."""
+        applied ``u``, the body rates (rad/s, FLU) and the attitude errors (roll, pitch, yaw
+        minus their set-points, rad; None: set-points level).  Returns the verdict once judged
+        (``ok`` False: stop), else None."""
         if self.done:
             return None
         if self._start is None:
@@ -287,7 +295,7 @@ class LiftOffCheck:
         det = self.detector
         if self.lifted:
             det.add(u, rates)
-        excess = self._envelope(phi, theta, rates)
+        excess = self._envelope(phi, theta, rates, errors)
         if excess is not None:
             self.verdict = self._out_of_envelope(phi, theta, rates, *excess)
             return self.verdict
@@ -298,15 +306,20 @@ class LiftOffCheck:
                 return v
         return None
 
-    def _envelope(self, phi, theta, rates) -> tuple[tuple[str, ...], str] | None:
+    def _envelope(self, phi, theta, rates, errors) -> tuple[tuple[str, ...], str] | None:
         """(axes, description) when the attitude or a rate leaves the take-off's envelope (on
-        the ground: ``ground_tilt_max``)."""
+        the ground: ``ground_tilt_max``).  A rate counts only while it turns the vehicle away
+        from its set-point (rate x error > 0; with ``errors`` None, away from level and the
+        take-off heading): a fast turn the attitude law commands, e.g. to brake a vehicle that
+        slid on the ground, is not a fault; a miswired vehicle turns away from it."""
         cfg = self.config
         tilt_max = cfg.tilt_max if self.lifted else cfg.ground_tilt_max
         out = [(a, f"{a} {math.degrees(v):+.0f} deg") for a, v in (("roll", phi), ("pitch", theta))
                if abs(v) > tilt_max]  # fmt: skip
-        out += [(a, f"{a} rate {math.degrees(w):+.0f} deg/s") for a, w in zip(AXES, rates,
-                strict=True) if abs(w) > cfg.rate_max]  # fmt: skip
+        away = errors if errors is not None else (phi, theta, None)
+        for a, w, e in zip(AXES, rates, away, strict=True):
+            if abs(w) > cfg.rate_max and (e is None or w * e > 0.0):
+                out.append((a, f"{a} rate {math.degrees(w):+.0f} deg/s"))
         if not out:
             return None
         axes = tuple(dict.fromkeys(a for a, _ in out))

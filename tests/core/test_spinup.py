@@ -119,6 +119,23 @@ def test_no_lift_off_in_time_fails_and_a_fast_rate_fails():
     assert not v.ok and v.failed_axes == ("yaw",) and "yaw rate +229 deg/s" in v.reason
 
 
+def test_a_fast_rate_counts_only_while_it_turns_away_from_the_set_point():
+    """A vehicle pitched +10 deg from its set-point and braking at 4 rad/s toward it is doing
+    what the attitude law asks; the same rate away from the set-point is a fault."""
+    toward = _check()
+    toward.update(0.0, 0.0, 0.0, 0.0, [0.3] * 4, (0.0, 0.0, 0.0))
+    errors = (0.0, math.radians(10.0), 0.0)
+    assert toward.update(0.02, 0.05, 0.0, 0.1, [0.3] * 4, (0.0, -4.0, 0.0), errors) is None
+    away = _check()
+    away.update(0.0, 0.0, 0.0, 0.0, [0.3] * 4, (0.0, 0.0, 0.0))
+    v = away.update(0.02, 0.05, 0.0, 0.1, [0.3] * 4, (0.0, 4.0, 0.0), errors)
+    assert not v.ok and v.failed_axes == ("pitch",) and "pitch rate +229 deg/s" in v.reason
+    # without set-points: away from level
+    level = _check()
+    level.update(0.0, 0.0, 0.0, 0.0, [0.3] * 4, (0.0, 0.0, 0.0))
+    assert level.update(0.02, 0.05, 0.0, 0.1, [0.3] * 4, (0.0, -4.0, 0.0)) is None
+
+
 # -- on the in-process plant, in closed loop from the take-off command -------------------------
 def _fly(vehicle, config, adapt: bool = False):
     """(the lift-off event, lift-off time, crashed) of a take-off at 0.5 s."""
