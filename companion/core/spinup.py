@@ -22,11 +22,13 @@ noise as often as not (2 % of 300 random vehicles), so a passing verdict only me
 from lift-off (``lift_height`` above where the take-off began; the ground holds the rates
 before) for its window, and around it an envelope no take-off leaves, the last resort against a
 fault the fit has not judged yet: roll or pitch beyond ``ground_tilt_max`` before lift-off or
-``tilt_max`` after it, a rate beyond ``rate_max``, or no lift-off within ``liftoff_timeout`` s
-(too little thrust: a dead motor, a propeller upside down or of the wrong hand).  A tip names
-the motors on the low side.  The envelope is wide on purpose: a vehicle as mismatched as the
-campaign's random ones tips 20-25 degrees and 120 deg/s at lift-off and the adaptive law still
-flies it; the sign test is what tells a wrong layout from a crude one.
+``tilt_max`` after it, a rate beyond ``rate_max`` turning the vehicle away from its attitude
+set-point, or no lift-off within ``liftoff_timeout`` s (too little thrust: a dead motor, a
+propeller upside down or of the wrong hand).  A tip names the motors on the low side.  The
+envelope is wide on purpose: a vehicle as mismatched as the campaign's random ones tips up to
+30 degrees on the ground and 120 deg/s at lift-off, or brakes at 200 deg/s after sliding on the
+ground, and the adaptive law still flies it; the sign test is what tells a wrong layout from a
+crude one.
 
 Pure: no clocks, the caller feeds samples at the control rate.
 """
