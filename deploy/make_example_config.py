@@ -133,6 +133,13 @@ DESCRIPTIONS = {
     "control.robustness.schedule_off_while_moving": (
         "rho = 1 while the horizontal reference moves (trajectory, set-point change) and 1 s after"
     ),
+    "control.robustness.torque_bias": (
+        "disturbance estimate: A_hat u = v - d_hat, d_hat' = Gamma s; false = eq. 6"
+    ),
+    "control.robustness.bias_gain": (
+        "Gamma [z, phi, theta, psi], 1/s^2, >= 0; lam + Gamma <= 0.4 k^2 on every axis"
+    ),
+    "control.robustness.bias_max": "[z m/s^2, phi, theta, psi rad/s^2]: box of d_hat, >= 0",
     "control.lateral.kp": "1/s^2, below every attitude gain",
     "control.lateral.kd": "1/s, below every attitude gain",
     "control.lateral.tilt_max": "rad, largest commanded tilt, (0, 60 deg)",

@@ -62,6 +62,27 @@ rest:
   errors of a moving reference are not the noise the schedule is for.  Hover, take-off and
   the fault scenarios never move it horizontally, so their figures are unchanged.
   ``gain_schedule = False`` is eq. (6)'s constant Lambda.
+* torque bias (``torque_bias``) -- an adaptive disturbance estimate d_hat per axis for the model
+  beta_dd = A u - g + d, d an unknown, slowly varying acceleration (rotor drag's moment about the
+  CM, an offset CM).  The command becomes A_hat u = v - d_hat and the update is
+
+      d_hat_dot = Gamma P s                               (Gamma = ``bias_gain``, P the schedule's)
+
+  Derivation: with A_tilde = A_hat - A and d_tilde = d_hat - d, the error obeys
+  e_dd = A u - g + d - beta_dd_d = -2K e_dot - K^2 e - A_tilde u - d_tilde, so
+  s_dot = -K s - A_tilde u - d_tilde.  V = 1/2 s^T s + 1/2 trace(A_tilde^T Lambda^-1 A_tilde)
+  + 1/2 d_tilde^T Gamma^-1 d_tilde gives V_dot = -s^T K s - s^T A_tilde u - s^T d_tilde
+  + s^T A_tilde u (eq. 6) + d_tilde^T Gamma^-1 d_hat_dot, and d_hat_dot = Gamma s cancels the
+  last pair: V_dot = -s^T K s again (for constant d).  A positive d pushes beta up, so e and s
+  grow positive, d_hat grows and the command takes it off.  Each entry stays in
+  [-bias_max_i, bias_max_i] (projection to a box, the anti-windup); the update stops while the
+  command saturates (the applied command would not carry the estimate) and while adaptation is
+  off (set_adapting: d_hat is then held, as A_hat is, so the nominal law and the paper's "before"
+  phase are eq. 6's PD); :meth:`AdaptiveController.reset` zeroes it.  Time scale: near hover
+  eq. (6) moves A_tilde u at lam s, so both integrators act on the same s,
+  s_dd + K s_dot + (lam + Gamma) s = 0 per axis, and Gamma + lam must stay within the bound
+  eq. (6) keeps alone, 0.4 K^2 (AdaptiveGains; :func:`check_bias_gain`).  Off (the default)
+  is eq. (6) exactly.
 * tilt compensation of thrust (optional; off reproduces the paper).
 
 The update is integrated explicitly at the control rate: A_hat[k+1] = A_hat[k] + dt * A_hat_dot.
@@ -161,6 +182,9 @@ class Robustness:
     schedule_max: float = 1.25  # rho of a transient; keep rho_max Lambda < K^2
     schedule_s_ref: tuple[float, float, float, float] = (0.02, 0.08, 0.08, 0.05)  # m/s, rad/s
     schedule_off_while_moving: bool = True  # rho = 1 while the horizontal reference moves
+    torque_bias: bool = False  # adaptive disturbance estimate d_hat (module docstring)
+    bias_gain: tuple[float, float, float, float] = (0.0, 10.0, 10.0, 2.0)  # Gamma, 1/s^2
+    bias_max: tuple[float, float, float, float] = (1.0, 5.0, 5.0, 2.0)  # m/s^2, rad/s^2
 
     def validate(self, prefix: str = "control.robustness") -> None:
         if not (0.0 <= self.c_min < self.c_max <= 1.0):
@@ -207,6 +231,43 @@ class Robustness:
         for i, v in enumerate(self.schedule_s_ref):
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"{prefix}.schedule_s_ref[{i}]", f"must be > 0, got {v}")
+        for name in ("bias_gain", "bias_max"):
+            values = getattr(self, name)
+            if len(values) != 4:
+                raise ConfigError(
+                    f"{prefix}.{name}", f"needs 4 values [z, phi, theta, psi], got {len(values)}"
+                )
+            for i, v in enumerate(values):
+                if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                    raise ConfigError(f"{prefix}.{name}[{i}]", f"must be >= 0, got {v}")
+
+
+#: the bound on eq. (6)'s lam plus the bias gain Gamma, per axis, as a fraction of K^2
+#: (AdaptiveGains: the limit cycle through motor lag and sampling delay)
+BIAS_GAIN_BOUND = 0.4
+
+
+def check_bias_gain(
+    robust: Robustness, gains: AdaptiveGains, prefix: str = "control.robustness"
+) -> None:
+    """Refuse a torque-bias gain whose integrator with eq. (6)'s crosses the stability bound.
+
+    Near hover both the update of A_hat (at lam per unit hover command) and the bias estimate
+    (at Gamma) integrate s on each axis: s_dd + K s_dot + (lam + Gamma) s = 0 (module docstring),
+    so with ``torque_bias`` on, every axis with Gamma_i > 0 needs
+    lam_i + Gamma_i <= :data:`BIAS_GAIN_BOUND` K_i^2.  Raises ConfigError naming
+    ``{prefix}.bias_gain[i]``.
+    """
+    if not robust.torque_bias:
+        return
+    for i, (gamma, lam, k) in enumerate(zip(robust.bias_gain, gains.lam, gains.k, strict=True)):
+        limit = BIAS_GAIN_BOUND * k * k - lam
+        if gamma > 0.0 and gamma > limit + 1e-9 * k * k:  # 1e-9: rounding of 0.4 K^2 - lam
+            raise ConfigError(
+                f"{prefix}.bias_gain[{i}]",
+                f"{gamma} with lam {lam} exceeds {BIAS_GAIN_BOUND} K^2 = "
+                f"{BIAS_GAIN_BOUND * k * k:g} (K = {k}): keep bias_gain <= {max(limit, 0.0):.3g}",
+            )
 
 
 @dataclass
@@ -219,6 +280,7 @@ class AdaptiveStats:
     rejected_ill_conditioned: int = 0
     fallbacks: int = 0
     saturated_cycles: int = 0
+    bias_clipped: int = 0  # torque-bias updates that hit the box (bias_max)
 
 
 @dataclass
@@ -228,7 +290,7 @@ class ControlOutput:
     u: tuple[float, ...]  # applied (limited) normalized input u = c^2, length N
     c: tuple[float, ...]  # per-motor command sqrt(u) in [0, 1]
     s: tuple[float, float, float, float]
-    v: tuple[float, float, float, float]
+    v: tuple[float, float, float, float]  # the commanded v (less d_hat with torque_bias)
     v_prime: float  # V' = 1/2 s^T s (paper Fig. 8)
     saturated: bool
     adapted: bool
@@ -365,7 +427,8 @@ def unit_free_condition_sq(
 
 @dataclass
 class AdaptiveController:
-    """Eq. (6) with limits, projection, conditioning guard, dead-zone, leakage, gain schedule.
+    """Eq. (6) with limits, projection, conditioning guard, dead-zone, leakage, gain schedule
+    and the optional torque-bias estimate.
 
     ``a0`` is the nominal matrix A_hat_0 of eq. (4) (4 x N); ``rate_hz`` the control rate the
     update is discretized at.  Call :meth:`update` once per control period.
@@ -420,6 +483,9 @@ class AdaptiveController:
         self._reg_alpha = 1.0 if tau == 0.0 else self.dt / (tau + self.dt)
         self._sched_alpha = self.dt / (self.robust.schedule_tau + self.dt)
         self._sched_inv_ref = tuple(1.0 / float(x) for x in self.robust.schedule_s_ref)
+        self._bias_on = self.robust.torque_bias
+        self._bias_gain_dt = tuple(float(x) * self.dt for x in self.robust.bias_gain)
+        self._bias_max = tuple(float(x) for x in self.robust.bias_max)
         self.reset()
 
     # -- estimate management -------------------------------------------------------------
@@ -444,6 +510,7 @@ class AdaptiveController:
         self._b_rows = inverse
         self.u_filtered: list[float] | None = None  # the regressor's low-pass (seeded by u)
         self.s_filtered = [0.0, 0.0, 0.0, 0.0]  # the gain schedule's low-pass of s
+        self.d_hat = [0.0, 0.0, 0.0, 0.0]  # the torque-bias estimate (m/s^2, rad/s^2)
 
     @property
     def a_hat(self) -> np.ndarray:
@@ -457,8 +524,16 @@ class AdaptiveController:
         c = self._a_columns
         return [*c[0::4], *c[1::4], *c[2::4], *c[3::4]]
 
+    @property
+    def bias(self) -> tuple[float, float, float, float]:
+        """The torque-bias estimate d_hat [z, phi, theta, psi] (m/s^2, rad/s^2; zeros unless
+        ``torque_bias``)."""
+        d = self.d_hat
+        return d[0], d[1], d[2], d[3]
+
     def set_adapting(self, on: bool) -> None:
-        """Switch the update of eq. (6) on or off (the paper switches it on mid-flight)."""
+        """Switch the update of eq. (6) on or off (the paper switches it on mid-flight); the
+        torque-bias estimate follows the same switch (held, not zeroed, while off)."""
         self.adapting = bool(on)
 
     def condition(self, a_hat: np.ndarray | None = None) -> float:
@@ -544,6 +619,9 @@ class AdaptiveController:
         if self.robust.tilt_compensation:
             v0 /= max(tilt_cos, self.robust.min_tilt_cos)
         vv = [v0, f1 - c1 * d1 - q1 * e1, f2 - c2 * d2 - q2 * e2, f3 - c3 * d3 - q3 * e3]
+        if self._bias_on:  # A_hat u = v - d_hat
+            dh = self.d_hat
+            vv = [vv[0] - dh[0], vv[1] - dh[1], vv[2] - dh[2], vv[3] - dh[3]]
         # NaN and infinity propagate into the sum
         if not math.isfinite(vv[0] + vv[1] + vv[2] + vv[3] + s[0] + s[1] + s[2] + s[3]):
             raise ValueError(f"non-finite tracking error: e={e}, e_dot={e_dot}")
@@ -561,6 +639,8 @@ class AdaptiveController:
         if self.robust.gain_schedule:  # s_bar follows s whether or not adaptation is on
             p0, p1, p2, p3 = self.schedule(s)
             s_update = (p0 * s[0], p1 * s[1], p2 * s[2], p3 * s[3])
+        if self._bias_on and self.adapting and not saturated and v_prime >= self.robust.dead_zone:
+            self._adapt_bias(s_update)
         adapted = self.adapting and self._adapt(s_update, uf, v_prime)
         c = tuple([math.sqrt(x) for x in u])
         return ControlOutput(
@@ -585,6 +665,22 @@ class AdaptiveController:
             x = lo + (1.0 - lo) * x
             rho.append(hi if x >= hi else x)
         return rho[0], rho[1], rho[2], rho[3]
+
+    def _adapt_bias(self, s: tuple[float, ...]) -> None:
+        """d_hat += dt Gamma P s, each entry clipped to [-bias_max_i, bias_max_i] (``s`` already
+        scaled by the gain schedule's P, as for :meth:`_adapt`)."""
+        d = self.d_hat
+        clipped = False
+        for i in range(4):
+            x = d[i] + self._bias_gain_dt[i] * s[i]
+            hi = self._bias_max[i]
+            if x > hi:
+                x, clipped = hi, True
+            elif x < -hi:
+                x, clipped = -hi, True
+            d[i] = x
+        if clipped:
+            self.stats.bias_clipped += 1
 
     def _adapt(self, s: tuple[float, ...], u: list[float], v_prime: float) -> bool:
         """A_hat += dt (Lambda P s u^T - leakage), projected; refused if ill-conditioned.

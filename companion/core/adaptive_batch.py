@@ -26,8 +26,8 @@ class BatchAdaptive:
     With the robustness parts of :class:`~companion.core.adaptive.AdaptiveController` (command
     limits with the applied u in the update, collective desaturation, projection box, conditioning
     guard in the unit-free input space (:func:`~companion.core.adaptive.unit_free_condition_sq`),
-    dead-zone, sigma-/e-modification, low-passed regressor, scheduled gain), operation for
-    operation.
+    dead-zone, sigma-/e-modification, low-passed regressor, scheduled gain, torque-bias
+    estimate), operation for operation.
     """
 
     def __init__(
@@ -60,6 +60,9 @@ class BatchAdaptive:
         self.reference_moving: np.ndarray | None = None  # (M,) bool, set by BatchCore each cycle
         self.sched_inv_ref = 1.0 / np.array(robust.schedule_s_ref, dtype=float)
         self.s_filtered = np.zeros((self.m, 4))
+        self.bias_gain_dt = np.array(robust.bias_gain, dtype=float) * self.dt
+        self.bias_max = np.array(robust.bias_max, dtype=float)
+        self.d_hat = np.zeros((self.m, 4))  # the torque-bias estimate (Robustness.torque_bias)
 
     def _checked_inverse(self, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(right inverses A^T (A A^T)^-1, ok) -- ok False where non-finite, singular or
@@ -94,6 +97,8 @@ class BatchAdaptive:
         v[:, 0] += G
         if r.tilt_compensation:
             v[:, 0] /= np.maximum(tilt_cos, r.min_tilt_cos)
+        if r.torque_bias:  # A_hat u = v - d_hat
+            v -= self.d_hat
         u_raw = (self.b_hat @ v[:, :, None])[:, :, 0]
         u = u_raw
         if r.desaturate_collective:
@@ -116,6 +121,10 @@ class BatchAdaptive:
                 rho[self.reference_moving] = 1.0  # as AdaptiveController.schedule
             s_update = s * rho
         act = adapting & (v_prime >= r.dead_zone)
+        if r.torque_bias:  # AdaptiveController._adapt_bias, batched: frozen while saturated
+            bias = act & ~saturated
+            d = np.clip(self.d_hat + self.bias_gain_dt * s_update, -self.bias_max, self.bias_max)
+            self.d_hat = np.where(bias[:, None], d, self.d_hat)
         if act.any():
             self._adapt(act, s_update, self.u_filtered, v_prime)
         return u, v, saturated

@@ -1,6 +1,7 @@
 """The adaptive law (eq. 6) and each robustness part, on the pure controller."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -398,3 +399,88 @@ def test_gain_schedule_off_is_eq_6_and_bad_settings_are_refused():
     ):
         with pytest.raises(ConfigError, match=rf"^control\.robustness\.{key}"):
             Robustness(**kw).validate()
+
+
+# -- torque bias (Robustness.torque_bias) ---------------------------------------------------------
+BIAS = Robustness(gain_schedule=False, projection_ratio=(0.99, 1.01), torque_bias=True)
+
+
+def _hover_with_a_torque(robust: Robustness, d: tuple[float, ...], seconds: float = 30.0):
+    """The true model beta_dd = A u - g + d with A = A_hat_0, flown by the law at 50 Hz with
+    adaptation on; returns (controller, final e)."""
+    ctl = AdaptiveController(A0, robust=robust, adapting=True)
+    e, e_dot = np.zeros(4), np.zeros(4)
+    for _ in range(int(seconds * 50)):
+        out = ctl.update(tuple(e), tuple(e_dot))
+        acc = A0 @ np.array(out.u) - np.array([G, 0.0, 0.0, 0.0]) + np.array(d)
+        e_dot = e_dot + 0.02 * acc
+        e = e + 0.02 * e_dot
+    return ctl, e
+
+
+def test_torque_bias_removes_the_standing_error_of_a_constant_torque():
+    # the projection box holds A_hat within 1 % of A_hat_0, so eq. (6) cannot absorb the torque
+    d = (0.0, 3.0, -3.0, 0.5)  # rad/s^2 on roll, pitch, yaw
+    _, e_off = _hover_with_a_torque(replace(BIAS, torque_bias=False), d)
+    ctl, e_on = _hover_with_a_torque(BIAS, d)
+    k = np.array(ctl.gains.k)
+    assert np.all(np.abs(e_off[1:]) > 0.5 * np.abs(d[1:]) / k[1:] ** 2)  # ~ d / K^2 stands
+    assert np.all(np.abs(e_on[1:]) < 1e-4)
+    assert ctl.bias[0] == 0.0  # bias_gain[0] = 0 by default: the thrust row has it
+    assert np.all(np.sign(ctl.bias[1:]) == np.sign(d[1:]))  # d_hat_dot = Gamma s: d_hat -> d
+
+
+def test_torque_bias_update_is_gamma_s_dt_bounded_frozen_and_reset():
+    robust = replace(BIAS, projection_ratio=(0.25, 4.0), bias_max=(1.0, 0.05, 0.05, 0.05))
+    ctl = AdaptiveController(A0, robust=robust, adapting=True)
+    out = ctl.update((0.0, 0.01, -0.002, 0.0), (0.0, 0.0, 0.0, 0.001))
+    gamma = robust.bias_gain
+    assert ctl.bias == pytest.approx(tuple(0.02 * g * s for g, s in zip(gamma, out.s, strict=True)))
+    # the command carries it: A_hat u = v - d_hat
+    before = ctl.bias
+    out = ctl.update((0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0))
+    assert out.v[1] == pytest.approx(-before[1]) and out.v[2] == pytest.approx(-before[2])
+    for _ in range(200):  # a large persistent error: the box holds
+        assert not ctl.update((0.0, 0.02, -0.02, 0.02), (0.0, 0.0, 0.0, 0.0)).saturated
+    assert ctl.bias[1:] == pytest.approx((0.05, -0.05, 0.05))
+    assert ctl.stats.bias_clipped > 0
+    held = ctl.bias
+    ctl.set_adapting(False)  # held while adaptation is off
+    ctl.update((0.0, -0.02, 0.02, -0.02), (0.0, 0.0, 0.0, 0.0))
+    assert ctl.bias == held
+    ctl.reset()
+    assert ctl.bias == (0.0, 0.0, 0.0, 0.0)
+
+
+def test_torque_bias_is_frozen_while_the_command_saturates():
+    ctl = AdaptiveController(A0, robust=replace(BIAS, c_max=0.5), adapting=True)
+    out = ctl.update((-5.0, 0.2, 0.0, 0.0), (-3.0, 1.0, 0.0, 0.0))
+    assert out.saturated
+    assert ctl.bias == (0.0, 0.0, 0.0, 0.0)
+
+
+def test_torque_bias_off_is_eq_6_exactly():
+    on = AdaptiveController(A0, robust=replace(BIAS, bias_gain=(0.0, 0.0, 0.0, 0.0)))
+    off = AdaptiveController(A0, robust=replace(BIAS, torque_bias=False))
+    for c in (on, off):
+        c.set_adapting(True)
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        e, ed = tuple(rng.normal(0, 0.05, 4)), tuple(rng.normal(0, 0.1, 4))
+        assert on.update(e, ed).u == off.update(e, ed).u
+    assert np.array_equal(on.a_hat, off.a_hat)
+
+
+def test_bad_torque_bias_settings_are_refused_naming_the_key():
+    with pytest.raises(ConfigError, match=r"^control\.robustness\.bias_gain\[1\]"):
+        ControlConfig(robustness=Robustness(bias_gain=(0.0, -1.0, 1.0, 1.0))).validate()
+    with pytest.raises(ConfigError, match=r"^control\.robustness\.bias_max"):
+        ControlConfig(robustness=Robustness(bias_max=(1.0, 1.0, 1.0))).validate()
+    with pytest.raises(ConfigError, match=r"^control\.robustness\.bias_max\[3\]"):
+        ControlConfig(robustness=Robustness(bias_max=(1.0, 1.0, 1.0, math.inf))).validate()
+    # lam + Gamma <= 0.4 K^2 per axis: roll 10 + 16 > 0.4 * 64
+    fast = Robustness(torque_bias=True, bias_gain=(0.0, 16.0, 10.0, 2.0))
+    with pytest.raises(ConfigError, match=r"^control\.robustness\.bias_gain\[1\].*0\.4 K\^2"):
+        ControlConfig(robustness=fast).validate()
+    ControlConfig(robustness=replace(fast, torque_bias=False)).validate()  # off: not checked
+    ControlConfig(robustness=Robustness(torque_bias=True)).validate()  # the defaults pass

@@ -27,6 +27,7 @@ VARIANTS = {
         regressor_tau=0.0,
         dead_zone=1e-4,
     ),  # fmt: skip
+    "torque_bias": replace(CFG.robustness, torque_bias=True, bias_gain=(0.5, 10.0, 10.0, 2.0)),
     # the conditioning guard stays on: without it A_hat reaches condition numbers where the
     # rounding of two correct inverses differs visibly
     "bare": Robustness(
@@ -45,7 +46,7 @@ def _a0s(n_rotors: int, m: int) -> np.ndarray:
 @pytest.mark.parametrize(
     ("variant", "n_rotors"),
     [("default", 4), ("default", 6), ("no_schedule_sigma", 6), ("emod_tilt_unfiltered", 4),
-     ("bare", 6)],
+     ("bare", 6), ("torque_bias", 4), ("torque_bias", 8)],
 )  # fmt: skip
 def test_batch_law_equals_the_controller_over_random_vehicles_and_errors(
     variant: str, n_rotors: int
@@ -77,6 +78,8 @@ def test_batch_law_equals_the_controller_over_random_vehicles_and_errors(
         assert np.allclose(law.a_hat[i], ctl.a_hat, rtol=1e-9, atol=1e-9)
         assert not np.allclose(ctl.a_hat, a0[i], rtol=1e-3)  # it adapted: not a trivial match
         assert law.updates[i] == ctl.stats.updates > 0
+        assert np.allclose(law.d_hat[i], ctl.bias, rtol=1e-9, atol=1e-12)
+        assert any(ctl.bias) == robust.torque_bias  # it moved where it is on
     assert saturated > 0  # the limits were exercised
 
 
