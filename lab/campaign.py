@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.core.adaptive import check_bias_gain
 from companion.core.config import FlightConfig
 from companion.core.errors import ConfigError
 from companion.core.flight import FLYING, CycleOutput, FlightCore
@@ -288,12 +289,15 @@ def _specs(
     tracking: dict | None,
     controllers: Sequence[str] | None = None,
     lam: Sequence[float] | None = None,
+    robustness: dict | None = None,
 ) -> list[ScenarioSpec]:
     """The campaign's scenarios, with ``tracking`` (field -> value) replacing fields of the
     tracking loop's configuration in every one of them (ablations: ``sitl campaign
     --tracking observer=false``); ``controllers`` keeps only those variants ("adaptive",
     "adaptive+tracking", ..., as :func:`variant` names them); ``lam`` replaces the adaptive
-    law's ``control.gains.lam`` (4 values, z, roll, pitch, yaw) in every scenario."""
+    law's ``control.gains.lam`` (4 values, z, roll, pitch, yaw) in every scenario, and
+    ``robustness`` (field -> value) fields of its ``control.robustness`` (``sitl campaign
+    --robustness torque_bias=true``)."""
     specs = campaign_scenarios(quick, random_count)
     if lam is not None:
         gains = [replace(s.control.gains, lam=tuple(float(x) for x in lam)) for s in specs]
@@ -301,6 +305,14 @@ def _specs(
             g.validate("--lam")
         specs = [replace(s, control=replace(s.control, gains=g)) for s, g in zip(specs, gains,
                  strict=True)]  # fmt: skip
+    if robustness:
+        out = []
+        for s in specs:
+            r = replace(s.control.robustness, **robustness)
+            r.validate("--robustness")
+            check_bias_gain(r, s.control.gains, "--robustness")
+            out.append(replace(s, control=replace(s.control, robustness=r)))
+        specs = out
     if controllers:
         known = {variant({"controller": c, "outer": o}) for s in specs for c, o in s.variants}
         unknown = set(controllers) - known
@@ -323,10 +335,16 @@ def _specs(
 
 
 def _init_worker(
-    quick: bool, random_count: int | None, tracking=None, controllers=None, lam=None
+    quick: bool,
+    random_count: int | None,
+    tracking=None,
+    controllers=None,
+    lam=None,
+    robustness=None,
 ) -> None:
     _SPECS.clear()
-    _SPECS.update({s.name: s for s in _specs(quick, random_count, tracking, controllers, lam)})
+    specs = _specs(quick, random_count, tracking, controllers, lam, robustness)
+    _SPECS.update({s.name: s for s in specs})
 
 
 def _run_task(task: Task) -> list[dict]:
@@ -357,12 +375,14 @@ def run_flights(
     tracking: dict | None = None,
     controllers: Sequence[str] | None = None,
     lam: Sequence[float] | None = None,
+    robustness: dict | None = None,
 ) -> list[dict]:
     """Every flight of the campaign (or of the named scenarios), one dict each; ``tracking``
     overrides fields of the tracking loop's configuration, ``controllers`` keeps only those
-    variants, ``lam`` replaces the adaptive law's lam (:func:`_specs`)."""
+    variants, ``lam`` replaces the adaptive law's lam, ``robustness`` fields of its
+    robustness parts (:func:`_specs`)."""
     workers = workers or min(2, os.cpu_count() or 1)
-    specs = _specs(quick, random_count, tracking, controllers, lam)
+    specs = _specs(quick, random_count, tracking, controllers, lam, robustness)
     if scenarios:
         unknown = set(scenarios) - {s.name for s in specs}
         if unknown:
@@ -372,7 +392,7 @@ def run_flights(
     rows: list[dict] = []
     t0 = time.perf_counter()
     if workers <= 1:
-        _init_worker(quick, random_count, tracking, controllers, lam)
+        _init_worker(quick, random_count, tracking, controllers, lam, robustness)
         results: Iterable[list[dict]] = map(_run_task, tasks)
         for i, r in enumerate(results, 1):
             rows += r
@@ -380,7 +400,7 @@ def run_flights(
                 _progress(i, len(tasks), t0, _label(r[0]))
         return rows
     ctx = get_context("fork" if sys.platform.startswith("linux") else "spawn")
-    init = (quick, random_count, tracking, controllers, lam)
+    init = (quick, random_count, tracking, controllers, lam, robustness)
     with ctx.Pool(workers, _init_worker, init) as pool:
         for i, r in enumerate(pool.imap_unordered(_run_task, tasks), 1):
             rows += r
@@ -688,12 +708,13 @@ def run_campaign(
     tracking: dict | None = None,
     controllers: Sequence[str] | None = None,
     lam: Sequence[float] | None = None,
+    robustness: dict | None = None,
 ) -> CampaignResult:
     """Run, summarize, print the table and write the files (``tracking``, ``controllers``,
-    ``lam``: :func:`run_flights`')."""
+    ``lam``, ``robustness``: :func:`run_flights`')."""
     t0 = time.perf_counter()
     rows = run_flights(
-        quick, workers, scenarios, random_count, progress, tracking, controllers, lam
+        quick, workers, scenarios, random_count, progress, tracking, controllers, lam, robustness
     )
     wall = time.perf_counter() - t0
     summary = aggregate(rows)
@@ -701,6 +722,11 @@ def run_campaign(
     timing = {
         **({"tracking": ", ".join(f"{k}={v}" for k, v in tracking.items())} if tracking else {}),
         **({"lam": ", ".join(f"{x:g}" for x in lam)} if lam is not None else {}),
+        **(
+            {"robustness": ", ".join(f"{k}={v}" for k, v in robustness.items())}
+            if robustness
+            else {}
+        ),
         "flights": len(rows),
         "wall": f"{wall:.0f} s",
         "workers": workers or min(2, os.cpu_count() or 1),

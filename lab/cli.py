@@ -103,32 +103,55 @@ def add_paper(sub) -> None:
     p.set_defaults(func=_paper)
 
 
-def _tracking_overrides(items: Sequence[str] | None) -> dict | None:
-    """``--tracking KEY=VALUE`` pairs as TrackingConfig fields (true/false, numbers)."""
+def _field_overrides(items: Sequence[str] | None, cls, flag: str, exclude=()) -> dict | None:
+    """``KEY=VALUE`` pairs as fields of the dataclass ``cls``, each parsed as its default's kind:
+    true/false, a number, comma-separated numbers (a tuple), or a named choice."""
     if not items:
         return None
     from dataclasses import fields
+    from enum import Enum
 
-    from companion.core.lateral import TrackingConfig
-
-    names = {f.name: f.type for f in fields(TrackingConfig)}
+    default = cls()
+    names = [f.name for f in fields(cls) if f.name not in exclude]
     out: dict = {}
     for item in items:
         key, sep, value = item.partition("=")
-        if not sep or key not in names or key == "enabled":
-            allowed = ", ".join(n for n in names if n != "enabled")
-            raise ConfigError("--tracking", f"expected KEY=VALUE with KEY one of {allowed}; "
+        if not sep or key not in names:
+            raise ConfigError(flag, f"expected KEY=VALUE with KEY one of {', '.join(names)}; "
                               f"got {item!r}")  # fmt: skip
-        if names[key] in (bool, "bool"):
-            if value not in ("true", "false"):
-                raise ConfigError(f"--tracking {key}", f"must be true or false, got {value!r}")
-            out[key] = value == "true"
-        else:
-            try:
+        kind = getattr(default, key)
+        try:
+            if isinstance(kind, bool):
+                if value not in ("true", "false"):
+                    raise ValueError("must be true or false")
+                out[key] = value == "true"
+            elif isinstance(kind, Enum):
+                out[key] = type(kind)(value)
+            elif isinstance(kind, tuple):
+                out[key] = tuple(float(x) for x in value.split(","))
+            else:
                 out[key] = float(value)
-            except ValueError:
-                raise ConfigError(f"--tracking {key}", f"must be a number, got {value!r}") from None
+        except ValueError as exc:
+            what = {bool: "must be true or false", tuple: "must be comma-separated numbers"}
+            text = next((w for k, w in what.items() if isinstance(kind, k)), "must be a number")
+            if isinstance(kind, Enum):
+                text = f"must be one of {', '.join(m.value for m in type(kind))}"
+            raise ConfigError(f"{flag} {key}", f"{text}, got {value!r}") from exc
     return out
+
+
+def _tracking_overrides(items: Sequence[str] | None) -> dict | None:
+    """``--tracking KEY=VALUE`` pairs as TrackingConfig fields (true/false, numbers)."""
+    from companion.core.lateral import TrackingConfig
+
+    return _field_overrides(items, TrackingConfig, "--tracking", exclude=("enabled",))
+
+
+def _robustness_overrides(items: Sequence[str] | None) -> dict | None:
+    """``--robustness KEY=VALUE`` pairs as fields of the adaptive law's Robustness."""
+    from companion.core.adaptive import Robustness
+
+    return _field_overrides(items, Robustness, "--robustness")
 
 
 def _campaign(args: argparse.Namespace) -> int:
@@ -136,6 +159,7 @@ def _campaign(args: argparse.Namespace) -> int:
 
     res = run_campaign(
         tracking=_tracking_overrides(args.tracking),
+        robustness=_robustness_overrides(args.robustness),
         controllers=args.controllers,
         lam=args.lam,
         quick=args.quick,
@@ -173,6 +197,13 @@ def add_campaign(sub) -> None:
         metavar="KEY=VALUE",
         help="override the tracking loop's configuration in every flight that flies it "
         "(ablations: observer=false, drag_estimate=false, integral_gain=0.1, ...)",
+    )
+    p.add_argument(
+        "--robustness",
+        nargs="+",
+        metavar="KEY=VALUE",
+        help="override the adaptive law's [control.robustness] in every flight "
+        "(torque_bias=true, bias_gain=0,10,10,2, gain_schedule=false, ...)",
     )
     p.set_defaults(func=_campaign)
 

@@ -330,3 +330,21 @@ def test_a_lam_override_reaches_every_flight_and_a_bad_one_names_the_key(capsys)
     assert FlightConfig().control.gains.lam != lam  # the defaults are left alone
     assert sitl_main(["campaign", "--quick", "--lam", "4.3", "10", "-1", "1"]) == 2
     assert "--lam.lam[2]: must be a finite number > 0" in capsys.readouterr().err
+
+
+def test_robustness_overrides_reach_every_flight_and_bad_ones_name_the_key(capsys):
+    from lab.campaign import _specs
+    from sitl.cli import main as sitl_main
+
+    over = {"torque_bias": True, "bias_gain": (0.0, 12.0, 12.0, 3.0)}
+    for spec in _specs(True, None, None, robustness=over):
+        r = spec.flight_config(load_vehicle("paper")).control.robustness
+        assert r.torque_bias and r.bias_gain == (0.0, 12.0, 12.0, 3.0)
+    assert not FlightConfig().control.robustness.torque_bias  # the defaults are left alone
+    assert sitl_main(["campaign", "--quick", "--robustness", "torque_bias=yes"]) == 2
+    assert "--robustness torque_bias: must be true or false" in capsys.readouterr().err
+    assert sitl_main(["campaign", "--quick", "--robustness", "bias_gain=0,a,1,1"]) == 2
+    assert "comma-separated numbers" in capsys.readouterr().err
+    bad = ["campaign", "--quick", "--robustness", "torque_bias=true", "bias_gain=0,30,10,2"]
+    assert sitl_main(bad) == 2
+    assert "--robustness.bias_gain[1]" in capsys.readouterr().err
