@@ -103,8 +103,8 @@ def service_toml(ports: dict[str, int], log_dir: Path, *, lockstep: bool, durati
                  autopilot: Autopilot = MAVLINK) -> str:  # fmt: skip
     """The ``companion run`` configuration of the experiment, with the SITL vehicle's own crude
     estimate (for ``paper``: the paper's airframe and numbers, the paper's motor numbering), the
-    paper's gains (:data:`~companion.core.config.PAPER_LAM`) and the autopilot backend
-    ``autopilot``."""
+    paper's gains (:data:`~companion.core.config.PAPER_LAM`), the torque-bias estimate off and
+    the autopilot backend ``autopilot``."""
     e = load_vehicle(vehicle).estimate
     positions = ", ".join(f"[{x!r}, {y!r}]" for x, y in e.positions)
     spins = ", ".join(f'"{s}"' for s in e.spins)
@@ -128,6 +128,9 @@ omega_max = {e.omega_max!r}
 
 [control.gains]
 lam = [{", ".join(repr(x) for x in PAPER_LAM)}]
+
+[control.robustness]
+torque_bias = false
 
 [link]
 url = "udpin:127.0.0.1:{ports["offboard_target"]}"

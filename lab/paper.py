@@ -31,9 +31,14 @@ class PaperFlight:
 
 def paper_config(vehicle: VehicleParams) -> FlightConfig:
     """The paper's experiment's flight core: the vehicle's crude estimate and the paper's gains
-    (:data:`~companion.core.config.PAPER_LAM`), everything else the defaults."""
+    (:data:`~companion.core.config.PAPER_LAM`), the torque-bias estimate off (eq. 6's own
+    command), everything else the defaults."""
     control = ControlConfig()
-    control = replace(control, gains=replace(control.gains, lam=PAPER_LAM))
+    control = replace(
+        control,
+        gains=replace(control.gains, lam=PAPER_LAM),
+        robustness=replace(control.robustness, torque_bias=False),
+    )
     return FlightConfig(estimate=vehicle.estimate, control=control).validate()
 
 

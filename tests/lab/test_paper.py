@@ -32,6 +32,9 @@ def test_the_experiment_flies_the_papers_gains_in_process_and_over_mavlink(fligh
     path.write_text(service_toml(ports, tmp_path / "logs", lockstep=True, duration=75.0, t_on=23.0))
     cfg = service_config_from_mapping(dict(load_toml(path)))
     assert cfg.control.gains.lam == PAPER_LAM
+    # eq. (6)'s own command on both paths, whatever the default of the torque-bias estimate
+    assert not cfg.control.robustness.torque_bias
+    assert not flight.result.core.controller.robust.torque_bias
 
 
 def test_before_activation_errors_are_biased_as_in_the_paper(flight):
