@@ -70,6 +70,11 @@ CASES = {
         "estimate.spins",
         "2 entries for 4 rotors",
     ),
+    "torque-bias gain above the bound": (
+        "[control.robustness]\ntorque_bias = true\nbias_gain = [0.0, 10.0, 10.0, 6.0]\n",
+        "control.robustness.bias_gain[3]",
+        "0.4 K^2",
+    ),
     "lateral gains above attitude gains": (
         "[control.lateral]\nkp = 9.0\n",
         "control.lateral.kp",
