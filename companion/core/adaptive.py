@@ -124,7 +124,8 @@ class AdaptiveGains:
     Stability bound, in the same terms: lam up to about 0.4 K^2 (the limit cycle through motor
     lag and sampling delay appears near Lambda ~ K^2 on the paper's vehicle, whose |u_h|^2 is
     0.39; docs/controller.md, Gains).  The defaults keep lam <= 0.35 K^2 on every axis, and
-    schedule_max x lam for the gain schedule's transients (Robustness); the paper's own Lambda
+    schedule_max x lam for the gain schedule's transients (Robustness), and lam + bias_gain for
+    the torque-bias estimate (:func:`check_bias_gain`); the paper's own Lambda
     (4, 20, 20, 2) on its vehicle is :data:`companion.core.config.PAPER_LAM`, which the paper's
     experiment flies.  Yaw adapts slowest: it is the weakest axis
     per unit u, so its row of A_hat moves most per unit of noise, and every rotor's command
@@ -159,7 +160,9 @@ class Robustness:
     docs/controller.md, Conditioning guard).
 
     ``gain_schedule`` and its ``schedule_*`` settings (module docstring) are measured in the
-    SITL campaign only, not yet in flight.
+    SITL campaign only, not yet in flight; so is ``torque_bias`` with ``bias_gain`` (Gamma per
+    axis [z, phi, theta, psi], 1/s^2) and ``bias_max`` (the box of d_hat, m/s^2 and rad/s^2),
+    off by default (docs/campaign.md, "The torque-bias estimate, off and on").
     """
 
     c_min: float = 0.0
@@ -615,13 +618,13 @@ class AdaptiveController:
         d0, d1, d2, d3 = e_dot
         f0, f1, f2, f3 = beta_dd_d
         s = (d0 + k0 * e0, d1 + k1 * e1, d2 + k2 * e2, d3 + k3 * e3)
-        v0 = f0 - c0 * d0 - q0 * e0 + G
-        if self.robust.tilt_compensation:
-            v0 /= max(tilt_cos, self.robust.min_tilt_cos)
-        vv = [v0, f1 - c1 * d1 - q1 * e1, f2 - c2 * d2 - q2 * e2, f3 - c3 * d3 - q3 * e3]
-        if self._bias_on:  # A_hat u = v - d_hat
+        vv = [f0 - c0 * d0 - q0 * e0 + G, f1 - c1 * d1 - q1 * e1, f2 - c2 * d2 - q2 * e2,
+              f3 - c3 * d3 - q3 * e3]  # fmt: skip
+        if self._bias_on:  # A_hat u = v - d_hat (d_z a world-z acceleration, before the tilt)
             dh = self.d_hat
             vv = [vv[0] - dh[0], vv[1] - dh[1], vv[2] - dh[2], vv[3] - dh[3]]
+        if self.robust.tilt_compensation:
+            vv[0] /= max(tilt_cos, self.robust.min_tilt_cos)
         # NaN and infinity propagate into the sum
         if not math.isfinite(vv[0] + vv[1] + vv[2] + vv[3] + s[0] + s[1] + s[2] + s[3]):
             raise ValueError(f"non-finite tracking error: e={e}, e_dot={e_dot}")

@@ -95,10 +95,10 @@ class BatchAdaptive:
         s = e_dot + k * e
         v = acc_ff - 2.0 * k * e_dot - k * k * e
         v[:, 0] += G
+        if r.torque_bias:  # A_hat u = v - d_hat, before the tilt (AdaptiveController.update)
+            v -= self.d_hat
         if r.tilt_compensation:
             v[:, 0] /= np.maximum(tilt_cos, r.min_tilt_cos)
-        if r.torque_bias:  # A_hat u = v - d_hat
-            v -= self.d_hat
         u_raw = (self.b_hat @ v[:, :, None])[:, :, 0]
         u = u_raw
         if r.desaturate_collective:

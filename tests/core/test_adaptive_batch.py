@@ -27,7 +27,9 @@ VARIANTS = {
         regressor_tau=0.0,
         dead_zone=1e-4,
     ),  # fmt: skip
-    "torque_bias": replace(CFG.robustness, torque_bias=True, bias_gain=(0.5, 10.0, 10.0, 2.0)),
+    "torque_bias": replace(
+        CFG.robustness, torque_bias=True, bias_gain=(0.5, 10.0, 10.0, 2.0), tilt_compensation=True
+    ),
     # the conditioning guard stays on: without it A_hat reaches condition numbers where the
     # rounding of two correct inverses differs visibly
     "bare": Robustness(
@@ -79,7 +81,8 @@ def test_batch_law_equals_the_controller_over_random_vehicles_and_errors(
         assert not np.allclose(ctl.a_hat, a0[i], rtol=1e-3)  # it adapted: not a trivial match
         assert law.updates[i] == ctl.stats.updates > 0
         assert np.allclose(law.d_hat[i], ctl.bias, rtol=1e-9, atol=1e-12)
-        assert any(ctl.bias) == robust.torque_bias  # it moved where it is on
+    # the torque-bias estimate moved where it is on (frozen on a vehicle that always saturates)
+    assert any(any(ctl.bias) for ctl in single) == robust.torque_bias
     assert saturated > 0  # the limits were exercised
 
 
