@@ -73,16 +73,19 @@ rest:
   s_dot = -K s - A_tilde u - d_tilde.  V = 1/2 s^T s + 1/2 trace(A_tilde^T Lambda^-1 A_tilde)
   + 1/2 d_tilde^T Gamma^-1 d_tilde gives V_dot = -s^T K s - s^T A_tilde u - s^T d_tilde
   + s^T A_tilde u (eq. 6) + d_tilde^T Gamma^-1 d_hat_dot, and d_hat_dot = Gamma s cancels the
-  last pair: V_dot = -s^T K s again (for constant d).  A positive d pushes beta up, so e and s
-  grow positive, d_hat grows and the command takes it off.  Each entry stays in
+  last pair: V_dot = -s^T K s again (for constant d; with the gain schedule's P != I the
+  cancellation is partial, -s^T (I - P) d_tilde, as for Lambda).  A positive d pushes beta up,
+  so e and s grow positive, d_hat grows and the command takes it off.  Each entry stays in
   [-bias_max_i, bias_max_i] (projection to a box, the anti-windup); the update stops while the
   command saturates (the applied command would not carry the estimate) and while adaptation is
   off (set_adapting: d_hat is then held, as A_hat is, so the nominal law and the paper's "before"
   phase are eq. 6's PD); :meth:`AdaptiveController.reset` zeroes it.  Time scale: near hover
   eq. (6) moves A_tilde u at lam s, so both integrators act on the same s,
   s_dd + K s_dot + (lam + Gamma) s = 0 per axis, and Gamma + lam must stay within the bound
-  eq. (6) keeps alone, 0.4 K^2 (AdaptiveGains; :func:`check_bias_gain`).  Off (the default)
-  is eq. (6) exactly.
+  eq. (6) keeps alone, 0.4 K^2 (AdaptiveGains; :func:`check_bias_gain`).  Gamma is in 1/s^2
+  as it stands (d does not scale with u, so no hover-command normalisation); z gets none by
+  default: the thrust row's update already takes up a constant thrust offset and spends 2.2 of
+  z's 2.5 (docs/controller.md, Torque bias).  Off (the default) is eq. (6) exactly.
 * tilt compensation of thrust (optional; off reproduces the paper).
 
 The update is integrated explicitly at the control rate: A_hat[k+1] = A_hat[k] + dt * A_hat_dot.
