@@ -33,10 +33,14 @@ class PaperFlight:
 def paper_config(vehicle: VehicleParams) -> FlightConfig:
     """The paper's experiment's flight core: the vehicle's crude estimate and the paper's gains
     (:data:`~companion.core.config.PAPER_LAM` per unit of the nominal hover command, i.e. eq. 6's
-    constant Lambda), everything else the defaults."""
+    constant Lambda), the torque-bias estimate off (eq. 6's own command), everything else the
+    defaults."""
     control = ControlConfig()
-    gains = replace(control.gains, lam=PAPER_LAM, lam_scale=LamScale.NOMINAL)
-    control = replace(control, gains=gains)
+    control = replace(
+        control,
+        gains=replace(control.gains, lam=PAPER_LAM, lam_scale=LamScale.NOMINAL),
+        robustness=replace(control.robustness, torque_bias=False),
+    )
     return FlightConfig(estimate=vehicle.estimate, control=control).validate()
 
 
