@@ -114,8 +114,10 @@ class AdaptiveGains:
     [1/4, 4] x the nominal one (the projection box bounds it about as much).  With "nominal" the
     factor is a constant positive scaling of eq. (6) and the proof holds with V's trace term
     scaled by it; with "estimate" it changes only as fast as A_hat does, and V_dot gains
-    1/2 sum_i (d|u_h|^2/dt / lam_i) |A_tilde_i|^2, which vanishes as A_hat settles (measured in
-    the campaign, not proven).
+    1/2 sum_i (d|u_h|^2/dt / lam_i) |A_tilde_i|^2, which vanishes as A_hat settles: that V is
+    then not monotone (in the noiseless flight of tests/sitl/test_closed_loop.py it rises 28 %
+    while |A_tilde u| falls 180-fold), and no proof is given for this form; it is measured in the
+    campaign.
     Bound, in the same terms: lam below about 0.5 K^2 on z and K^2 / 3 on the attitude axes, and
     schedule_max x lam for the gain schedule's transients (Robustness).  Hover alone does not
     find it (no limit cycle at 1.4 K^2 on z, 0.9 K^2 on roll and pitch, gain schedule off); the

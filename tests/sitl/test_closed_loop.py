@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.core.adaptive import AdaptiveController, Robustness
+from companion.core.adaptive import AdaptiveController, AdaptiveGains, LamScale, Robustness
 from companion.core.config import FlightConfig
 from companion.core.frames import wrap_pi
 from sitl.plant.dynamics import Multirotor
@@ -76,7 +76,9 @@ def test_lyapunov_function_does_not_increase_without_noise_or_saturation():
     plant.hover(z=0.8)
     ctl = AdaptiveController(
         vehicle.nominal_matrix(),
-        # the proof's constant Lambda: the gain schedule (Lambda P(t)) cancels only where rho = 1
+        # the proof's constant Lambda: the gain schedule (Lambda P(t)) cancels only where rho = 1,
+        # and lam per unit of the estimate's hover command moves Lambda with A_hat
+        gains=AdaptiveGains(lam_scale=LamScale.NOMINAL),
         robust=Robustness(projection=False, gain_schedule=False),
         rate_hz=CONTROL_HZ,
         adapting=True,
