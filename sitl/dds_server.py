@@ -11,12 +11,16 @@ VISION_POSITION_ESTIMATE to the companion's mocap port) and the clock:
   1 / ``status_rate`` s and at once on a change of arming, nav_state or failsafe;
 * ``lockstep`` -- each ``actuator_motors`` sample advances the simulation by one control period
   on the grid of whole periods (:func:`sitl.server.next_step_end`), then the mocap datagrams
-  and one angular velocity, attitude and actuator outputs stamped at the new time are sent
-  (``vehicle_status`` when due or changed); the simulation runs faster than real time, as fast
-  as the peer answers.  After ``lockstep_timeout`` s of wall time without motors it free-runs
-  on the wall clock (discovery, failsafes); while it waits, ``vehicle_status`` (of the
-  unchanged time) still goes out ``status_rate`` times per wall second, so a peer that joins
-  then finds the vehicle.
+  and the state topics stamped at the new time are sent (:meth:`DdsFace.state
+  <sitl.px4.dds_face.DdsFace.state>`: the attitude right after the rates; ``vehicle_status``
+  when due or changed); the simulation runs faster than real time, as fast as the peer
+  answers; between steps the loop sleeps on the readers' WaitSet (``--lockstep-spin``, the
+  MAVLink face's busy-poll for the reply, is not used here: Cyclone's receive thread, not
+  the loop, takes the sample off the socket, and on a loaded 2-core host a spinning loop held
+  it off the core; docs/px4-dds.md).  After ``lockstep_timeout`` s of wall time without motors
+  it free-runs on the wall clock (discovery, failsafes); while it waits, ``vehicle_status`` (of
+  the unchanged time) still goes out ``status_rate`` times per wall second, so a peer that
+  joins then finds the vehicle.
 
 SIGINT / SIGTERM end :meth:`DdsServer.run` cleanly (exit status 0).
 """

@@ -168,7 +168,8 @@ class Autopilot(Protocol):
     """What the service uses of an autopilot backend.
 
     :meth:`poll` never blocks.  With :attr:`reads_late` the service reads once per cycle (each
-    sample keeps its arrival time), else whenever :meth:`fileno` is readable.
+    sample keeps its arrival time), else whenever :meth:`fileno` is readable, or, where that is
+    None (input without a file descriptor, or no link open), after :meth:`wait`.
     :meth:`housekeeping` runs between cycles (liveness, retries, keep-alives).
     """
 
@@ -187,6 +188,8 @@ class Autopilot(Protocol):
     def close(self) -> None: ...
 
     def fileno(self) -> int | None: ...
+
+    def wait(self, timeout: float) -> bool: ...
 
     def poll(self) -> list[AttitudeSample]: ...
 

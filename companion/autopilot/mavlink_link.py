@@ -60,6 +60,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import select
 import sys
 import time
 from collections.abc import Callable
@@ -225,6 +226,14 @@ class AutopilotLink(LinkReceiver, LinkSender):
         if fd is None and hasattr(self._conn, "port"):
             fd = self._conn.port.fileno()
         return fd
+
+    def wait(self, timeout: float) -> bool:
+        """Block until the port is readable or ``timeout`` s pass (no port open: sleep)."""
+        fd = self.fileno()
+        if fd is None:
+            time.sleep(max(0.0, timeout))
+            return False
+        return bool(select.select([fd], [], [], max(0.0, timeout))[0])
 
     def close(self) -> None:
         if self._conn is not None:

@@ -419,13 +419,22 @@ class Service:
         link_fd = None if self.link.reads_late else self.link.fileno()
         if not self.clock.lockstep and not self.mocap.kernel_stamps:
             fds.append(self.mocap)
+        # input without a descriptor (DDS): the others looked at, then the link's own wait
+        waits_on_link = link_fd is None and not self.link.reads_late
         try:
             if link_fd is not None:
                 fds.append(link_fd)
-            ready, _, _ = select.select(fds, [], [], timeout)
+            if not waits_on_link:
+                ready = select.select(fds, [], [], timeout)[0]
+            else:
+                ready = select.select(fds, [], [], 0)[0] if fds else []
         except (OSError, ValueError):
             ready = []
-        if link_fd is not None and link_fd in ready:
+        if waits_on_link:
+            if not ready:
+                self.link.wait(timeout)
+            self._read_link()
+        elif link_fd is not None and link_fd in ready:
             self._read_link()
         if self.mocap in ready:
             self._drain_mocap()

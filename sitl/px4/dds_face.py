@@ -190,8 +190,11 @@ class DdsFace:
     # published
 
     def state(self) -> list[Sample]:
-        """The fast topics at the current time: angular velocity and odometry (first, so a
-        reader pairs their rates with the attitude that follows), attitude, actuator outputs."""
+        """The fast topics at the current time, in the order a reader wants them: the body rates
+        first, so that a reader pairs them with the attitude that follows; then the attitude,
+        the sample a lockstep peer waits for; then what no step waits for (odometry, actuator
+        outputs).  Without ``angular_velocity`` the odometry carries the rates and goes first.
+        """
         a = self.core.attitude
         now, sample_us = self._us(), self._us(a.t)
         q = ctrl_quat_to_ned(quat_from_euler(a.phi, a.theta, a.psi))
@@ -209,36 +212,33 @@ class DdsFace:
             velocity=list(ctrl_to_ned(plant.velocity)),
             angular_velocity=list(rates),
         )
-        out: list[Sample] = []
-        if self.angular_velocity:
-            av = self.new(
-                "vehicle_angular_velocity",
-                timestamp=now,
-                timestamp_sample=sample_us,
-                xyz=list(rates),
-            )
-            out.append(("vehicle_angular_velocity", av))
-        return out + [
+        attitude = self.new(
+            "vehicle_attitude",
+            timestamp=now,
+            timestamp_sample=sample_us,
+            q=list(q),
+            delta_q_reset=[0.0] * 4,
+        )
+        outputs = self.new(
+            "actuator_outputs",
+            timestamp=now,
+            noutputs=len(us),
+            output=us + [0.0] * (self._n_outputs - len(us)),
+        )
+        if not self.angular_velocity:
+            return [
+                ("vehicle_odometry", odometry),
+                ("vehicle_attitude", attitude),
+                ("actuator_outputs", outputs),
+            ]
+        av = self.new(
+            "vehicle_angular_velocity", timestamp=now, timestamp_sample=sample_us, xyz=list(rates)
+        )
+        return [
+            ("vehicle_angular_velocity", av),
+            ("vehicle_attitude", attitude),
             ("vehicle_odometry", odometry),
-            (
-                "vehicle_attitude",
-                self.new(
-                    "vehicle_attitude",
-                    timestamp=now,
-                    timestamp_sample=sample_us,
-                    q=list(q),
-                    delta_q_reset=[0.0] * 4,
-                ),
-            ),
-            (
-                "actuator_outputs",
-                self.new(
-                    "actuator_outputs",
-                    timestamp=now,
-                    noutputs=len(us),
-                    output=us + [0.0] * (self._n_outputs - len(us)),
-                ),
-            ),
+            ("actuator_outputs", outputs),
         ]
 
     def status(self) -> Sample:

@@ -177,12 +177,13 @@ class DdsAutopilot:
         self._position_variance = cfg.mocap_position_std**2 if cfg.mocap_position_std else _NAN
         self._watch_outputs = False  # shadow mode: keep actuator_outputs
         self._outputs: list[MotorOutputs] = []
+        self._motor_slots: int | None = None  # len(ActuatorMotors.control) of the release
 
     # -- connection ----------------------------------------------------------------------------
     @property
     def reads_late(self) -> bool:
         """Realtime: read once per cycle, each sample keeping its arrival time. Lockstep: no,
-        the service waits on :meth:`fileno` and reads at once, since PX4's next attitude is
+        the service blocks in :meth:`wait` and reads at once, since PX4's next attitude is
         what advances the clock to the next cycle."""
         return not self.clock.lockstep
 
@@ -201,7 +202,6 @@ class DdsAutopilot:
                 inputs=INPUTS + ((topics.ACTUATOR_OUTPUTS,) if self._watch_outputs else ()),
                 outputs=OUTPUTS
                 + ((topics.VEHICLE_VISUAL_ODOMETRY,) if self.cfg.forward_mocap else ()),
-                wake_fd=self.clock.lockstep,
                 wake_on=WAKE_ON,
             )
             log.info("DDS open: %s", self.endpoint)
@@ -212,13 +212,19 @@ class DdsAutopilot:
             self.transport.close()
             self.transport = None
 
-    def fileno(self) -> int | None:
-        """Lockstep: a descriptor readable once a sample of :data:`WAKE_ON` has arrived (the
-        transport's wake pipe; the body rates that come just before an attitude are read with
-        it); realtime: None (read late, once per cycle)."""
-        if self.transport is None or not self.clock.lockstep:
-            return None
-        return self.transport.fileno()
+    def fileno(self) -> None:
+        """None: DDS input has no file descriptor (lockstep: :meth:`wait`; realtime: read late,
+        once per cycle)."""
+        return None
+
+    def wait(self, timeout: float) -> bool:
+        """Block until a sample of :data:`WAKE_ON` has arrived (the body rates that come just
+        before an attitude are read with it) or ``timeout`` s pass; True if one has.  A
+        Cyclone WaitSet: no Python runs on Cyclone's receive thread (docs/px4-dds.md)."""
+        if self.transport is None:
+            time.sleep(max(0.0, timeout))
+            return False
+        return self.transport.wait(timeout)
 
     # -- receive -------------------------------------------------------------------------------
     def poll(self) -> list[AttitudeSample]:
@@ -411,10 +417,12 @@ class DdsAutopilot:
         return True
 
     def send_motors(self, cmd: MotorCommand) -> None:
-        """ActuatorMotors of ``cmd``, and the OffboardControlMode keep-alive when it is due."""
+        """ActuatorMotors of ``cmd``, then the OffboardControlMode keep-alive when it is due (the
+        motors first: in lockstep their arrival is what steps PX4)."""
         tr = self.transport
         if tr is None:
             return
+        self._write("actuator_motors", tr.new("actuator_motors", control=self._controls(cmd)))
         wall = self._keepalive_clock()
         if wall >= self._next_keepalive_wall:
             mode = tr.new("offboard_control_mode", direct_actuator=True)
@@ -422,9 +430,11 @@ class DdsAutopilot:
                 self.counters.keepalives += 1
             due = self._next_keepalive_wall + KEEPALIVE_PERIOD  # on the grid, unless late
             self._next_keepalive_wall = due if due > wall else wall + KEEPALIVE_PERIOD
-        size = len(tr.types["actuator_motors"]().control)
-        control = motor_controls(cmd, size)
-        self._write("actuator_motors", tr.new("actuator_motors", control=control))
+
+    def _controls(self, cmd: MotorCommand) -> list[float]:
+        if self._motor_slots is None:
+            self._motor_slots = len(self.transport.types["actuator_motors"]().control)
+        return motor_controls(cmd, self._motor_slots)
 
     def _keepalive_clock(self) -> float:
         """The keep-alive's time: PX4's (the service clock) in lockstep, where the simulation

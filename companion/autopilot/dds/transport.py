@@ -2,15 +2,20 @@
 
 No control logic lives here. The loop calls :meth:`DdsTransport.poll` once per pass and gets
 every sample that arrived since the previous pass, per topic, in arrival order, each with its
-times; it writes with :meth:`DdsTransport.write`. To sleep until input arrives it can either
+times; it writes with :meth:`DdsTransport.write`. To sleep until a sample of a reader of
+``wake_on`` (default: every reader) arrives it can either
 
-- call :meth:`DdsTransport.wait` (a Cyclone WaitSet on all readers; Cyclone's Python API has no
-  file descriptor of its own), or
+- call :meth:`DdsTransport.wait` (a Cyclone WaitSet on those readers; Cyclone's Python API has
+  no file descriptor of its own): Cyclone's receive thread stores the sample and signals the
+  waiting thread, with no Python on the receive thread, or
 - put :meth:`DdsTransport.fileno` (``wake_fd=True``) into its own ``select``/``poll`` beside
-  other sockets: a pipe made readable by a data-available listener on each reader of
-  ``wake_on`` (default: every reader), and drained by the next :meth:`poll`. Each listener
-  call is a wake-up of this process's Python on Cyclone's receive thread; a reader whose samples
-  always come just before another's (body rates before the attitude) need not wake it.
+  other sockets: a pipe made readable by a data-available listener on each of those readers,
+  and drained by the next :meth:`poll`. Each listener call runs Python on Cyclone's receive
+  thread (the GIL, then a pipe write) before the loop wakes: on a 2-core host that added
+  about 50 us to a sample's delivery against the WaitSet.
+
+A reader whose samples always come just before another's (body rates before the attitude) need
+not wake the loop.
 
 Samples that cannot be decoded are counted per topic (:attr:`DdsTransport.dropped`) and
 dropped; the loop keeps running.
@@ -106,9 +111,9 @@ class DdsTransport:
     ``namespace`` is PX4's client namespace (None for none); ``config`` the Cyclone XML
     (default: :func:`~companion.autopilot.dds.cyclone_config.loopback_config` of
     ``domain_id``). ``reader_qos``/``writer_qos`` default to what matches PX4's bridge
-    (:mod:`~companion.autopilot.dds.topics`). ``wake_on``: the inputs whose samples make
-    :meth:`fileno` readable (``wake_fd=True``; None: all). Use as a context manager or call
-    :meth:`close`.
+    (:mod:`~companion.autopilot.dds.topics`). ``wake_on``: the inputs whose samples end
+    :meth:`wait` and make :meth:`fileno` readable (``wake_fd=True``); None: all. Use as a
+    context manager or call :meth:`close`.
     """
 
     def __init__(
@@ -151,18 +156,20 @@ class DdsTransport:
         self._specs: dict[str, TopicSpec] = {}
         self._topics: list[Topic] = []
         self._conditions: list[ReadCondition] = []  # referenced: a collected one leaves the set
-        self._waitset = WaitSet(self.participant)
+        self._waitset = WaitSet(self.participant)  # the readers of wake_on
         self._publications: BuiltinDataReader | None = None  # made on first other_writers()
         reader_q = topics.cyclone_qos(reader_qos)
         writer_q = topics.cyclone_qos(writer_qos)
         for spec in inputs:
             topic = self._topic(spec)
-            waker = listener if spec.name in waking else None
+            wakes = spec.name in waking
+            waker = listener if wakes else None
             reader = DataReader(self.participant, topic, qos=reader_q, listener=waker)
             self.readers[spec.name] = reader
-            condition = ReadCondition(reader, _NOT_READ)
-            self._waitset.attach(condition)
-            self._conditions.append(condition)
+            if wakes:
+                condition = ReadCondition(reader, _NOT_READ)
+                self._waitset.attach(condition)
+                self._conditions.append(condition)
             self.dropped[spec.name] = 0
         for spec in outputs:
             self.writers[spec.name] = DataWriter(self.participant, self._topic(spec), qos=writer_q)
@@ -230,7 +237,8 @@ class DdsTransport:
         return out
 
     def wait(self, timeout_s: float) -> bool:
-        """Block until an input has an unread sample or ``timeout_s`` passes; True if data."""
+        """Block until an input of ``wake_on`` has an unread sample or ``timeout_s`` passes;
+        True if one has."""
         return self._waitset.wait(max(0, int(timeout_s * 1e9))) > 0
 
     def fileno(self) -> int:

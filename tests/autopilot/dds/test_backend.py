@@ -215,24 +215,22 @@ def test_motor_controls():
 
 def test_lockstep_wakes_the_service_on_arrival(domain_id):
     """Lockstep: PX4's next attitude advances the clock, so the service must wake on it rather
-    than read once per pass (which sleeps the loop's whole poll bound per step)."""
-    import select
-
+    than read once per pass (which sleeps the loop's whole poll bound per step): DDS input has
+    no descriptor, the backend's wait ends on the attitude."""
     from companion.io.clock import LockstepClock
 
     cfg = AutopilotConfig(backend="px4-dds", px4_version="1.16", domain_id=domain_id)
     ap = DdsAutopilot(cfg, LinkConfig(), LockstepClock())
     fake = FakePx4("1.16", domain_id)
     try:
-        assert ap.open() and not ap.reads_late
-        fd = ap.fileno()
-        assert isinstance(fd, int)
+        assert ap.open() and not ap.reads_late and ap.fileno() is None
+        assert not ap.wait(0.0)  # nothing yet
         end = time.monotonic() + DEADLINE
-        ready = []
-        while not ready and time.monotonic() < end:
+        woke = False
+        while not woke and time.monotonic() < end:
             fake.step()
-            ready = select.select([fd], [], [], 0.05)[0]
-        assert ready == [fd]
+            woke = ap.wait(0.05)
+        assert woke
         samples = []
         assert pump(ap, fake, lambda: bool(samples), samples)
         assert ap.clock.now() > 0.0  # the attitude's time is the service's time

@@ -113,7 +113,7 @@ def test_the_wake_fd_is_readable_after_data_and_drained_by_poll(pair):
     assert select.select([companion.fileno()], [], [], 0)[0] == []
 
 
-def test_only_the_wake_on_readers_make_the_wake_fd_readable(domain_id):
+def test_only_the_wake_on_readers_end_the_wait_or_make_the_wake_fd_readable(domain_id):
     px4 = px4_side("1.16", domain_id)
     with DdsTransport("1.16", domain_id=domain_id, wake_fd=True,
                       wake_on=("vehicle_attitude",)) as companion:  # fmt: skip
@@ -121,9 +121,14 @@ def test_only_the_wake_on_readers_make_the_wake_fd_readable(domain_id):
         wait_matched(companion, "vehicle_angular_velocity")
         companion.poll()
         px4.write("vehicle_angular_velocity", px4.new("vehicle_angular_velocity", xyz=[0.1, 0, 0]))
-        assert companion.wait(WAIT_S)  # arrived ...
-        assert select.select([companion.fileno()], [], [], 0.2)[0] == []  # ... and woke nothing
+        rates = companion.readers["vehicle_angular_velocity"]
+        deadline = time.monotonic() + WAIT_S
+        while not rates.read() and time.monotonic() < deadline:  # arrived (left in the reader)
+            time.sleep(0.01)
+        assert not companion.wait(0.2)  # ... and ended no wait
+        assert select.select([companion.fileno()], [], [], 0)[0] == []  # ... nor woke the pipe
         px4.write("vehicle_attitude", px4.new("vehicle_attitude", timestamp=7))
+        assert companion.wait(WAIT_S)
         assert select.select([companion.fileno()], [], [], WAIT_S)[0] == [companion.fileno()]
         got = companion.poll()
         assert [r.data.timestamp for r in got["vehicle_attitude"]] == [7]
