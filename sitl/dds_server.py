@@ -42,7 +42,13 @@ from companion.autopilot.dds.transport import DdsTransport
 from sitl.plant.vehicle import load_vehicle
 from sitl.px4.autopilot import MOCAP, Autopilot, AutopilotConfig, Outgoing
 from sitl.px4.dds_face import DdsFace, Sample
-from sitl.server import Address, MocapEmitter, _write_atomic, next_step_end
+from sitl.server import (
+    Address,
+    MocapEmitter,
+    _write_atomic,
+    freeze_startup_objects,
+    next_step_end,
+)
 from sitl.truth_log import TruthLog
 
 SUBSCRIBED = (
@@ -193,6 +199,7 @@ class DdsServer:
             signal.signal(signal.SIGTERM, self.stop)
         except ValueError:  # not the main thread (tests running the server in a thread)
             pass
+        freeze_startup_objects()
         start = time.monotonic()
         self._wall0, self._sim0 = start, 0.0
         self._last_tick_wall = start

@@ -36,6 +36,7 @@ SIGINT / SIGTERM end :meth:`SitlServer.run` cleanly (exit status 0).
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import math
 import os
@@ -482,6 +483,7 @@ class SitlServer:
         c = self.config
         self._running = True
         self._install_signals()
+        freeze_startup_objects()
         start = time.monotonic()
         self._wall0 = start
         self._sim0 = 0.0
@@ -594,6 +596,15 @@ class SitlServer:
             file=sys.stderr,
             flush=True,
         )
+
+
+def freeze_startup_objects() -> None:
+    """Collect once, then move every object alive (start-up: modules, pymavlink's message
+    classes, numpy, the vehicle) out of the garbage collector's reach, as ``companion run``
+    does: a full collection then walks only what the loop allocates, instead of stalling a
+    lockstep step for milliseconds."""
+    gc.collect()
+    gc.freeze()
 
 
 def next_step_end(steps: int, period_steps: int) -> int:

@@ -5,7 +5,8 @@ Topics (names per release and namespace: :mod:`companion.autopilot.dds.topics`):
 
 * read: ``vehicle_attitude`` (q, FRD -> NED) with body rates from
   ``vehicle_angular_velocity`` (when the firmware bridges it) or else from
-  ``vehicle_odometry.angular_velocity`` (bridged by PX4's default ``dds_topics.yaml``);
+  ``vehicle_odometry.angular_velocity`` (bridged by PX4's default ``dds_topics.yaml``; once
+  ``vehicle_angular_velocity`` has come, the odometry is read no more: its reader is deleted);
   ``vehicle_status`` (arming_state, nav_state: the link's heartbeat); ``vehicle_command_ack``;
   in shadow mode (:meth:`DdsAutopilot.watch_outputs`) ``actuator_outputs`` (the first
   ``noutputs`` values of ``output``: PWM us on PWM outputs), which PX4's default
@@ -211,6 +212,7 @@ class DdsAutopilot:
         if self.transport is not None:
             self.transport.close()
             self.transport = None
+        self._angular_velocity_seen = False  # a new transport reads the odometry again
 
     def fileno(self) -> None:
         """None: DDS input has no file descriptor (lockstep: :meth:`wait`; realtime: read late,
@@ -245,8 +247,11 @@ class DdsAutopilot:
             for r in v:
                 self._newest_px4_us = max(self._newest_px4_us, int(r.data.timestamp))
         for r in got["vehicle_angular_velocity"]:
-            self._angular_velocity_seen = True
             self._set_rates(r, r.data.xyz)
+        if got["vehicle_angular_velocity"] and not self._angular_velocity_seen:
+            self._angular_velocity_seen = True
+            tr.drop_input("vehicle_odometry")  # a sample per attitude, its rates never used
+            log.debug("vehicle_angular_velocity bridged: vehicle_odometry is read no more")
         if not self._angular_velocity_seen:
             for r in got["vehicle_odometry"]:
                 self._set_rates(r, r.data.angular_velocity)

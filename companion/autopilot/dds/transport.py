@@ -155,7 +155,8 @@ class DdsTransport:
         self.dropped: dict[str, int] = {}
         self._specs: dict[str, TopicSpec] = {}
         self._topics: list[Topic] = []
-        self._conditions: list[ReadCondition] = []  # referenced: a collected one leaves the set
+        #: per waking reader; referenced: a collected one leaves the set
+        self._conditions: dict[str, ReadCondition] = {}
         self._waitset = WaitSet(self.participant)  # the readers of wake_on
         self._publications: BuiltinDataReader | None = None  # made on first other_writers()
         reader_q = topics.cyclone_qos(reader_qos)
@@ -169,7 +170,7 @@ class DdsTransport:
             if wakes:
                 condition = ReadCondition(reader, _NOT_READ)
                 self._waitset.attach(condition)
-                self._conditions.append(condition)
+                self._conditions[spec.name] = condition
             self.dropped[spec.name] = 0
         for spec in outputs:
             self.writers[spec.name] = DataWriter(self.participant, self._topic(spec), qos=writer_q)
@@ -210,9 +211,10 @@ class DdsTransport:
     def poll(self) -> dict[str, list[Received]]:
         """Take every pending sample of every input, without blocking.
 
-        Returns ``{topic: [Received, ...]}`` with every input present (empty lists where
-        nothing came), oldest first. Disposals/unregistrations carry no data and are skipped;
-        a sample that fails to decode is counted in :attr:`dropped` and skipped.
+        Returns ``{topic: [Received, ...]}`` with every input read (:meth:`drop_input`)
+        present (empty lists where nothing came), oldest first. Disposals/unregistrations carry
+        no data and are skipped; a sample that fails to decode is counted in :attr:`dropped`
+        and skipped.
         """
         self._drain_wake()
         now = time.monotonic()
@@ -235,6 +237,18 @@ class DdsTransport:
                     break
             out[name] = got
         return out
+
+    def drop_input(self, topic: str) -> None:
+        """Stop reading input ``topic``: its reader is deleted (remote writers then send it
+        here no more) and :meth:`poll` leaves it out; nothing if it is not read."""
+        reader = self.readers.pop(topic, None)
+        if reader is None:
+            return
+        condition = self._conditions.pop(topic, None)
+        if condition is not None:
+            self._waitset.detach(condition)
+            _delete_entity(condition)
+        _delete_entity(reader)
 
     def wait(self, timeout_s: float) -> bool:
         """Block until an input of ``wake_on`` has an unread sample or ``timeout_s`` passes;
@@ -285,7 +299,7 @@ class DdsTransport:
             return
         children = [
             *([self._publications] if self._publications is not None else []),
-            *self._conditions,
+            *self._conditions.values(),
             self._waitset,
             *self.readers.values(),
             *self.writers.values(),

@@ -95,6 +95,17 @@ def test_rates_from_odometry_when_angular_velocity_is_not_bridged(pair):
     assert (samples[-1].p, samples[-1].q, samples[-1].r) == pytest.approx((0.5, 0.25, -0.125))
 
 
+def test_odometry_is_read_no_more_once_angular_velocity_comes(pair):
+    ap, fake = pair("1.16")
+    assert "vehicle_odometry" in ap.transport.readers
+    samples = []
+    assert pump(ap, fake, lambda: bool(samples), samples)
+    assert "vehicle_odometry" not in ap.transport.readers
+    ap.close()
+    ap.open()  # a new participant reads it again until the rates come
+    assert "vehicle_odometry" in ap.transport.readers
+
+
 def test_no_attitude_sample_without_body_rates(pair):
     ap, fake = pair("1.16", rates_topic=None)
     samples = []

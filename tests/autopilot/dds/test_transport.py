@@ -227,3 +227,19 @@ def test_a_domain_keeps_its_first_configuration(domain_id):
     open_domain(domain_id, loopback_config(domain_id))
     with pytest.raises(RuntimeError, match="another configuration"):
         open_domain(domain_id, loopback_config(domain_id, max_participants=5))
+
+
+def test_a_dropped_input_is_read_no_more_and_unmatched(pair):
+    px4, companion = pair
+    wait_matched(px4, "vehicle_status")
+    companion.drop_input("vehicle_status")
+    companion.drop_input("vehicle_status")  # once is enough
+    deadline = time.monotonic() + WAIT_S
+    while px4.matched("vehicle_status") and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert px4.matched("vehicle_status") == 0  # the writer sends it here no more
+    px4.write("vehicle_status", px4.new("vehicle_status", nav_state=14))
+    px4.write("vehicle_attitude", px4.new("vehicle_attitude", timestamp=3))
+    got = poll_until(companion, "vehicle_attitude", 1)
+    assert [r.data.timestamp for r in got] == [3]
+    assert "vehicle_status" not in companion.poll()
