@@ -159,6 +159,8 @@ class DdsTransport:
         self._conditions: dict[str, ReadCondition] = {}
         self._waitset = WaitSet(self.participant)  # the readers of wake_on
         self._publications: BuiltinDataReader | None = None  # made on first other_writers()
+        self._publications_changed: ReadCondition | None = None  # a discovery sample unread
+        self._other_writers: dict[str, int] = {}  # topic name -> count, since the last change
         reader_q = topics.cyclone_qos(reader_qos)
         writer_q = topics.cyclone_qos(writer_qos)
         for spec in inputs:
@@ -271,17 +273,27 @@ class DdsTransport:
 
     def other_writers(self, topic: str) -> int:
         """How many live DDS writers of ``topic``'s name, by DDS discovery, belong to other
-        participants than this one (whether or not their QoS matches this transport's)."""
+        participants than this one (whether or not their QoS matches this transport's).
+
+        Counted from every publication discovery knows (about 1 ms for a few dozen) only when
+        discovery has said something new since the last count (a writer came, went or
+        changed); else the last count, at the cost of one condition check."""
         if self._publications is None:
             self._publications = BuiltinDataReader(self.participant, BuiltinTopicDcpsPublication)
-        name, own = self.topic_names[topic], self.participant.guid
-        return sum(
-            1
-            for p in self._publications.read(N=1024)
-            if p.topic_name == name
-            and p.participant_key != own
-            and p.sample_info.instance_state == InstanceState.Alive
-        )
+            self._publications_changed = ReadCondition(self._publications, _NOT_READ)
+        name = self.topic_names[topic]
+        if self._publications_changed.triggered:
+            self._other_writers.clear()
+        if name not in self._other_writers:
+            own = self.participant.guid
+            self._other_writers[name] = sum(
+                1
+                for p in self._publications.read(N=1024)  # every sample, each now read
+                if p.topic_name == name
+                and p.participant_key != own
+                and p.sample_info.instance_state == InstanceState.Alive
+            )
+        return self._other_writers[name]
 
     def _drain_wake(self) -> None:
         if self._wake_r is None:
@@ -298,6 +310,7 @@ class DdsTransport:
         if participant is None:
             return
         children = [
+            *([self._publications_changed] if self._publications_changed is not None else []),
             *([self._publications] if self._publications is not None else []),
             *self._conditions.values(),
             self._waitset,
@@ -312,7 +325,7 @@ class DdsTransport:
         self.readers.clear()
         self.writers.clear()
         self._waitset = None
-        self._publications = None
+        self._publications = self._publications_changed = None
         for fd in (self._wake_r, self._wake_w):
             if fd is not None:
                 os.close(fd)
