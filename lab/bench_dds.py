@@ -124,7 +124,7 @@ def backend_rows(
         send = timed(lambda: ap.send_motors(cmd), None, polls)
         return [
             (f"backend poll, attitude + rates ({len(produced)} samples)", poll),
-            ("backend send_motors (keep-alive at 10 Hz)", send),
+            ("backend send_motors (the keep-alive follows in housekeeping)", send),
         ]
     finally:
         ap.close()

@@ -15,8 +15,9 @@ Topics (names per release and namespace: :mod:`companion.autopilot.dds.topics`):
   0..1, NaN = motor stopped: every motor while the command says ``stopped``, and the motors
   beyond the vehicle's); ``offboard_control_mode`` with ``direct_actuator`` alone, from
   :meth:`~DdsAutopilot.send_motors` at most every :data:`KEEPALIVE_PERIOD` (PX4 wants it above
-  2 Hz), so that the keep-alive stops whenever the motor stream stops and PX4's offboard-loss
-  failsafe (``COM_OF_LOSS_T``) takes over; ``vehicle_command`` for arm / disarm
+  2 Hz; written by the :meth:`~DdsAutopilot.housekeeping` after the motors), so that the
+  keep-alive stops whenever the motor stream stops and PX4's offboard-loss failsafe
+  (``COM_OF_LOSS_T``) takes over; ``vehicle_command`` for arm / disarm
   (VEHICLE_CMD_COMPONENT_ARM_DISARM) and OFFBOARD (VEHICLE_CMD_DO_SET_MODE, custom main
   mode 6; PX4 then reports nav_state 14); ``vehicle_visual_odometry`` (with
   ``autopilot.forward_mocap``) from :meth:`DdsAutopilot.send_position`: each mocap position
@@ -168,6 +169,7 @@ class DdsAutopilot:
         self._last_sample_wall = -math.inf
         self._last_status_wall = -math.inf
         self._next_keepalive_wall = -math.inf
+        self._keepalive_due = False  # send_motors found it due: housekeeping writes it
         self._target = (link.target_system, link.target_component)
         self._last_attitude_us = -1  # PX4 time of the newest accepted attitude
         self._next_writer_check = -math.inf
@@ -347,8 +349,11 @@ class DdsAutopilot:
 
     # -- health --------------------------------------------------------------------------------
     def housekeeping(self) -> None:
-        """Declare the link lost after ``autopilot.link_timeout`` without a sample of PX4, or
-        :data:`STATUS_STALE_FACTOR` times that without a vehicle_status."""
+        """The keep-alive :meth:`send_motors` found due; declare the link lost after
+        ``autopilot.link_timeout`` without a sample of PX4, or :data:`STATUS_STALE_FACTOR`
+        times that without a vehicle_status."""
+        if self._keepalive_due and self.transport is not None:
+            self._send_keepalive()
         st, timeout = self.status, self.cfg.link_timeout
         wall = self.wall()
         if self.transport is not None and wall >= self._next_writer_check:
@@ -422,19 +427,25 @@ class DdsAutopilot:
         return True
 
     def send_motors(self, cmd: MotorCommand) -> None:
-        """ActuatorMotors of ``cmd``, then the OffboardControlMode keep-alive when it is due (the
-        motors first: in lockstep their arrival is what steps PX4)."""
+        """ActuatorMotors of ``cmd``; when the OffboardControlMode keep-alive is due, it goes
+        out at the next :meth:`housekeeping` (between cycles, after the motors: nothing is
+        written between an attitude and its motors, and in lockstep the motors' arrival is
+        what steps PX4)."""
         tr = self.transport
         if tr is None:
             return
         self._write("actuator_motors", tr.new("actuator_motors", control=self._controls(cmd)))
         wall = self._keepalive_clock()
         if wall >= self._next_keepalive_wall:
-            mode = tr.new("offboard_control_mode", direct_actuator=True)
-            if self._write("offboard_control_mode", mode):
-                self.counters.keepalives += 1
+            self._keepalive_due = True
             due = self._next_keepalive_wall + KEEPALIVE_PERIOD  # on the grid, unless late
             self._next_keepalive_wall = due if due > wall else wall + KEEPALIVE_PERIOD
+
+    def _send_keepalive(self) -> None:
+        self._keepalive_due = False
+        mode = self.transport.new("offboard_control_mode", direct_actuator=True)
+        if self._write("offboard_control_mode", mode):
+            self.counters.keepalives += 1
 
     def _controls(self, cmd: MotorCommand) -> list[float]:
         if self._motor_slots is None:

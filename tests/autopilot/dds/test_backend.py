@@ -164,6 +164,20 @@ def test_offboard_then_arm_then_motors(pair):
     assert fake.commands[-1].param2 == 21196.0
 
 
+def test_the_keepalive_goes_out_after_the_motors_between_cycles(pair):
+    """Nothing is written between an attitude and its motors: a keep-alive found due by
+    send_motors is written by the housekeeping that follows the cycle."""
+    ap, fake = pair("1.16")
+    assert pump(ap, fake, lambda: ap.status.connected)
+    ap.send_motors(MotorCommand(0.0, (0.0,) * 4, stopped=True))
+    assert ap.counters.keepalives == 0 and ap.counters.sent == 1
+    ap.housekeeping()
+    assert ap.counters.keepalives == 1 and ap.counters.sent == 2
+    ap.housekeeping()
+    assert ap.counters.keepalives == 1  # once per due keep-alive
+    assert pump(ap, fake, lambda: len(fake.keepalives) == 1 and bool(fake.motors))
+
+
 def test_keepalive_period_follows_the_motor_stream(pair):
     """At 50 Hz of motor commands the keep-alive goes out every KEEPALIVE_PERIOD (10 Hz,
     above PX4's 2 Hz), and not at all once the motor stream stops."""
@@ -172,8 +186,9 @@ def test_keepalive_period_follows_the_motor_stream(pair):
     now = [time.monotonic()]
     ap.wall = lambda: now[0]
     idle = MotorCommand(0.0, (0.0,) * 4, stopped=True)
-    for _ in range(50):  # one second at 50 Hz
+    for _ in range(50):  # one second at 50 Hz, as the service runs it
         ap.send_motors(idle)
+        ap.housekeeping()
         now[0] += 0.02
     assert ap.counters.keepalives == round(1.0 / KEEPALIVE_PERIOD)
     assert pump(ap, fake, lambda: len(fake.keepalives) >= 2)
@@ -269,6 +284,7 @@ def test_lockstep_keepalive_follows_simulated_time(domain_id):
         for i in range(50):  # one simulated second at 50 Hz
             clock.observe(0.02 * (i + 1))
             ap.send_motors(idle)
+            ap.housekeeping()
         assert ap.counters.keepalives == round(1.0 / KEEPALIVE_PERIOD)
     finally:
         ap.close()
