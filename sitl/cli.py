@@ -216,8 +216,9 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         "--lockstep-spin",
         type=float,
         default=0.001,
-        help="lockstep: busy-poll this many wall s for the next actuator target after a step "
-        "before sleeping (0: always sleep; spares a wake-up per step on each side)",
+        help="lockstep, MAVLink face: busy-poll this many wall s for the next actuator target "
+        "after a step before sleeping (0: always sleep; spares a wake-up per step on each side; "
+        "the px4-dds face always sleeps on its readers)",
     )
     s.add_argument(
         "--autopilot-flies",

@@ -15,9 +15,9 @@ VISION_POSITION_ESTIMATE to the companion's mocap port) and the clock:
   <sitl.px4.dds_face.DdsFace.state>`: the attitude right after the rates; ``vehicle_status``
   when due or changed); the simulation runs faster than real time, as fast as the peer
   answers; between steps the loop sleeps on the readers' WaitSet (``--lockstep-spin``, the
-  MAVLink face's busy-poll for the reply, is not used here: Cyclone's receive thread, not
-  the loop, takes the sample off the socket, and on a loaded 2-core host a spinning loop held
-  it off the core; docs/px4-dds.md).  After ``lockstep_timeout`` s of wall time without motors
+  MAVLink face's busy-poll for the reply, is not used here: Cyclone's receive thread, not the
+  loop, takes the sample off the socket, and a spinning loop measured slower;
+  docs/px4-dds.md, "Lockstep speed").  After ``lockstep_timeout`` s of wall time without motors
   it free-runs on the wall clock (discovery, failsafes); while it waits, ``vehicle_status`` (of
   the unchanged time) still goes out ``status_rate`` times per wall second, so a peer that
   joins then finds the vehicle.
