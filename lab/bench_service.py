@@ -29,6 +29,10 @@ Each function starts the two processes on free loopback ports, flies, and return
   idle vCPU halts and whose host gives its core to other work, every cycle starts cold anyway
   (docs/benchmarks.md, "On a virtual machine and on a companion board").
 
+``python -m lab.bench_service [--runs N] [--seconds S]`` flies the lockstep paper flight alone
+over each backend, interleaved (:func:`bench_lockstep_backends`): the real-time factor and
+attitude-in -> motors-out rows of ``companion bench`` in about a minute.
+
 Targets (docs/benchmarks.md, Targets): latency p99 <= 1 ms, jitter p99 <= 0.5 ms, CPU <= 3 %, RSS <=
 100 MB, lockstep >= 30x real time.
 """
@@ -403,3 +407,55 @@ def _unavailable_variants() -> dict[str, str]:
     except OSError as exc:
         return {"service_realtime_polled": f"not measured (needs root): {exc.strerror}"}
     return {}
+
+
+def bench_lockstep_backends(lockstep_s: float = 30.0, runs: int = 5,
+                            domain_id: int = 57) -> dict[str, list[dict]]:  # fmt: skip
+    """The lockstep paper flight alone over each backend (:func:`bench_lockstep_paper`),
+    interleaved ``runs`` times, the backends' order turned each run (a shared host's state
+    drifts): ``{"mavlink": [run, ...], "px4-dds": [...]}``, each run with the 1-min load
+    average at its start (``load_average``)."""
+    backends = [("mavlink", MAVLINK), ("px4-dds", Autopilot("px4-dds", "1.16", domain_id))]
+    out: dict[str, list[dict]] = {key: [] for key, _ in backends}
+    for i in range(runs):
+        for key, ap in backends[i % 2 :] + backends[: i % 2]:
+            load = os.getloadavg()[0]
+            out[key].append(
+                {**bench_lockstep_paper(lockstep_s, autopilot=ap), "load_average": load}
+            )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m lab.bench_service [--runs N] [--seconds S]``: the lockstep rows of
+    ``companion bench`` for both backends (:func:`bench_lockstep_backends`), each run and the
+    medians."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m lab.bench_service")
+    parser.add_argument("--runs", type=int, default=5, help="runs of each backend (default 5)")
+    parser.add_argument("--seconds", type=float, default=30.0, help="flight, s (default 30)")
+    args = parser.parse_args(argv)
+    results = bench_lockstep_backends(args.seconds, args.runs)
+    for key, runs_of in results.items():
+        for r in runs_of:
+            print(f"{key:8s} load {r['load_average']:4.2f}  {_lockstep_line(r)}")
+    for key, runs_of in results.items():
+        median = {
+            "realtime_factor": float(np.median([r["realtime_factor"] for r in runs_of])),
+            "latency_us": {
+                q: float(np.median([r["latency_us"][q] for r in runs_of])) for q in ("p50", "p99")
+            },
+        }
+        print(f"{key:8s} median of {len(runs_of)}: {_lockstep_line(median)}")
+    return 0
+
+
+def _lockstep_line(r: dict) -> str:
+    lat = r["latency_us"]
+    return (f"{r['realtime_factor']:5.1f}x real time, attitude in -> motors out "
+            f"p50 {lat['p50']:5.0f} us, p99 {lat['p99']:5.0f} us")  # fmt: skip
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -26,3 +26,17 @@ def test_both_backends_are_measured_in_one_run(domain_id):
     assert any("lockstep paper flight, PX4 1.16 DDS" in r for r in rows)
     assert any("attitude in -> motors out, lockstep, PX4 1.16 DDS" in r for r in rows)
     assert any("companion run CPU, PX4 1.16 DDS / MAVLink" in r for r in rows)
+
+
+def test_the_lockstep_rows_alone_interleave_both_backends(domain_id, capsys):
+    from lab.bench_service import bench_lockstep_backends, main
+
+    b = bench_lockstep_backends(lockstep_s=8.0, runs=1, domain_id=domain_id)
+    assert set(b) == {"mavlink", "px4-dds"}
+    for runs_of in b.values():
+        (r,) = runs_of
+        assert r["realtime_factor"] > 0.0 and r["latency_us"]["n"] > 50
+        assert r["load_average"] >= 0.0
+    assert main(["--runs", "1", "--seconds", "6"]) == 0
+    out = capsys.readouterr().out
+    assert "px4-dds  median of 1:" in out and "mavlink  median of 1:" in out
