@@ -11,12 +11,16 @@ VISION_POSITION_ESTIMATE to the companion's mocap port) and the clock:
   1 / ``status_rate`` s and at once on a change of arming, nav_state or failsafe;
 * ``lockstep`` -- each ``actuator_motors`` sample advances the simulation by one control period
   on the grid of whole periods (:func:`sitl.server.next_step_end`), then the mocap datagrams
-  and one angular velocity, attitude and actuator outputs stamped at the new time are sent
-  (``vehicle_status`` when due or changed); the simulation runs faster than real time, as fast
-  as the peer answers.  After ``lockstep_timeout`` s of wall time without motors it free-runs
-  on the wall clock (discovery, failsafes); while it waits, ``vehicle_status`` (of the
-  unchanged time) still goes out ``status_rate`` times per wall second, so a peer that joins
-  then finds the vehicle.
+  and the state topics stamped at the new time are sent (:meth:`DdsFace.state
+  <sitl.px4.dds_face.DdsFace.state>`: the attitude right after the rates; ``vehicle_status``
+  when due or changed); the simulation runs faster than real time, as fast as the peer
+  answers; between steps the loop sleeps on the readers' WaitSet (``--lockstep-spin``, the
+  MAVLink face's busy-poll for the reply, is not used here: Cyclone's receive thread, not the
+  loop, takes the sample off the socket, and a spinning loop measured slower;
+  docs/px4-dds.md, "Lockstep speed").  After ``lockstep_timeout`` s of wall time without motors
+  it free-runs on the wall clock (discovery, failsafes); while it waits, ``vehicle_status`` (of
+  the unchanged time) still goes out ``status_rate`` times per wall second, so a peer that
+  joins then finds the vehicle.
 
 SIGINT / SIGTERM end :meth:`DdsServer.run` cleanly (exit status 0).
 """
@@ -38,7 +42,13 @@ from companion.autopilot.dds.transport import DdsTransport
 from sitl.plant.vehicle import load_vehicle
 from sitl.px4.autopilot import MOCAP, Autopilot, AutopilotConfig, Outgoing
 from sitl.px4.dds_face import DdsFace, Sample
-from sitl.server import Address, MocapEmitter, _write_atomic, next_step_end
+from sitl.server import (
+    Address,
+    MocapEmitter,
+    _write_atomic,
+    freeze_startup_objects,
+    next_step_end,
+)
 from sitl.truth_log import TruthLog
 
 SUBSCRIBED = (
@@ -189,6 +199,7 @@ class DdsServer:
             signal.signal(signal.SIGTERM, self.stop)
         except ValueError:  # not the main thread (tests running the server in a thread)
             pass
+        freeze_startup_objects()
         start = time.monotonic()
         self._wall0, self._sim0 = start, 0.0
         self._last_tick_wall = start

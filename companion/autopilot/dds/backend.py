@@ -5,7 +5,8 @@ Topics (names per release and namespace: :mod:`companion.autopilot.dds.topics`):
 
 * read: ``vehicle_attitude`` (q, FRD -> NED) with body rates from
   ``vehicle_angular_velocity`` (when the firmware bridges it) or else from
-  ``vehicle_odometry.angular_velocity`` (bridged by PX4's default ``dds_topics.yaml``);
+  ``vehicle_odometry.angular_velocity`` (bridged by PX4's default ``dds_topics.yaml``; once
+  ``vehicle_angular_velocity`` has come, the odometry is read no more: its reader is deleted);
   ``vehicle_status`` (arming_state, nav_state: the link's heartbeat); ``vehicle_command_ack``;
   in shadow mode (:meth:`DdsAutopilot.watch_outputs`) ``actuator_outputs`` (the first
   ``noutputs`` values of ``output``: PWM us on PWM outputs), which PX4's default
@@ -14,8 +15,9 @@ Topics (names per release and namespace: :mod:`companion.autopilot.dds.topics`):
   0..1, NaN = motor stopped: every motor while the command says ``stopped``, and the motors
   beyond the vehicle's); ``offboard_control_mode`` with ``direct_actuator`` alone, from
   :meth:`~DdsAutopilot.send_motors` at most every :data:`KEEPALIVE_PERIOD` (PX4 wants it above
-  2 Hz), so that the keep-alive stops whenever the motor stream stops and PX4's offboard-loss
-  failsafe (``COM_OF_LOSS_T``) takes over; ``vehicle_command`` for arm / disarm
+  2 Hz; written by the :meth:`~DdsAutopilot.housekeeping` after the motors), so that the
+  keep-alive stops whenever the motor stream stops and PX4's offboard-loss failsafe
+  (``COM_OF_LOSS_T``) takes over; ``vehicle_command`` for arm / disarm
   (VEHICLE_CMD_COMPONENT_ARM_DISARM) and OFFBOARD (VEHICLE_CMD_DO_SET_MODE, custom main
   mode 6; PX4 then reports nav_state 14); ``vehicle_visual_odometry`` (with
   ``autopilot.forward_mocap``) from :meth:`DdsAutopilot.send_position`: each mocap position
@@ -167,6 +169,7 @@ class DdsAutopilot:
         self._last_sample_wall = -math.inf
         self._last_status_wall = -math.inf
         self._next_keepalive_wall = -math.inf
+        self._keepalive_due = False  # send_motors found it due: housekeeping writes it
         self._target = (link.target_system, link.target_component)
         self._last_attitude_us = -1  # PX4 time of the newest accepted attitude
         self._next_writer_check = -math.inf
@@ -177,12 +180,13 @@ class DdsAutopilot:
         self._position_variance = cfg.mocap_position_std**2 if cfg.mocap_position_std else _NAN
         self._watch_outputs = False  # shadow mode: keep actuator_outputs
         self._outputs: list[MotorOutputs] = []
+        self._motor_slots: int | None = None  # len(ActuatorMotors.control) of the release
 
     # -- connection ----------------------------------------------------------------------------
     @property
     def reads_late(self) -> bool:
         """Realtime: read once per cycle, each sample keeping its arrival time. Lockstep: no,
-        the service waits on :meth:`fileno` and reads at once, since PX4's next attitude is
+        the service blocks in :meth:`wait` and reads at once, since PX4's next attitude is
         what advances the clock to the next cycle."""
         return not self.clock.lockstep
 
@@ -201,7 +205,6 @@ class DdsAutopilot:
                 inputs=INPUTS + ((topics.ACTUATOR_OUTPUTS,) if self._watch_outputs else ()),
                 outputs=OUTPUTS
                 + ((topics.VEHICLE_VISUAL_ODOMETRY,) if self.cfg.forward_mocap else ()),
-                wake_fd=self.clock.lockstep,
                 wake_on=WAKE_ON,
             )
             log.info("DDS open: %s", self.endpoint)
@@ -211,14 +214,21 @@ class DdsAutopilot:
         if self.transport is not None:
             self.transport.close()
             self.transport = None
+        self._angular_velocity_seen = False  # a new transport reads the odometry again
 
-    def fileno(self) -> int | None:
-        """Lockstep: a descriptor readable once a sample of :data:`WAKE_ON` has arrived (the
-        transport's wake pipe; the body rates that come just before an attitude are read with
-        it); realtime: None (read late, once per cycle)."""
-        if self.transport is None or not self.clock.lockstep:
-            return None
-        return self.transport.fileno()
+    def fileno(self) -> None:
+        """None: DDS input has no file descriptor (lockstep: :meth:`wait`; realtime: read late,
+        once per cycle)."""
+        return None
+
+    def wait(self, timeout: float) -> bool:
+        """Block until a sample of :data:`WAKE_ON` has arrived (the body rates that come just
+        before an attitude are read with it) or ``timeout`` s pass; True if one has.  A
+        Cyclone WaitSet: no Python runs on Cyclone's receive thread (docs/px4-dds.md)."""
+        if self.transport is None:
+            time.sleep(max(0.0, timeout))
+            return False
+        return self.transport.wait(timeout)
 
     # -- receive -------------------------------------------------------------------------------
     def poll(self) -> list[AttitudeSample]:
@@ -239,8 +249,11 @@ class DdsAutopilot:
             for r in v:
                 self._newest_px4_us = max(self._newest_px4_us, int(r.data.timestamp))
         for r in got["vehicle_angular_velocity"]:
-            self._angular_velocity_seen = True
             self._set_rates(r, r.data.xyz)
+        if got["vehicle_angular_velocity"] and not self._angular_velocity_seen:
+            self._angular_velocity_seen = True
+            tr.drop_input("vehicle_odometry")  # a sample per attitude, its rates never used
+            log.debug("vehicle_angular_velocity bridged: vehicle_odometry is read no more")
         if not self._angular_velocity_seen:
             for r in got["vehicle_odometry"]:
                 self._set_rates(r, r.data.angular_velocity)
@@ -336,8 +349,11 @@ class DdsAutopilot:
 
     # -- health --------------------------------------------------------------------------------
     def housekeeping(self) -> None:
-        """Declare the link lost after ``autopilot.link_timeout`` without a sample of PX4, or
-        :data:`STATUS_STALE_FACTOR` times that without a vehicle_status."""
+        """The keep-alive :meth:`send_motors` found due; declare the link lost after
+        ``autopilot.link_timeout`` without a sample of PX4, or :data:`STATUS_STALE_FACTOR`
+        times that without a vehicle_status."""
+        if self._keepalive_due and self.transport is not None:
+            self._send_keepalive()
         st, timeout = self.status, self.cfg.link_timeout
         wall = self.wall()
         if self.transport is not None and wall >= self._next_writer_check:
@@ -411,20 +427,30 @@ class DdsAutopilot:
         return True
 
     def send_motors(self, cmd: MotorCommand) -> None:
-        """ActuatorMotors of ``cmd``, and the OffboardControlMode keep-alive when it is due."""
+        """ActuatorMotors of ``cmd``; when the OffboardControlMode keep-alive is due, it goes
+        out at the next :meth:`housekeeping` (between cycles, after the motors: nothing is
+        written between an attitude and its motors, and in lockstep the motors' arrival is
+        what steps PX4)."""
         tr = self.transport
         if tr is None:
             return
+        self._write("actuator_motors", tr.new("actuator_motors", control=self._controls(cmd)))
         wall = self._keepalive_clock()
         if wall >= self._next_keepalive_wall:
-            mode = tr.new("offboard_control_mode", direct_actuator=True)
-            if self._write("offboard_control_mode", mode):
-                self.counters.keepalives += 1
+            self._keepalive_due = True
             due = self._next_keepalive_wall + KEEPALIVE_PERIOD  # on the grid, unless late
             self._next_keepalive_wall = due if due > wall else wall + KEEPALIVE_PERIOD
-        size = len(tr.types["actuator_motors"]().control)
-        control = motor_controls(cmd, size)
-        self._write("actuator_motors", tr.new("actuator_motors", control=control))
+
+    def _send_keepalive(self) -> None:
+        self._keepalive_due = False
+        mode = self.transport.new("offboard_control_mode", direct_actuator=True)
+        if self._write("offboard_control_mode", mode):
+            self.counters.keepalives += 1
+
+    def _controls(self, cmd: MotorCommand) -> list[float]:
+        if self._motor_slots is None:
+            self._motor_slots = len(self.transport.types["actuator_motors"]().control)
+        return motor_controls(cmd, self._motor_slots)
 
     def _keepalive_clock(self) -> float:
         """The keep-alive's time: PX4's (the service clock) in lockstep, where the simulation

@@ -2,15 +2,20 @@
 
 No control logic lives here. The loop calls :meth:`DdsTransport.poll` once per pass and gets
 every sample that arrived since the previous pass, per topic, in arrival order, each with its
-times; it writes with :meth:`DdsTransport.write`. To sleep until input arrives it can either
+times; it writes with :meth:`DdsTransport.write`. To sleep until a sample of a reader of
+``wake_on`` (default: every reader) arrives it can either
 
-- call :meth:`DdsTransport.wait` (a Cyclone WaitSet on all readers; Cyclone's Python API has no
-  file descriptor of its own), or
+- call :meth:`DdsTransport.wait` (a Cyclone WaitSet on those readers; Cyclone's Python API has
+  no file descriptor of its own): Cyclone's receive thread stores the sample and signals the
+  waiting thread, with no Python on the receive thread, or
 - put :meth:`DdsTransport.fileno` (``wake_fd=True``) into its own ``select``/``poll`` beside
-  other sockets: a pipe made readable by a data-available listener on each reader of
-  ``wake_on`` (default: every reader), and drained by the next :meth:`poll`. Each listener
-  call is a wake-up of this process's Python on Cyclone's receive thread; a reader whose samples
-  always come just before another's (body rates before the attitude) need not wake it.
+  other sockets: a pipe made readable by a data-available listener on each of those readers,
+  and drained by the next :meth:`poll`. Each listener call runs Python on Cyclone's receive
+  thread (the GIL, then a pipe write) before the loop wakes: on a 2-core host that added
+  about 50 us to a sample's delivery against the WaitSet.
+
+A reader whose samples always come just before another's (body rates before the attitude) need
+not wake the loop.
 
 Samples that cannot be decoded are counted per topic (:attr:`DdsTransport.dropped`) and
 dropped; the loop keeps running.
@@ -106,9 +111,9 @@ class DdsTransport:
     ``namespace`` is PX4's client namespace (None for none); ``config`` the Cyclone XML
     (default: :func:`~companion.autopilot.dds.cyclone_config.loopback_config` of
     ``domain_id``). ``reader_qos``/``writer_qos`` default to what matches PX4's bridge
-    (:mod:`~companion.autopilot.dds.topics`). ``wake_on``: the inputs whose samples make
-    :meth:`fileno` readable (``wake_fd=True``; None: all). Use as a context manager or call
-    :meth:`close`.
+    (:mod:`~companion.autopilot.dds.topics`). ``wake_on``: the inputs whose samples end
+    :meth:`wait` and make :meth:`fileno` readable (``wake_fd=True``); None: all. Use as a
+    context manager or call :meth:`close`.
     """
 
     def __init__(
@@ -150,19 +155,24 @@ class DdsTransport:
         self.dropped: dict[str, int] = {}
         self._specs: dict[str, TopicSpec] = {}
         self._topics: list[Topic] = []
-        self._conditions: list[ReadCondition] = []  # referenced: a collected one leaves the set
-        self._waitset = WaitSet(self.participant)
+        #: per waking reader; referenced: a collected one leaves the set
+        self._conditions: dict[str, ReadCondition] = {}
+        self._waitset = WaitSet(self.participant)  # the readers of wake_on
         self._publications: BuiltinDataReader | None = None  # made on first other_writers()
+        self._publications_changed: ReadCondition | None = None  # a discovery sample unread
+        self._other_writers: dict[str, int] = {}  # topic name -> count, since the last change
         reader_q = topics.cyclone_qos(reader_qos)
         writer_q = topics.cyclone_qos(writer_qos)
         for spec in inputs:
             topic = self._topic(spec)
-            waker = listener if spec.name in waking else None
+            wakes = spec.name in waking
+            waker = listener if wakes else None
             reader = DataReader(self.participant, topic, qos=reader_q, listener=waker)
             self.readers[spec.name] = reader
-            condition = ReadCondition(reader, _NOT_READ)
-            self._waitset.attach(condition)
-            self._conditions.append(condition)
+            if wakes:
+                condition = ReadCondition(reader, _NOT_READ)
+                self._waitset.attach(condition)
+                self._conditions[spec.name] = condition
             self.dropped[spec.name] = 0
         for spec in outputs:
             self.writers[spec.name] = DataWriter(self.participant, self._topic(spec), qos=writer_q)
@@ -203,9 +213,10 @@ class DdsTransport:
     def poll(self) -> dict[str, list[Received]]:
         """Take every pending sample of every input, without blocking.
 
-        Returns ``{topic: [Received, ...]}`` with every input present (empty lists where
-        nothing came), oldest first. Disposals/unregistrations carry no data and are skipped;
-        a sample that fails to decode is counted in :attr:`dropped` and skipped.
+        Returns ``{topic: [Received, ...]}`` with every input read (:meth:`drop_input`)
+        present (empty lists where nothing came), oldest first. Disposals/unregistrations carry
+        no data and are skipped; a sample that fails to decode is counted in :attr:`dropped`
+        and skipped.
         """
         self._drain_wake()
         now = time.monotonic()
@@ -229,8 +240,21 @@ class DdsTransport:
             out[name] = got
         return out
 
+    def drop_input(self, topic: str) -> None:
+        """Stop reading input ``topic``: its reader is deleted (remote writers then send it
+        here no more) and :meth:`poll` leaves it out; nothing if it is not read."""
+        reader = self.readers.pop(topic, None)
+        if reader is None:
+            return
+        condition = self._conditions.pop(topic, None)
+        if condition is not None:
+            self._waitset.detach(condition)
+            _delete_entity(condition)
+        _delete_entity(reader)
+
     def wait(self, timeout_s: float) -> bool:
-        """Block until an input has an unread sample or ``timeout_s`` passes; True if data."""
+        """Block until an input of ``wake_on`` has an unread sample or ``timeout_s`` passes;
+        True if one has."""
         return self._waitset.wait(max(0, int(timeout_s * 1e9))) > 0
 
     def fileno(self) -> int:
@@ -249,17 +273,27 @@ class DdsTransport:
 
     def other_writers(self, topic: str) -> int:
         """How many live DDS writers of ``topic``'s name, by DDS discovery, belong to other
-        participants than this one (whether or not their QoS matches this transport's)."""
+        participants than this one (whether or not their QoS matches this transport's).
+
+        Counted from every publication discovery knows (about 1 ms for a few dozen) only when
+        discovery has said something new since the last count (a writer came, went or
+        changed); else the last count, at the cost of one condition check."""
         if self._publications is None:
             self._publications = BuiltinDataReader(self.participant, BuiltinTopicDcpsPublication)
-        name, own = self.topic_names[topic], self.participant.guid
-        return sum(
-            1
-            for p in self._publications.read(N=1024)
-            if p.topic_name == name
-            and p.participant_key != own
-            and p.sample_info.instance_state == InstanceState.Alive
-        )
+            self._publications_changed = ReadCondition(self._publications, _NOT_READ)
+        name = self.topic_names[topic]
+        if self._publications_changed.triggered:
+            self._other_writers.clear()
+        if name not in self._other_writers:
+            own = self.participant.guid
+            self._other_writers[name] = sum(
+                1
+                for p in self._publications.read(N=1024)  # every sample, each now read
+                if p.topic_name == name
+                and p.participant_key != own
+                and p.sample_info.instance_state == InstanceState.Alive
+            )
+        return self._other_writers[name]
 
     def _drain_wake(self) -> None:
         if self._wake_r is None:
@@ -276,8 +310,9 @@ class DdsTransport:
         if participant is None:
             return
         children = [
+            *([self._publications_changed] if self._publications_changed is not None else []),
             *([self._publications] if self._publications is not None else []),
-            *self._conditions,
+            *self._conditions.values(),
             self._waitset,
             *self.readers.values(),
             *self.writers.values(),
@@ -290,7 +325,7 @@ class DdsTransport:
         self.readers.clear()
         self.writers.clear()
         self._waitset = None
-        self._publications = None
+        self._publications = self._publications_changed = None
         for fd in (self._wake_r, self._wake_w):
             if fd is not None:
                 os.close(fd)

@@ -95,6 +95,17 @@ def test_rates_from_odometry_when_angular_velocity_is_not_bridged(pair):
     assert (samples[-1].p, samples[-1].q, samples[-1].r) == pytest.approx((0.5, 0.25, -0.125))
 
 
+def test_odometry_is_read_no_more_once_angular_velocity_comes(pair):
+    ap, fake = pair("1.16")
+    assert "vehicle_odometry" in ap.transport.readers
+    samples = []
+    assert pump(ap, fake, lambda: bool(samples), samples)
+    assert "vehicle_odometry" not in ap.transport.readers
+    ap.close()
+    ap.open()  # a new participant reads it again until the rates come
+    assert "vehicle_odometry" in ap.transport.readers
+
+
 def test_no_attitude_sample_without_body_rates(pair):
     ap, fake = pair("1.16", rates_topic=None)
     samples = []
@@ -153,6 +164,20 @@ def test_offboard_then_arm_then_motors(pair):
     assert fake.commands[-1].param2 == 21196.0
 
 
+def test_the_keepalive_goes_out_after_the_motors_between_cycles(pair):
+    """Nothing is written between an attitude and its motors: a keep-alive found due by
+    send_motors is written by the housekeeping that follows the cycle."""
+    ap, fake = pair("1.16")
+    assert pump(ap, fake, lambda: ap.status.connected)
+    ap.send_motors(MotorCommand(0.0, (0.0,) * 4, stopped=True))
+    assert ap.counters.keepalives == 0 and ap.counters.sent == 1
+    ap.housekeeping()
+    assert ap.counters.keepalives == 1 and ap.counters.sent == 2
+    ap.housekeeping()
+    assert ap.counters.keepalives == 1  # once per due keep-alive
+    assert pump(ap, fake, lambda: len(fake.keepalives) == 1 and bool(fake.motors))
+
+
 def test_keepalive_period_follows_the_motor_stream(pair):
     """At 50 Hz of motor commands the keep-alive goes out every KEEPALIVE_PERIOD (10 Hz,
     above PX4's 2 Hz), and not at all once the motor stream stops."""
@@ -161,8 +186,9 @@ def test_keepalive_period_follows_the_motor_stream(pair):
     now = [time.monotonic()]
     ap.wall = lambda: now[0]
     idle = MotorCommand(0.0, (0.0,) * 4, stopped=True)
-    for _ in range(50):  # one second at 50 Hz
+    for _ in range(50):  # one second at 50 Hz, as the service runs it
         ap.send_motors(idle)
+        ap.housekeeping()
         now[0] += 0.02
     assert ap.counters.keepalives == round(1.0 / KEEPALIVE_PERIOD)
     assert pump(ap, fake, lambda: len(fake.keepalives) >= 2)
@@ -215,24 +241,22 @@ def test_motor_controls():
 
 def test_lockstep_wakes_the_service_on_arrival(domain_id):
     """Lockstep: PX4's next attitude advances the clock, so the service must wake on it rather
-    than read once per pass (which sleeps the loop's whole poll bound per step)."""
-    import select
-
+    than read once per pass (which sleeps the loop's whole poll bound per step): DDS input has
+    no descriptor, the backend's wait ends on the attitude."""
     from companion.io.clock import LockstepClock
 
     cfg = AutopilotConfig(backend="px4-dds", px4_version="1.16", domain_id=domain_id)
     ap = DdsAutopilot(cfg, LinkConfig(), LockstepClock())
     fake = FakePx4("1.16", domain_id)
     try:
-        assert ap.open() and not ap.reads_late
-        fd = ap.fileno()
-        assert isinstance(fd, int)
+        assert ap.open() and not ap.reads_late and ap.fileno() is None
+        assert not ap.wait(0.0)  # nothing yet
         end = time.monotonic() + DEADLINE
-        ready = []
-        while not ready and time.monotonic() < end:
+        woke = False
+        while not woke and time.monotonic() < end:
             fake.step()
-            ready = select.select([fd], [], [], 0.05)[0]
-        assert ready == [fd]
+            woke = ap.wait(0.05)
+        assert woke
         samples = []
         assert pump(ap, fake, lambda: bool(samples), samples)
         assert ap.clock.now() > 0.0  # the attitude's time is the service's time
@@ -260,6 +284,7 @@ def test_lockstep_keepalive_follows_simulated_time(domain_id):
         for i in range(50):  # one simulated second at 50 Hz
             clock.observe(0.02 * (i + 1))
             ap.send_motors(idle)
+            ap.housekeeping()
         assert ap.counters.keepalives == round(1.0 / KEEPALIVE_PERIOD)
     finally:
         ap.close()
