@@ -280,18 +280,22 @@ def test_bad_attitude_samples_are_counted_and_dropped_in_flight(dds_flight, doma
         assert wait_for(lambda: eye.matched("vehicle_attitude") > 0, 20.0)
         assert wait_for(lambda: rogue.matched("vehicle_attitude") > 0, 20.0)  # the companion
         end = time.monotonic() + 3.0
-        previous = None
+        previous, newest = None, 0
         while time.monotonic() < end:
             eye.wait(0.05)
-            for r in eye.poll()["vehicle_attitude"][-1:]:
-                ts = int(r.data.timestamp)
-                if previous is not None:  # a replay one pass (>= 50 ms) later: not after the
-                    rogue.write("vehicle_attitude", previous)  # newest the companion has read
-                previous = r.data
-                rogue.write("vehicle_attitude", rogue.new("vehicle_attitude", timestamp=ts + 1,
-                            q=[math.nan, 0.0, 0.0, 0.0]))  # fmt: skip
-                rogue.write("vehicle_attitude", rogue.new("vehicle_attitude", timestamp=1,
-                            q=[1.0, 0.0, 0.0, 0.0]))  # fmt: skip
+            # the eye reads the rogue's samples too: only PX4's own (finite, newer) are replayed
+            samples = [r.data for r in eye.poll()["vehicle_attitude"]]
+            own = [d for d in samples if int(d.timestamp) > newest and all(map(math.isfinite, d.q))]
+            if not own:
+                continue
+            ts = newest = int(own[-1].timestamp)
+            if previous is not None:  # a replay of PX4's sample of the pass before: not after
+                rogue.write("vehicle_attitude", previous)  # the newest the companion has read
+            previous = own[-1]
+            rogue.write("vehicle_attitude", rogue.new("vehicle_attitude", timestamp=ts + 1,
+                        q=[math.nan, 0.0, 0.0, 0.0]))  # fmt: skip
+            rogue.write("vehicle_attitude", rogue.new("vehicle_attitude", timestamp=1,
+                        q=[1.0, 0.0, 0.0, 0.0]))  # fmt: skip
     finally:
         eye.close()
         rogue.close()
