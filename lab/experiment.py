@@ -30,7 +30,7 @@ from pathlib import Path
 from companion.core.config import PAPER_LAM
 from companion.ground.paper_report import FlightSeries, before_after, format_table, write_figures
 from companion.logs.state_log import read_state_log
-from lab.harness import Proc, free_udp_ports
+from lab.harness import Proc, free_udp_ports, udp_port_bound, wait_for
 from sitl.plant.vehicle import load_vehicle
 
 TAKEOFF_AT = 0.5  # s: the in-process scenario's take-off time (sitl.simulate.paper_scenario)
@@ -210,6 +210,11 @@ def fly_experiment(
     timeout = timeout or (duration + 60.0 if realtime else max(120.0, duration * 2))
     t0 = time.monotonic()
     companion = Proc(["-m", "companion", "run", "--config", str(cfg_path)], out / "companion.out")
+    if autopilot.backend == "mavlink":
+        # the SITL free-runs until the first actuator message and greets at 1 Hz: started before
+        # the companion listens, the flight would begin a second later on a slow start-up
+        wait_for(lambda: udp_port_bound(ports["offboard_target"]) is not False
+                 or companion.popen.poll() is not None, 30.0)  # fmt: skip
     args = sitl_args(ports, lockstep=lockstep, vehicle=vehicle, seed=seed, autopilot=autopilot)
     sitl = Proc(args, out / "sitl.out")
     result = ExperimentResult(exit_code=1)

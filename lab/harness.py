@@ -169,6 +169,18 @@ class Proc:
         return self.popen.returncode
 
 
+def udp_port_bound(port: int, proc_net: str = "/proc/net/udp") -> bool | None:
+    """Whether a process has bound UDP ``port`` on 127.0.0.1 or any address, read from the
+    kernel's socket table (no test bind that could race the process's own); None where that
+    table is not readable (not Linux)."""
+    try:
+        lines = Path(proc_net).read_text().splitlines()[1:]
+    except OSError:
+        return None
+    wanted = {f"0100007F:{port:04X}", f"00000000:{port:04X}"}
+    return any(line.split()[1] in wanted for line in lines if len(line.split()) > 1)
+
+
 def wait_for(predicate, timeout: float, interval: float = 0.02) -> bool:
     """Poll ``predicate`` until it is true or ``timeout`` wall seconds passed."""
     deadline = time.monotonic() + timeout
