@@ -26,7 +26,7 @@ import numpy as np
 from companion.mavlink.env import mavlink
 from lab.harness import toml_text, wait_for
 from lab.hostile import attacks
-from lab.hostile.stack import Figures, Stack, StackError, StackOptions, measure
+from lab.hostile.stack import Figures, Stack, StackError, StackOptions, StartFailed, measure
 
 #: flood rates (datagrams/s) of the default run; --long adds LONG_FLOOD_RATES
 FLOOD_RATE = 3000.0
@@ -519,12 +519,13 @@ def run_stack(
             done, todo = _run_in_stack(todo, wd, kind, seed, rng, durations, flood_rate,
                                        fanout_ports, error_margin, late_targets, log,
                                        realtime_priority)  # fmt: skip
-        except _NoHover as exc:
-            log(f"  no hover (start {starts}): {exc.why}")
+        except (_NoHover, StartFailed) as exc:
+            why = exc.why if isinstance(exc, _NoHover) else str(exc)
+            log(f"  no hover (start {starts}): {why}")
             if not first_failure:
-                first_failure = exc.why
-                continue  # once more
-            results += [Result(sc.name, seed, not_run=f"no hover: {exc.why}") for sc in todo]
+                first_failure = why
+                continue  # once more, in a fresh stack with fresh ports
+            results += [Result(sc.name, seed, not_run=f"no hover: {why}") for sc in todo]
             break
         except StackError as exc:
             results += [Result(sc.name, seed, not_run=str(exc)) for sc in todo]

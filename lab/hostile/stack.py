@@ -47,6 +47,16 @@ class StackError(RuntimeError):
     """The stack cannot be started at all (not a failure of the vehicle)."""
 
 
+class StartFailed(RuntimeError):
+    """This start of the stack failed for a transient reason (e.g. a port picked as free was
+    taken before ``sitl serve`` bound it): a fresh stack, with fresh ports, may start."""
+
+
+def _last_line(text: str) -> str:
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    return lines[-1] if lines else "(no output)"
+
+
 class TruthTail:
     """Reads a growing truth log incrementally (complete lines only)."""
 
@@ -181,7 +191,7 @@ class Stack:
         self.link_url = f"udpin:127.0.0.1:{self.ports['offboard_target']}"
         if self.options.serial:
             if not wait_for(path_file.exists, 30.0):
-                raise RuntimeError(f"sitl serve wrote no pty path:\n{self.sitl.output()[-2000:]}")
+                raise StartFailed(f"sitl serve wrote no pty path: {_last_line(self.sitl.output())}")
             self.serial_relay = Remote("serial_relay", sitl_path=path_file.read_text().strip())
             self.link_url = self.serial_relay.info["companion_path"]
         self.config_path.write_text(toml_text(self.companion_config()))

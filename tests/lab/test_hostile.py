@@ -258,3 +258,34 @@ def test_the_table_has_a_row_per_run_with_its_verdict():
     assert "NOT RUN: no hover" in lines[4] and "FAIL: a start never hovered" in lines[5]
     js = results_json([ok, skipped])
     assert js[0]["ok"] and js[0]["figures"]["late_percent"] == 1.0 and not js[1]["ok"]
+
+
+def test_a_stack_whose_start_fails_is_started_afresh(monkeypatch, tmp_path):
+    """A transient start failure (a port taken between picking and binding it) costs one fresh
+    stack, is reported in a row of its own, and loses no scenario; a second one ends the kind
+    with every scenario marked not run, not with a traceback."""
+    from lab.hostile import scenarios as sc
+    from lab.hostile.stack import StartFailed
+
+    serial = [s for s in SCENARIOS if s.stack == "serial"][:1]
+    calls = []
+
+    def flaky(todo, wd, *args, **kwargs):
+        calls.append(wd)
+        if len(calls) == 1:
+            raise StartFailed("sitl serve wrote no pty path: port in use")
+        return [sc.Result(s.name, 1) for s in todo], []
+
+    monkeypatch.setattr(sc, "_run_in_stack", flaky)
+    results = sc.run_stack(serial, tmp_path / "w", 1, SHORT)
+    assert len(calls) == 2 and calls[0] != calls[1]  # a fresh work directory
+    assert [r.scenario for r in results] == ["start:serial", serial[0].name]
+    assert "port in use" in results[0].failures[0] and results[1].ok
+
+    def broken(todo, wd, *args, **kwargs):
+        raise StartFailed("sitl serve wrote no pty path: port in use")
+
+    monkeypatch.setattr(sc, "_run_in_stack", broken)
+    results = sc.run_stack(serial, tmp_path / "v", 1, SHORT)
+    assert [r.scenario for r in results] == ["start:serial", serial[0].name]
+    assert "port in use" in results[1].not_run
