@@ -71,8 +71,9 @@ def axis_harmonics(spec: ScenarioSpec) -> tuple[float, tuple[int, int], tuple[fl
 
 def budget(log: dict[str, np.ndarray], omega: float, ks: tuple[int, int],
            window: tuple[float, float]) -> dict[str, dict[str, complex | float]]:  # fmt: skip
-    """Per axis ("x", "y", an axis the reference does not move along left out): the phasors ``drag``, ``pd``, ``loop`` (module docstring, 1/s) and
-    the attitude loop's ``lag_s`` at k w (phase of attitude over set-point, s), from a log of
+    """Per axis ("x", "y"; an axis the reference does not move along is left out): the phasors
+    ``drag``, ``pd``, ``loop`` (module docstring, 1/s), the harmonic ``k`` and the attitude
+    loop's ``lag_s`` at k w (phase of attitude over set-point, s), from a log of
     :data:`COLUMNS` arrays (world x, y; heading zero; angles in rad)."""
     t = log["t"]
     w = (t >= window[0]) & (t <= window[1])
