@@ -1,13 +1,13 @@
 """``python -m lab.tilt_budget``: where the tilt that carries a trajectory's drag comes from.
 
 One flight per inner law (adaptive, oracle, pid) behind the paper's lateral PD (Sec. III-C) on a
-campaign trajectory scenario (its first flight: the paper vehicle with sensor seed 1, the
-``--quick`` flight), logging the true attitude, the attitude set-point, position, velocity and
-the reference every control cycle.  On a figure-8 or a circle every signal is periodic, so each
-horizontal axis is taken at its harmonic k w of the trajectory's frequency w (figure-8: x at w,
-y at 2 w; circle: both at w), fitted by least squares over the steady part (the ramps and a
-second either side left out).  At that frequency, per unit reference velocity v_r (phasors,
-1/s; the real part is in phase with the velocity):
+campaign trajectory scenario (its first flight, the paper vehicle with sensor seed 1, i.e. the
+``--quick`` flight, or another with ``--flight``), logging the true attitude, the attitude
+set-point, position, velocity and the reference every control cycle. On a figure-8 or a circle
+every signal is periodic, so each horizontal axis is taken at its harmonic k w of the
+trajectory's frequency w (figure-8: x at w, y at 2 w; circle: both at w), fitted by least
+squares over the steady part (the ramps and a second either side left out). At that frequency,
+per unit reference velocity v_r (phasors, 1/s; the real part is in phase with the velocity):
 
 * ``drag`` D = -(a - a_tilt) / v: the acceleration a_tilt = g tan(tilt) (the thrust that holds
   altitude) does not explain, i.e. the plant's drag rate;
@@ -134,11 +134,12 @@ def setpoint_probe(lag_s: float = 0.0, drag_rate: float = 0.0, dt: float = 0.02)
 
 
 def fly_logged(
-    spec: ScenarioSpec, controller: str, freeze_at: float | None = None
+    spec: ScenarioSpec, controller: str, freeze_at: float | None = None, flight_index: int = 0
 ) -> dict[str, np.ndarray]:
-    """The scenario's first flight with ``controller`` behind the paper's PD; :data:`COLUMNS`.
-    ``freeze_at`` (s): the adaptive law stops adapting then (its estimate is kept)."""
-    vspec, seed = spec.flights[0]
+    """The scenario's ``flight_index``-th flight (vehicle and sensor seed) with ``controller``
+    behind the paper's PD; :data:`COLUMNS`.  ``freeze_at`` (s): the adaptive law stops adapting
+    then (its estimate is kept)."""
+    vspec, seed = spec.flights[flight_index]
     vehicle = vspec.build()
     core = make_core(controller, vehicle, spec.flight_config(vehicle, "paper"))
     rows: list[tuple[float, ...]] = []
@@ -174,23 +175,30 @@ def report(
     lag_s: float = 0.0,
     drag_rate: float = 0.0,
     freeze_at: float | None = None,
+    flight_index: int = 0,
 ) -> list[str]:
     """Markdown lines: per law the RMS over the trajectory and, on a figure-8 or circle, the
-    budget of each axis (probes and ``freeze_at``: :func:`setpoint_probe`, :func:`fly_logged`)."""
-    spec = scenario_by_name(name, quick=True)
+    budget of each axis (probes and ``freeze_at``: :func:`setpoint_probe`, :func:`fly_logged`;
+    ``flight_index``: which of the full campaign's flights, 0 the ``--quick`` one)."""
+    spec = scenario_by_name(name)
+    if not 0 <= flight_index < len(spec.flights):
+        raise ValueError(f"--flight: {name} has flights 0 to {len(spec.flights) - 1}")
     t0, traj = spec.trajectory
     try:
         freq = axis_harmonics(spec)
     except ValueError:
         freq = None
     frozen = "" if freeze_at is None else f", adaptation frozen at {freeze_at} s"
-    title = f"{name}: set-point lag {lag_s} s (adaptive), drag feed-forward {drag_rate} /s"
+    vehicle = spec.flights[flight_index][0].label
+    title = (
+        f"{name} ({vehicle}): set-point lag {lag_s} s (adaptive), drag feed-forward {drag_rate} /s"
+    )
     lines = [title + frozen,
              "", "| law | 3-D RMS cm | axis | drag D | pd | loop | pd + loop | loop lag ms |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
     for law in laws:
         with setpoint_probe(lag_s if law == "adaptive" else 0.0, drag_rate):
-            log = fly_logged(spec, law, freeze_at)
+            log = fly_logged(spec, law, freeze_at, flight_index)
         rms = 100.0 * rms_position(log, (t0, t0 + traj.duration))
         if freq is None:
             lines.append(f"| {law} | {rms:.2f} | | | | | | |")
@@ -213,11 +221,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--setpoint-lag", type=float, default=0.0, help="s, the adaptive law only")
     ap.add_argument("--drag-feedforward", type=float, default=0.0, help="1/s, every law")
     ap.add_argument("--freeze-at", type=float, help="s: the adaptive law stops adapting then")
+    ap.add_argument(
+        "--flight", type=int, default=0, help="which of the row's flights (0: --quick's)"
+    )
     args = ap.parse_args(argv)
     for name in args.scenarios:
         print(
             "\n".join(
-                report(name, args.laws, args.setpoint_lag, args.drag_feedforward, args.freeze_at)
+                report(
+                    name,
+                    args.laws,
+                    args.setpoint_lag,
+                    args.drag_feedforward,
+                    args.freeze_at,
+                    args.flight,
+                )
             ),
             "\n",
         )

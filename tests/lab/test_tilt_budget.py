@@ -90,3 +90,8 @@ def test_report_flies_each_law_and_budgets_each_axis():
     assert len(rows) == 4  # two laws, two axes
     drag = [float(r.split("|")[4]) for r in rows]
     assert all(0.3 < d < 0.6 for d in drag), drag  # the plant's drag rate, 1/s
+
+
+def test_a_flight_the_row_does_not_have_is_refused():
+    with pytest.raises(ValueError, match="--flight: circle_drag has flights 0 to 4"):
+        report("circle_drag", ("pid",), flight_index=5)
