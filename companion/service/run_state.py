@@ -21,6 +21,7 @@ thread so that the loop never waits for the disk; the first and the last are syn
 from __future__ import annotations
 
 import json
+import logging
 import os
 import threading
 import time
@@ -30,6 +31,8 @@ from pathlib import Path
 
 from companion.service.model_store import atomic_write
 from companion.service.scheduling import normal_priority
+
+log = logging.getLogger("companion.service.run_state")
 
 STATES = ("running", "airborne", "clean-exit")
 MAX_BYTES = 4096
@@ -147,6 +150,25 @@ class RunStateFile:
         if pending is not None:
             return self._write(pending)
         return True
+
+    def track(self, airborne: str | None) -> None:
+        """Each pass of the loop: ``airborne`` (why the vehicle may be in the air, or None on
+        the ground: :func:`~companion.core.commands.airborne`) as ``airborne`` / ``running``,
+        written in the background when it changes."""
+        if airborne is not None:
+            self.write_soon("airborne", airborne)
+        else:
+            self.write_soon("running", "on the ground")
+
+    def end(self, clean: bool, airborne: str | None) -> None:
+        """At the exit: ``clean-exit`` if the loop ended normally with the vehicle on the
+        ground (``airborne`` None); an exit in the air is logged, as are write errors."""
+        if clean and airborne is not None:
+            log.warning("exiting while the vehicle may be airborne (%s): the next start holds "
+                        "on the ground", airborne)  # fmt: skip
+        ok = self.finish(clean and airborne is None, airborne or "")
+        if not ok or self.errors:
+            log.error("run state: %d write errors, last: %s", self.errors, self.last_error)
 
     def _run(self) -> None:
         normal_priority()  # started by the control loop: not with its real-time priority

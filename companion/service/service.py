@@ -1,14 +1,15 @@
 """``companion run``: the 50 Hz flight service around :class:`~companion.core.flight.FlightCore`.
 
 The thin I/O shell (docs/design.md, Architecture): the autopilot behind its interface
-(:mod:`companion.autopilot.interface`: MAVLink or PX4's uXRCE-DDS bridge), the mocap receiver
-(:mod:`companion.service.mocap_receiver`), the local command socket
-(:mod:`companion.service.command_socket`, read at most once per pass of the loop, within its
-budgets), the run logs (:mod:`companion.service.run_logs`), the run-state file
-(:mod:`companion.service.run_state`), and hooks for telemetry and the systemd watchdog
-(:mod:`companion.service.hooks`).  The offboard sequence is pure
-(:mod:`companion.core.sequence`): the service feeds it and performs the actions it returns.  All
-of it runs in one thread; the core is called between I/O, never raced.
+(:mod:`companion.autopilot.interface`: MAVLink or PX4's uXRCE-DDS bridge), the inputs read into
+the core between cycles (:mod:`companion.service.inputs`: the link, the mocap receiver
+:mod:`companion.service.mocap_receiver`, the local command socket
+:mod:`companion.service.command_socket`), the run logs (:mod:`companion.service.run_logs`), the
+run-state file (:mod:`companion.service.run_state`), the learned model
+(:mod:`companion.service.learned_model`), shadow mode (:mod:`companion.service.shadow_mode`) and
+hooks for telemetry and the systemd watchdog (:mod:`companion.service.hooks`).  The offboard
+sequence is pure (:mod:`companion.core.sequence`): the service feeds it and performs the actions
+it returns.  All of it runs in one thread; the core is called between I/O, never raced.
 
 **Loop.**  ``clock.wait_until(next cycle, poll)`` blocks on the sockets (attitude samples go to
 the core as they arrive), then one control cycle: commands, the sequence, ``core.step(t)``, one
@@ -33,13 +34,10 @@ sequence requests no OFFBOARD and no arming, and a mismatch refuses to fly for t
 arm -> take-off -> hover -> land -> disarm, or a hold on the ground after an unclean end of the
 previous run; the service calls it once per cycle and performs the actions it returns.
 
-**Shadow mode** (``[control] mode = "shadow"``, :mod:`companion.core.shadow`): no sequence,
-no OFFBOARD request, no arming, no setpoint stream; the link also collects the autopilot's own
-motor outputs, which with the attitude samples and the position filter's altitude feed a
-:class:`~companion.core.shadow.ShadowIdentifier`; between cycles, every
-``control.shadow.identify_interval`` s, it identifies A, the report goes out as a ``shadow``
-event (service log, state log, telemetry), the controller's A_hat is set to the estimate (so the
-state log and telemetry carry it) and the model store saves it (``[model] save``).
+**Shadow mode** (``[control] mode = "shadow"``, :mod:`companion.service.shadow_mode`): no
+sequence, no OFFBOARD request, no arming, no setpoint stream; the autopilot's own motor outputs
+and the attitude samples feed an identifier, whose estimates become the controller's A_hat and
+are saved.
 
 **Commands** (local socket and Zenoh alike) are range-checked
 (:func:`companion.core.commands.check_limits`); ``disarm`` in the air needs ``"force": true``;
@@ -56,16 +54,13 @@ disarm, at most ``sequence.shutdown_timeout`` s, then exit 0; a second signal st
 
 from __future__ import annotations
 
-import contextlib
 import errno
 import gc
 import json
 import logging
 import math
 import os
-import select
 import signal
-import socket
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -81,10 +76,7 @@ from companion.autopilot.interface import (
     ParamRequest,
 )
 from companion.core.commands import Command, CommandError, airborne, apply_command, check_limits
-from companion.core.config_loader import host_port
-from companion.core.errors import ConfigError
 from companion.core.flight import FLYING, Event, FlightCore
-from companion.core.measurements import PositionSample
 from companion.core.sequence import (
     Action,
     Arm,
@@ -95,19 +87,11 @@ from companion.core.sequence import (
     SequenceState,
     SetOffboard,
 )
-from companion.core.shadow import ShadowIdentifier
 from companion.core.vehicle_check import GeometryCheck
 from companion.io.clock import Clock, make_clock, precise_timers
 from companion.io.cpu_usage import CpuUsage
 from companion.io.files import state_path
-from companion.io.instance import (
-    Address,
-    InstanceLock,
-    PortInUse,
-    StartError,
-    lock_path,
-    port_in_use,
-)
+from companion.io.instance import InstanceLock, StartError, lock_path
 from companion.logs.log_files import (
     LogDirectory,
     RetentionPolicy,
@@ -118,11 +102,14 @@ from companion.service.command_socket import CommandSocket, runtime_path
 from companion.service.config import ServiceConfig
 from companion.service.fault_injection import FaultInjector
 from companion.service.hooks import NullTelemetry, NullWatchdog, TelemetryPublisher, Watchdog
+from companion.service.inputs import InputPump
+from companion.service.learned_model import LearnedModel
 from companion.service.mocap_receiver import MocapReceiver
-from companion.service.model_store import ModelSaver, start_estimate
+from companion.service.ports import port_in_use_error
 from companion.service.run_logs import RunRecorder, link_latest, log_paths, open_state_log
 from companion.service.run_state import RunStateFile
 from companion.service.scheduling import idle_latency_limits, set_fifo
+from companion.service.shadow_mode import ShadowMode
 from companion.telemetry.snapshot import CycleSnapshot
 
 log = logging.getLogger("companion.service.service")
@@ -166,11 +153,13 @@ class Service:
         self.instance = InstanceLock.acquire(lock_path(cfg.logging.directory))
         self.link = self._make_link()
         self.faults = FaultInjector.from_config(cfg.debug)
-        self.model_saver = self._start_model()
-        self.shadow = self._start_shadow()
-        self._was_flying = False
+        self.model = LearnedModel(cfg.model, cfg.estimate, self.core.controller, self._event)
+        self.shadow = ShadowMode.start(cfg, self.link, self.core.controller, self._event)
         self.mocap = MocapReceiver(cfg.mocap, kernel_stamps=not self.clock.lockstep)
         self.commands = self._open_commands()
+        self.inputs = InputPump(
+            self.link, self.mocap, self.commands, self.core, self.clock, self.shadow
+        )
         self.run_state = RunStateFile(state_path(cfg.sequence.run_state), self.paths.run_id)
         self.sequence = self._start_sequence(self.run_state.hold)
         self.geometry = GeometryCheck(cfg.estimate, cfg.sequence.require_autopilot_geometry)
@@ -188,10 +177,6 @@ class Service:
         self._next_counter_log = 0.0
         self._last_rejected: dict[str, int] = {}
         self._stop_event = threading.Event()
-        self._commands_served = False  # the command socket was read in this pass of the loop
-        self._run_airborne = False  # what the run-state file says: the vehicle may be in the air
-        #: mocap positions the core accepted, with the stream's resets, not yet forwarded
-        self._accepted_positions: list[tuple[PositionSample, int]] = []
 
     @property
     def seq(self) -> SequenceState:
@@ -244,83 +229,15 @@ class Service:
             elif isinstance(action, Exit):
                 self.exit_code = action.code
 
-    def _start_model(self) -> ModelSaver | None:
-        """Start from the saved A_hat if opted in (refused: A_hat_0); the saver if saving."""
-        m = self.cfg.model
-        path = state_path(m.path)
-        if m.load_on_start:
-            start = start_estimate(path, self.cfg.estimate, self.core.controller)
-            (log.info if start.loaded else log.warning)("%s", start.message)
-            self._event(0.0, "model", start.message)
-        if not m.save:
-            return None
-        return ModelSaver(
-            path, self.cfg.estimate, self.core.a0, m.save_interval_s,
-            on_error=lambda e: log.warning("cannot save the learned model: %s", e),
-        )  # fmt: skip
-
-    def _start_shadow(self) -> ShadowIdentifier | None:
-        """Shadow mode: watch the motor outputs; the identifier, its prior the estimate the
-        controller starts from (A_hat_0 or the loaded model)."""
-        ctl = self.cfg.control
-        if ctl.mode != "shadow":
-            return None
-        sc = ctl.shadow
-        self.link.watch_outputs(sc.outputs, sc.output_rate_hz)
-        text = (f"shadow mode: never OFFBOARD, never armed, no motor commands; reading "
-                f"{sc.outputs.upper()} at {sc.output_rate_hz:g} Hz, identifying A every "
-                f"{sc.identify_interval:g} s")  # fmt: skip
-        log.info("%s", text)
-        self._event(0.0, "shadow", text)
-        return ShadowIdentifier(sc, self.core.controller.a_hat, self.cfg.estimate.n_rotors)
-
-    def _shadow_identify(self, t: float) -> None:
-        """One identification (between cycles): report it; an estimate the controller accepts
-        becomes its A_hat and is saved in the background."""
-        report = self.shadow.identify(t)
-        text = report.text()
-        if report.result is not None:
-            try:
-                self.core.controller.reset(report.result.a)
-            except ConfigError as exc:
-                self.shadow.best = None
-                text = f"estimate not usable ({exc.reason}): {text}"
-            else:
-                if self.model_saver is not None:
-                    self.model_saver.save_soon(report.result.a)
-                    text += f"; saved to {self.model_saver.path}"
-        self._event(t, "shadow", text)
-
-    def _finish_shadow(self) -> None:
-        """At exit: the newest estimate written synchronously (unless already saved)."""
-        saver, best = self.model_saver, self.shadow.best if self.shadow else None
-        if saver is not None and best is not None:
-            saver.save_now(best.a)
-            saver.close()
-
-    def _save_model(self, t: float, final: bool = False) -> None:
-        """Periodic (background), at touchdown (background) and at exit (synchronous)."""
-        saver, ctl = self.model_saver, self.core.controller
-        stats = getattr(ctl, "stats", None)
-        if saver is None or stats is None or stats.updates == 0:
-            return  # nothing learned: keep what is saved
-        flying = self.core.mode in FLYING
-        if final:
-            saver.save_now(ctl.a_hat)
-            saver.close()
-        elif self._was_flying and not flying:
-            saver.save_soon(ctl.a_hat)
-        elif self.core.adaptation_enabled and saver.due(t):
-            saver.maybe_save(t, ctl.a_hat)
-        self._was_flying = flying
-
     def close(self, clean: bool = False) -> None:
         """Release everything; ``clean``: the loop ended normally (the run state then says
         ``clean-exit`` unless the vehicle may still be in the air)."""
-        self._finish_run_state(clean)
+        self.run_state.end(clean, airborne(self.core, self.clock.now()))
         self._log_counters(force=True)
-        self._finish_shadow()
-        self._save_model(self.clock.now(), final=True)
+        if self.shadow is not None:
+            self.shadow.finish(self.model)
+        else:
+            self.model.finish()
         self.link.close()
         self.mocap.close()
         if self.commands is not None:
@@ -398,95 +315,30 @@ class Service:
         else:
             eps = LOCKSTEP_EPS if self.clock.lockstep else 0.0
             reached = self.clock.wait_until(self._next_t - eps, self._poll, 0.05)
-        self._read_late()
+        self.inputs.read_late()
         if reached:  # the cycle first: housekeeping would add to the sensor-to-actuator latency
             self._cycle()
         self._housekeeping()
         self.telemetry.wake_if_queued()  # the loop goes idle next
 
-    def _read_late(self) -> None:
-        """Realtime: the link (UDP with kernel receive stamps, or serial) and the stamped mocap
-        socket, read once per pass of the loop (at the cycle's deadline) instead of a wake-up
-        per datagram; samples keep their arrival times (:mod:`companion.io.rx_stamps`)."""
-        if self.link.reads_late:
-            self._read_link()
-        if self.mocap.kernel_stamps:
-            self._drain_mocap()
-
     def _poll(self, timeout: float) -> None:
         self.stats.waits += 1
-        fds = [self.commands] if self.commands and not self._commands_served else []
-        link_fd = None if self.link.reads_late else self.link.fileno()
-        if not self.clock.lockstep and not self.mocap.kernel_stamps:
-            fds.append(self.mocap)
-        # input without a descriptor (DDS): the others looked at, then the link's own wait
-        waits_on_link = link_fd is None and not self.link.reads_late
-        try:
-            if link_fd is not None:
-                fds.append(link_fd)
-            if not waits_on_link:
-                ready = select.select(fds, [], [], timeout)[0]
-            else:
-                ready = select.select(fds, [], [], 0)[0] if fds else []
-        except (OSError, ValueError):
-            ready = []
-        if waits_on_link:
-            if not ready:
-                self.link.wait(timeout)
-            self._read_link()
-        elif link_fd is not None and link_fd in ready:
-            self._read_link()
-        if self.mocap in ready:
-            self._drain_mocap()
-        if self.commands is not None and self.commands in ready:
-            self.commands.receive()  # within its budget; applied between cycles (housekeeping)
-            self._commands_served = True  # not watched again before the next pass
-
-    def _read_link(self) -> None:
-        shadow = self.shadow
-        for sample in self.link.poll():
-            self.core.on_attitude(sample)
-            if shadow is not None:
-                shadow.add_attitude(sample)
-        if shadow is not None:
-            for outputs in self.link.take_outputs():
-                shadow.add_outputs(outputs.t, outputs.pwm)
-
-    def _drain_mocap(self) -> None:
-        """The mocap socket's positions into the flight core; each it accepts is also queued
-        for the autopilot (:meth:`_forward_positions`)."""
-        for sample in self.mocap.poll(self.clock.now()):
-            if self.core.on_position(sample):
-                self._accepted_positions.append((sample, self._mocap_resets()))
-
-    def _forward_positions(self) -> None:
-        """The accepted positions to the autopilot
-        (:meth:`~companion.autopilot.interface.Autopilot.send_position`), between cycles: off
-        the path from the attitude to the motors."""
-        queued, self._accepted_positions = self._accepted_positions, []
-        for sample, resets in queued:
-            self.link.send_position(sample, resets)
-
-    def _mocap_resets(self) -> int:
-        """Discontinuities of the mocap stream so far: the sender's clock restarted, the
-        filter restarted after a gap or re-acquired after a jump (PX4's ``reset_counter``)."""
-        c = self.core.positions.counters
-        return self.mocap.counters.clock_resyncs + c.restarts + c.reacquired
+        self.inputs.poll(timeout)
 
     # -- housekeeping (between cycles) -------------------------------------------------------
     def _housekeeping(self) -> None:
-        self._forward_positions()
+        self.inputs.forward_positions()
         self.link.housekeeping()
         t = self.clock.now()
         for ev in self.link.drain_events():
             self._on_link_event(t, ev)
         self._check_geometry(t)
         self._handle_commands(t)
-        self._track_run_state(t)
+        self.run_state.track(airborne(self.core, t))
         if self._stop_event.is_set():
             self._stopping(t)
         if self.shadow is not None and self.shadow.due(t):
-            self._shadow_identify(t)
+            self.shadow.identify(t, self.model)
         self._log_counters()
         self._flush_events()
         if self.seq.flown and self.exit_code is None:
@@ -555,18 +407,7 @@ class Service:
         self.core.events.append(Event(t, kind, detail))
 
     def rejected_counts(self) -> dict[str, int]:
-        counts = {f"link.{k}": v for k, v in self.link.counters.rejected().items()}
-        counts.update({f"mocap.{k}": v for k, v in self.mocap.counters.rejected().items()})
-        counts["core.attitude"] = self.core.rejected_attitude
-        positions = self.core.positions.counters.rejected()
-        counts.update({f"core.position.{k}": v for k, v in positions.items()})
-        if self.commands is not None:
-            counts["commands.rejected"] = self.commands.rejected
-            counts["commands.unauthorized"] = self.commands.unauthorized
-            counts["commands.dropped"] = self.commands.dropped
-        if self.shadow is not None:
-            counts["shadow.outputs"] = self.shadow.rejected_outputs
-        return counts
+        return self.inputs.rejected_counts()
 
     def _log_counters(self, force: bool = False) -> None:
         wall = time.monotonic()
@@ -604,7 +445,7 @@ class Service:
         pending = []
         if self.commands is not None:
             pending = self.commands.take()
-            self._commands_served = False  # a new pass: watch the socket again
+            self.inputs.commands_taken()  # a new pass: watch the socket again
         pending += self.telemetry.poll_commands()
         for cmd, reply in pending:
             self.stats.commands += 1
@@ -662,24 +503,6 @@ class Service:
     def _sequence(self, t: float) -> None:
         self._perform(self.sequence.step(t, time.monotonic(), self.link.status, self.core))
 
-    def _track_run_state(self, t: float) -> None:
-        """``airborne`` / ``running`` in the run-state file as the vehicle leaves and regains
-        the ground (:func:`~companion.core.commands.airborne`; written in the background)."""
-        up = airborne(self.core, t)
-        if (up is not None) != self._run_airborne:
-            self._run_airborne = up is not None
-            self.run_state.write_soon("airborne" if up else "running", up or "on the ground")
-
-    def _finish_run_state(self, clean: bool) -> None:
-        up = airborne(self.core, self.clock.now())
-        if clean and up is not None:
-            log.warning("exiting while the vehicle may be airborne (%s): the next start holds "
-                        "on the ground", up)  # fmt: skip
-        ok = self.run_state.finish(clean and up is None, up or "")
-        if not ok or self.run_state.errors:
-            log.error("run state: %d write errors, last: %s", self.run_state.errors,
-                      self.run_state.last_error)  # fmt: skip
-
     def _maybe_exit_landed(self) -> None:
         self._perform(self.sequence.exit_when_landed(time.monotonic(), self.link.status))
 
@@ -695,7 +518,7 @@ class Service:
         t = self.clock.now()
         late_us = (t - self._next_t) * 1e6  # realtime: how late the cycle started
         if self.clock.lockstep:
-            self._drain_mocap()  # the datagrams sent before this ATTITUDE are queued already
+            self.inputs.drain_mocap()  # the datagrams sent before this ATTITUDE are queued already
             self._next_t = t + self.dt
         else:
             self._next_t += self.dt
@@ -709,7 +532,7 @@ class Service:
         send = out.stream and self.link.status.connected and self.seq.withhold is None
         if self.shadow is not None:
             send = False  # shadow mode: never a motor command
-            self._shadow_altitude(t)
+            self.shadow.add_altitude(t, self.core.positions)
         latency_us = None
         if send:
             self.link.send_motors(MotorCommand(t, out.c, stopped=out.mode not in FLYING))
@@ -717,21 +540,12 @@ class Service:
             latency_us = (time.perf_counter_ns() - self.link.last_attitude_ns) / 1000.0
         compute_s = (time.perf_counter_ns() - start_ns) * 1e-9  # core step + actuator send
         self.stats.cycles += 1
-        self._save_model(t)
+        self.model.on_cycle(t, self.core.mode in FLYING, self.core.adaptation_enabled)
         self.recorder.cycle(out, self.core, send, latency_us, late_us)
         snap = CycleSnapshot.of(out, self.core, compute_s, self._state_log_dropped())
         self.telemetry.publish_cycle(snap, wake=False)
         if send or self.shadow is not None:
             self.watchdog.watchdog()
-
-    def _shadow_altitude(self, t: float) -> None:
-        """The position filter's altitude and vertical velocity to the identifier (fresh mocap
-        only)."""
-        core = self.core
-        if core.positions.t is None or core.positions.age(t) > self.cfg.failsafe.mocap_timeout:
-            return
-        (_, _, z), (_, _, vz) = core.positions.predict(t)
-        self.shadow.add_altitude(t, z, vz)
 
     def _state_log_dropped(self) -> int:
         """Records and events the state log's full queue dropped so far (telemetry health)."""
@@ -746,29 +560,6 @@ class Service:
 
 def _addr(address: tuple) -> str:
     return f"{address[0]}:{address[1]}"
-
-
-def configured_ports(cfg: Any) -> list[tuple[str, Address]]:
-    """The UDP ports a service configuration binds: ``(config key, address)`` of the link
-    (``udpin``) and the mocap socket."""
-    out: list[tuple[str, Address]] = []
-    scheme, _, rest = cfg.link.url.partition(":")
-    if scheme in ("udp", "udpin") and cfg.autopilot.backend == "mavlink":
-        with contextlib.suppress(Exception):
-            out.append(("link.url", host_port("link.url", rest)))
-    out.append(("mocap.listen", host_port("mocap.listen", cfg.mocap.listen)))
-    return out
-
-
-def port_in_use_error(cfg: Any) -> StartError:
-    """The :class:`StartError` for an ``EADDRINUSE`` met while binding the service's sockets:
-    :class:`PortInUse` for the first configured port that is busy now."""
-    for key, address in configured_ports(cfg):
-        with contextlib.suppress(OSError):
-            if port_in_use((socket.gethostbyname(address[0]), address[1])):
-                return PortInUse(key, address)
-    return StartError("a UDP port of the configuration is already in use "
-                      "(another companion may be running on this machine)")  # fmt: skip
 
 
 def run_service(cfg: ServiceConfig, **kwargs: Any) -> int:

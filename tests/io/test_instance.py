@@ -17,7 +17,7 @@ from companion.io.instance import (
     port_in_use,
 )
 from companion.service.config import service_config_from_mapping
-from companion.service.service import port_in_use_error
+from companion.service.ports import port_in_use_error
 from tests.e2e_helpers import Proc, free_udp_ports, toml_text, wait_for
 
 
