@@ -22,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 #: the README's hard size limit, bytes
-README_LIMIT = 14 * 1024
+README_LIMIT = 12 * 1024
 #: the commands the README must name
 DEV_COMMANDS = ("python3 dev.py main", "python3 dev.py test")
 #: the tracked files that are text the rules apply to
@@ -92,7 +92,7 @@ def linked_docs() -> list[Path]:
 # -- the repository ------------------------------------------------------------------------------
 
 
-def test_the_readme_is_at_most_14_kb():
+def test_the_readme_is_at_most_12_kb():
     size = len((ROOT / "README.md").read_bytes())
     assert size <= README_LIMIT, f"README.md is {size} bytes, the limit is {README_LIMIT}"
 
