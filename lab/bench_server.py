@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -27,6 +25,7 @@ from companion.core.constants import G
 from companion.core.dynamic_matrix import right_inverse
 from companion.mavlink.env import mavlink as ml
 from companion.mavlink.env import mavutil
+from lab.harness import REPO, Proc
 from sitl.plant.vehicle import load_vehicle
 
 
@@ -44,7 +43,7 @@ class ServerProcess:
         self.log_path = Path(log_path) if log_path else Path(self._tmp.name) / "serve.log"
         self.args = [*args, "--ready-file", str(self.ready_file)] + (["--quiet"] if quiet else [])
         self.ready_timeout = ready_timeout
-        self.proc: subprocess.Popen[bytes] | None = None
+        self.proc: Proc | None = None
         self.ports: dict[str, int] = {}
         self.serial: str | None = None
         self.returncode: int | None = None
@@ -57,18 +56,12 @@ class ServerProcess:
         self.stop()
 
     def start(self) -> None:
-        env = {**os.environ, "MAVLINK20": "1"}
-        root = str(Path(__file__).resolve().parent.parent)
-        env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-        self._log = self.log_path.open("wb")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl", "serve", *self.args],
-            stdout=self._log, stderr=subprocess.STDOUT, env=env, cwd=root,
-        )  # fmt: skip
+        self.proc = Proc(["-m", "sitl", "serve", *self.args], self.log_path,
+                         env={"MAVLINK20": "1"}, cwd=REPO)  # fmt: skip
         deadline = time.monotonic() + self.ready_timeout
         try:
             while not self.ready_file.exists():
-                if self.proc.poll() is not None:
+                if not self.proc.running():
                     raise RuntimeError(f"sitl serve exited early:\n{self.log()}")
                 if time.monotonic() > deadline:
                     raise TimeoutError(f"sitl serve not ready:\n{self.log()}")
@@ -81,23 +74,12 @@ class ServerProcess:
         self.serial = info["serial"]
 
     def log(self) -> str:
-        try:
-            return self.log_path.read_text(errors="replace")
-        except OSError:
-            return ""
+        return self.proc.output() if self.proc is not None else ""
 
     def stop(self, timeout: float = 5.0) -> int | None:
         """SIGINT, wait, then SIGKILL; returns the exit status (idempotent)."""
         if self.proc is not None and self.returncode is None:
-            if self.proc.poll() is None:
-                self.proc.send_signal(signal.SIGINT)
-                try:
-                    self.proc.wait(timeout)
-                except subprocess.TimeoutExpired:
-                    self.proc.kill()
-                    self.proc.wait(timeout)
-            self.returncode = self.proc.returncode
-            self._log.close()
+            self.returncode = self.proc.stop(timeout, signal.SIGINT)
         return self.returncode
 
     def cleanup(self) -> None:

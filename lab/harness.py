@@ -123,14 +123,15 @@ def free_tcp_port() -> int:
 
 
 class Proc:
-    """A child process (``python args...``), output to ``log_path``; :meth:`stop` always ends it.
+    """A child process (``python args...``), output to ``log_path``, run in ``cwd`` (default:
+    ``log_path``'s directory); :meth:`stop` always ends it.
 
     ``cpus``: pinned to those CPUs from before ``exec`` (as ``taskset`` does), so every thread
     it starts inherits them."""
 
     def __init__(
         self, args: list[str], log_path: Path, env: dict | None = None,
-        cpus: set[int] | None = None,
+        cpus: set[int] | None = None, cwd: Path | None = None,
     ) -> None:  # fmt: skip
         self.args = args
         self.log_path = log_path
@@ -138,8 +139,8 @@ class Proc:
         full_env = {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(REPO), **(env or {})}
         pin = None if cpus is None else (lambda: os.sched_setaffinity(0, cpus))
         self.popen = subprocess.Popen(
-            [sys.executable, *args], cwd=log_path.parent, stdout=self._fh, stderr=subprocess.STDOUT,
-            env=full_env, preexec_fn=pin,
+            [sys.executable, *args], cwd=cwd or log_path.parent, stdout=self._fh,
+            stderr=subprocess.STDOUT, env=full_env, preexec_fn=pin,
         )  # fmt: skip
 
     @property
@@ -157,15 +158,21 @@ class Proc:
         if self.popen.poll() is None:
             self.popen.send_signal(sig)
 
-    def stop(self, timeout: float = 5.0) -> int | None:
+    def running(self) -> bool:
+        return self.popen.poll() is None
+
+    def stop(self, timeout: float = 5.0, sig: int | None = None) -> int | None:
+        """``sig`` (default SIGTERM), up to ``timeout`` s for the exit, then SIGKILL; the exit
+        status (idempotent)."""
         if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
+            self.popen.send_signal(signal.SIGTERM if sig is None else sig)
             try:
                 self.popen.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
                 self.popen.kill()
                 self.popen.wait(timeout=5.0)
-        self._fh.close()
+        if not self._fh.closed:
+            self._fh.close()
         return self.popen.returncode
 
 

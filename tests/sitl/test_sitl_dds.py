@@ -224,7 +224,7 @@ def test_sitl_serve_px4_dds_realtime_as_a_user_runs_it(domain_id):
         st = client.until("vehicle_status", lambda s: s.failsafe, "the failsafe")
         assert st.nav_state == NAV_LAND
         client.until("vehicle_status", lambda s: s.arming_state == DISARMED, "disarmed")
-        assert server.proc.poll() is None
+        assert server.proc.running()
     client.close()
     assert server.returncode == 0, server.log()
 

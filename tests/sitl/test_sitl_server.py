@@ -191,7 +191,7 @@ def test_garbage_does_not_crash_it(peer: Peer):
             peer.conn.port.sendto(j, target)  # from the peer's own address too
     ack = peer.command(ml.MAV_CMD_REQUEST_MESSAGE, AUTOPILOT_VERSION)
     assert ack is not None and ack.result == ml.MAV_RESULT_ACCEPTED
-    assert peer.server.proc.poll() is None
+    assert peer.server.proc.running()
 
 
 def test_offboard_rules_and_loss_failsafe():
