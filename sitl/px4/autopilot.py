@@ -35,30 +35,20 @@ the companion's in OFFBOARD, its own in the other modes -- are streamed as ACTUA
 and SERVO_OUTPUT_RAW, both in PWM us (:func:`pwm_us`) as PX4's ``actuator_outputs`` of PWM
 outputs.
 
-Frames: the plant is in the controller's frames (world north-west-up, body FLU); every message
-is converted with :mod:`companion.core.frames`.
+The messages themselves -- the Commander's state encoded as PX4 encodes it, in PX4's frames --
+are built by :class:`sitl.px4.mavlink_messages.MessageBuilder`.
 """
 
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 from companion.core.errors import ConfigError
-from companion.core.frames import (
-    ctrl_euler_to_ned,
-    ctrl_quat_to_ned,
-    ctrl_to_ned,
-    flu_to_frd,
-    ned_to_ctrl,
-)
 from companion.mavlink.env import mavlink as ml  # first: MAVLink 2 before pymavlink loads
-from sitl.plant.dynamics import Multirotor, quat_from_euler, rotate
+from sitl.plant.dynamics import Multirotor
 from sitl.plant.sensors import Sensors
 from sitl.plant.vehicle import VehicleParams
 from sitl.px4.commander import (
@@ -75,52 +65,33 @@ from sitl.px4.commander import (
     pwm_us,
     scaled_sensors,
 )
+from sitl.px4.mavlink_messages import (
+    ACTUATOR_OUTPUT_STATUS,
+    ATTITUDE,
+    ATTITUDE_QUATERNION,
+    AUTOPILOT_VERSION,
+    CAPABILITIES,
+    EXTENDED_SYS_STATE,
+    HEARTBEAT,
+    HIGHRES_IMU,
+    HOME_POSITION,
+    LOCAL_POSITION_NED,
+    MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET,
+    PX4_SW_VERSION,
+    SERVO_OUTPUT_RAW,
+    SYS_STATUS,
+    MessageBuilder,
+    bytewise,
+    decode_custom_mode,
+    encode_custom_mode,
+    geometry_params,
+    mav_type_for,
+)
 
 ALL_LINKS: None = None
 """Outgoing.link for a message every MAVLink link gets (HEARTBEAT, STATUSTEXT, ...)."""
 MOCAP = "mocap"
 """Outgoing.link for a mocap datagram (sent by the mocap emitter as sysid 255 / compid 197)."""
-
-PX4_VERSION = (1, 13, 3)
-FIRMWARE_VERSION_TYPE_OFFICIAL = 255
-PX4_SW_VERSION = (
-    PX4_VERSION[0] << 24
-    | PX4_VERSION[1] << 16
-    | PX4_VERSION[2] << 8
-    | FIRMWARE_VERSION_TYPE_OFFICIAL
-)
-"""flight_sw_version of AUTOPILOT_VERSION: 0x010D03FF for v1.13.3 (official release)."""
-
-MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET = 1024
-"""Bit 10, renamed RESERVED3 in current MAVLink (the message is deprecated), set by PX4 v1.13."""
-
-CAPABILITIES = (
-    ml.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
-    | ml.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-    | ml.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-    | ml.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
-    | ml.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-    | ml.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-    | MAV_PROTOCOL_CAPABILITY_SET_ACTUATOR_TARGET
-    | ml.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
-    | ml.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-    | ml.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-    | ml.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
-)
-"""AUTOPILOT_VERSION.capabilities as PX4 v1.13 reports them (without FTP, not simulated)."""
-
-# Message ids the autopilot can stream or send on request.
-HEARTBEAT = ml.MAVLINK_MSG_ID_HEARTBEAT
-SYS_STATUS = ml.MAVLINK_MSG_ID_SYS_STATUS
-ATTITUDE = ml.MAVLINK_MSG_ID_ATTITUDE
-ATTITUDE_QUATERNION = ml.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
-LOCAL_POSITION_NED = ml.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-HIGHRES_IMU = ml.MAVLINK_MSG_ID_HIGHRES_IMU
-HOME_POSITION = ml.MAVLINK_MSG_ID_HOME_POSITION
-EXTENDED_SYS_STATE = ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
-AUTOPILOT_VERSION = ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION
-SERVO_OUTPUT_RAW = ml.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
-ACTUATOR_OUTPUT_STATUS = ml.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
 
 LINK_PROFILES: dict[str, dict[int, float]] = {
     # PX4 v1.13 MAV_x_MODE "Onboard" (TELEM2 / the offboard UDP link), Hz; the two motor-output
@@ -152,26 +123,6 @@ LINK_PROFILES: dict[str, dict[int, float]] = {
         ACTUATOR_OUTPUT_STATUS: 0.0,
     },
 }
-
-
-def encode_custom_mode(main: int, sub: int = 0) -> int:
-    """PX4's HEARTBEAT custom_mode: main mode in byte 2, sub mode in byte 3."""
-    return (int(main) & 0xFF) << 16 | (int(sub) & 0xFF) << 24
-
-
-def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
-    """(main, sub) from a HEARTBEAT / SET_MODE custom_mode."""
-    return (int(custom_mode) >> 16) & 0xFF, (int(custom_mode) >> 24) & 0xFF
-
-
-def mav_type_for(n_rotors: int) -> int:
-    """HEARTBEAT type from the rotor count (PX4: from the airframe)."""
-    return {
-        4: ml.MAV_TYPE_QUADROTOR,
-        6: ml.MAV_TYPE_HEXAROTOR,
-        8: ml.MAV_TYPE_OCTOROTOR,
-        3: ml.MAV_TYPE_TRICOPTER,
-    }.get(n_rotors, ml.MAV_TYPE_GENERIC)
 
 
 def is_lockstep_tick(msg: Any, system_id: int = 1) -> bool:
@@ -213,34 +164,6 @@ class _Link:
     next_due: dict[int, float] = field(default_factory=dict)
 
 
-def geometry_params(vehicle: VehicleParams) -> dict[str, tuple[float, int]]:
-    """PX4's control allocation parameters of ``vehicle``: name -> (value, MAV_PARAM_TYPE).
-
-    ``CA_ROTORn_PX`` / ``_PY``: rotor n's hub from the true CM in body FRD (PY = -y of the
-    plant's FLU), m; ``CA_ROTORn_KM``: b / k of the rotor (m), positive for a CCW rotor
-    (``src/modules/control_allocator/module.yaml`` in PX4-Autopilot); ``CA_ROTOR_COUNT`` and
-    ``SYS_CTRL_ALLOC`` (1: control allocation, PX4 v1.13) are INT32, the rest REAL32."""
-    out = {
-        "SYS_CTRL_ALLOC": (1.0, ml.MAV_PARAM_TYPE_INT32),
-        "CA_ROTOR_COUNT": (float(vehicle.n_rotors), ml.MAV_PARAM_TYPE_INT32),
-    }
-    for i, (r, spin, k, b) in enumerate(
-        zip(vehicle.positions_from_cm(), vehicle.spins, vehicle.k, vehicle.b, strict=True)
-    ):
-        km = b / k if spin == "ccw" else -b / k
-        for name, value in (("PX", r[0]), ("PY", -r[1]), ("KM", km)):
-            out[f"CA_ROTOR{i}_{name}"] = (float(value), ml.MAV_PARAM_TYPE_REAL32)
-    return out
-
-
-def bytewise(value: float, param_type: int) -> float:
-    """PARAM_VALUE's float field for ``value`` of ``param_type`` as PX4 fills it: an INT32's
-    bytes reinterpreted as a float (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE)."""
-    if param_type != ml.MAV_PARAM_TYPE_INT32:
-        return value
-    return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-
-
 class Autopilot:
     """The simulated PX4 autopilot's MAVLink face over :class:`Commander`; see the module
     docstring."""
@@ -260,7 +183,7 @@ class Autopilot:
         self.core.params.update({name: v for name, (v, _) in geometry.items()})
         #: MAV_PARAM_TYPE of each parameter that is not REAL32
         self.param_types = {name: ty for name, (_, ty) in geometry.items()}
-        self._noise = np.random.default_rng([self.config.seed, 7])
+        self.messages = MessageBuilder(self.core, vehicle, self.config, self.param_types)
         self.counters = Counters()
         self.links: dict[str, _Link] = {}
         self._collected_at = -1
@@ -312,7 +235,7 @@ class Autopilot:
 
     @property
     def custom_mode(self) -> int:
-        return encode_custom_mode(self.main_mode, self.sub_mode)
+        return self.messages.custom_mode
 
     @property
     def offboard(self) -> bool:
@@ -358,21 +281,18 @@ class Autopilot:
                 not any(o.link == name and o.msg.time_boot_ms == now_ms for o in attitude)
                 and name in self.links
             ):
-                attitude.append(Outgoing(self._attitude_msg(), name))
+                attitude.append(Outgoing(self.messages.attitude(), name))
         return mocap + periodic + attitude
 
     def time_boot_ms(self) -> int:
-        return round(self.t * 1000.0)
-
-    def time_usec(self) -> int:
-        return round(self.t * 1e6)
+        return self.messages.time_boot_ms()
 
     def _collect(self, mocap: list[Outgoing], periodic: list[Outgoing],
                  attitude: list[Outgoing]) -> None:  # fmt: skip
         self._collected_at = self.steps
         pos = self.sensors.position(self.t)
         if pos is not None and self.config.mocap_message is not None:
-            mocap.append(Outgoing(self._mocap_msg(pos), MOCAP))
+            mocap.append(Outgoing(self.messages.mocap(pos), MOCAP))
         periodic.extend(self._statustexts())
         t = self.t
         for link in self.links.values():
@@ -456,7 +376,7 @@ class Autopilot:
     def _on_param_request_list(self, msg: Any, link: str) -> list[Outgoing]:
         if not self._for_us(msg.target_system, msg.target_component):
             return []
-        return [Outgoing(self._param_value(name), link) for name in self.params]
+        return [Outgoing(self.messages.param_value(name), link) for name in self.params]
 
     def _on_param_request_read(self, msg: Any, link: str) -> list[Outgoing]:
         if not self._for_us(msg.target_system, msg.target_component):
@@ -467,7 +387,7 @@ class Autopilot:
             name = names[msg.param_index]
         if name not in self.params:
             return []
-        return [Outgoing(self._param_value(name), link)]
+        return [Outgoing(self.messages.param_value(name), link)]
 
     def _on_param_set(self, msg: Any, link: str) -> list[Outgoing]:
         if not self._for_us(msg.target_system, msg.target_component):
@@ -477,7 +397,7 @@ class Autopilot:
             return []  # PX4: unknown parameters get no PARAM_VALUE
         if self.core.set_param(name, float(msg.param_value)) is not None:
             self.counters.params_refused += 1  # answered with the unchanged value
-        return [Outgoing(self._param_value(name), ALL_LINKS)]
+        return [Outgoing(self.messages.param_value(name), ALL_LINKS)]
 
     _HANDLERS: dict[str, Callable[[Autopilot, Any, str], list[Outgoing]]] = {
         "SET_ACTUATOR_CONTROL_TARGET": _on_actuator,
@@ -579,149 +499,14 @@ class Autopilot:
     }
 
     # ---------------------------------------------------------------------------------------
-    # outgoing messages
+    # outgoing messages (sitl.px4.mavlink_messages)
 
     def build(self, msg_id: int) -> Any:
         """The message ``msg_id`` describing the current state."""
-        return self._BUILDERS[msg_id](self)
+        return self.messages.build(msg_id)
 
     def heartbeat(self) -> Any:
-        base = ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.armed:
-            base |= ml.MAV_MODE_FLAG_SAFETY_ARMED
-        if self.failsafe:
-            status = ml.MAV_STATE_CRITICAL
-        else:
-            status = ml.MAV_STATE_ACTIVE if self.armed else ml.MAV_STATE_STANDBY
-        return ml.MAVLink_heartbeat_message(
-            mav_type_for(self.vehicle.n_rotors), ml.MAV_AUTOPILOT_PX4, base, self.custom_mode,
-            status, 3,
-        )  # fmt: skip
-
-    def _attitude_msg(self) -> Any:
-        a = self.core.attitude
-        roll, pitch, yaw = ctrl_euler_to_ned(a.phi, a.theta, a.psi)
-        p, q, r = flu_to_frd((a.p, a.q, a.r))
-        return ml.MAVLink_attitude_message(self.time_boot_ms(), roll, pitch, yaw, p, q, r)
-
-    def _attitude_quaternion_msg(self) -> Any:
-        a = self.core.attitude
-        qw, qx, qy, qz = ctrl_quat_to_ned(quat_from_euler(a.phi, a.theta, a.psi))
-        p, q, r = flu_to_frd((a.p, a.q, a.r))
-        return ml.MAVLink_attitude_quaternion_message(self.time_boot_ms(), qw, qx, qy, qz, p, q, r)
-
-    def _local_position_msg(self) -> Any:
-        n = self._noise.standard_normal(6)
-        sp, sv = self.config.position_noise, self.config.velocity_noise
-        pos = self.plant.frame_position()
-        vel = self.plant.velocity
-        x, y, z = ctrl_to_ned(tuple(pos[i] + sp * n[i] for i in range(3)))  # type: ignore[arg-type]
-        vx, vy, vz = ctrl_to_ned(tuple(vel[i] + sv * n[3 + i] for i in range(3)))  # type: ignore[arg-type]
-        return ml.MAVLink_local_position_ned_message(self.time_boot_ms(), x, y, z, vx, vy, vz)
-
-    def _body(self, v: Sequence[float]) -> tuple[float, float, float]:
-        """A world (north, west, up) vector in body FRD."""
-        w, x, y, z = self.plant.quaternion
-        return flu_to_frd(rotate((w, -x, -y, -z), v))
-
-    def _highres_imu_msg(self) -> Any:
-        a = self.core.attitude
-        ax, ay, az = self._body(self.core.specific_force)
-        gx, gy, gz = flu_to_frd((a.p, a.q, a.r))
-        mx, my, mz = self._body(ned_to_ctrl((0.21, 0.01, 0.43)))
-        alt = self.config.home[2] + self.plant.frame_position()[2]
-        pressure = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
-        return ml.MAVLink_highres_imu_message(
-            self.time_usec(), ax, ay, az, gx, gy, gz, mx, my, mz, pressure, 0.0, alt, 35.0, 0x1FFF
-        )
-
-    def _sys_status_msg(self) -> Any:
-        sensors = (
-            ml.MAV_SYS_STATUS_SENSOR_3D_GYRO
-            | ml.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-            | ml.MAV_SYS_STATUS_SENSOR_3D_MAG
-            | ml.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-            | ml.MAV_SYS_STATUS_SENSOR_VISION_POSITION
-            | ml.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-            | ml.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-            | ml.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-            | ml.MAV_SYS_STATUS_AHRS
-            | ml.MAV_SYS_STATUS_PREARM_CHECK
-            | ml.MAV_SYS_STATUS_SENSOR_BATTERY
-        )
-        health = sensors if not self.plant.crashed else sensors & ~ml.MAV_SYS_STATUS_PREARM_CHECK
-        return ml.MAVLink_sys_status_message(
-            sensors, sensors, health, 250, 16200, 500 if self.armed else 50, 90, 0, 0, 0, 0, 0, 0
-        )
-
-    def _extended_sys_state_msg(self) -> Any:
-        if self.plant.on_ground:
-            landed = ml.MAV_LANDED_STATE_ON_GROUND
-        elif self.core.landing:
-            landed = ml.MAV_LANDED_STATE_LANDING
-        else:
-            landed = ml.MAV_LANDED_STATE_IN_AIR
-        return ml.MAVLink_extended_sys_state_message(ml.MAV_VTOL_STATE_UNDEFINED, landed)
-
-    def _home_position_msg(self) -> Any:
-        lat, lon, alt = self.config.home
-        return ml.MAVLink_home_position_message(
-            round(lat * 1e7), round(lon * 1e7), round(alt * 1000), 0.0, 0.0, 0.0,
-            (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, self.time_usec(),
-        )  # fmt: skip
-
-    def _autopilot_version_msg(self) -> Any:
-        uid = 0x5349544C00000000 | self.config.system_id  # "SITL"
-        return ml.MAVLink_autopilot_version_message(
-            CAPABILITIES, PX4_SW_VERSION, PX4_SW_VERSION, 0x050200FF, 0x00110000,
-            list(b"0e0c2f5a"), [0] * 8, list(b"c5d9ba0e"), 0x26AC, 0x0011, uid, [0] * 18,
-        )  # fmt: skip
-
-    def _mocap_msg(self, pos: Any) -> Any:
-        x, y, z = ctrl_to_ned((pos.x, pos.y, pos.z))
-        usec = round(pos.t * 1e6)
-        if self.config.mocap_message == "vision_position_estimate":
-            roll, pitch, yaw = ctrl_euler_to_ned(*self.plant.euler())
-            return ml.MAVLink_vision_position_estimate_message(usec, x, y, z, roll, pitch, yaw)
-        q = ctrl_quat_to_ned(self.plant.quaternion)
-        return ml.MAVLink_att_pos_mocap_message(usec, list(q), x, y, z)
-
-    def _param_value(self, name: str) -> Any:
-        names = list(self.params)
-        ty = self.param_types.get(name, ml.MAV_PARAM_TYPE_REAL32)
-        return ml.MAVLink_param_value_message(
-            name.encode("ascii"), bytewise(self.params[name], ty), ty, len(names),
-            names.index(name),
-        )  # fmt: skip
-
-    def _outputs_us(self) -> list[float]:
-        """The PWM of each motor output the last chunk applied (disarmed: :data:`PWM_MIN`)."""
-        return [pwm_us(c) for c in self.core.applied]
-
-    def _servo_output_raw_msg(self) -> Any:
-        us = [round(x) for x in self._outputs_us()][:16]
-        us += [0] * (16 - len(us))  # 0: an unused output
-        return ml.MAVLink_servo_output_raw_message(self.time_usec() & 0xFFFFFFFF, 0, *us)
-
-    def _actuator_output_status_msg(self) -> Any:
-        us = self._outputs_us()[:32]
-        return ml.MAVLink_actuator_output_status_message(
-            self.time_usec(), len(us), us + [0.0] * (32 - len(us))
-        )
-
-    _BUILDERS: dict[int, Callable[[Autopilot], Any]] = {
-        HEARTBEAT: heartbeat,
-        SYS_STATUS: _sys_status_msg,
-        EXTENDED_SYS_STATE: _extended_sys_state_msg,
-        HOME_POSITION: _home_position_msg,
-        ATTITUDE: _attitude_msg,
-        ATTITUDE_QUATERNION: _attitude_quaternion_msg,
-        HIGHRES_IMU: _highres_imu_msg,
-        LOCAL_POSITION_NED: _local_position_msg,
-        AUTOPILOT_VERSION: _autopilot_version_msg,
-        SERVO_OUTPUT_RAW: _servo_output_raw_msg,
-        ACTUATOR_OUTPUT_STATUS: _actuator_output_status_msg,
-    }
+        return self.messages.heartbeat()
 
 
 __all__ = [
