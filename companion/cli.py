@@ -76,6 +76,9 @@ def _run(args: argparse.Namespace) -> int:
         return run_service(
             cfg, run_id=args.run_id, watchdog=SdNotifier.from_environment(), telemetry=telemetry
         )
+    except ConfigError as exc:  # what this machine refused at the start, as check-config says it
+        print(error_line(exc, args.config), file=sys.stderr)
+        return 2
     finally:
         if telemetry is not None:
             telemetry.close()

@@ -8,10 +8,11 @@ adaptive law accepting it) and of its layout
 (:func:`~companion.core.vehicle_check.check_vehicle`: full rank, yaw balanced, thrust-to-weight
 in range, a level hover within reach), every file the configuration names (telemetry secrets
 and certificates readable, the signing key readable and well-formed: a systemd credential is
-there only inside the unit, where ``ExecStartPre=`` runs the check too) and the command
-socket's group.  Any problem is one :class:`~companion.core.errors.ConfigError` naming the key or
-the file; :func:`error_line` makes it the single line both commands print.  Exit status 0 when
-valid, 2 when not.
+there only inside the unit, where ``ExecStartPre=`` runs the check too), the command
+socket's group, the mocap addresses (the sources resolve, ``listen`` is an address of this
+machine) and the log directory (writable, or creatable).  Any problem is one
+:class:`~companion.core.errors.ConfigError` naming the key or the file; :func:`error_line` makes
+it the single line both commands print.  Exit status 0 when valid, 2 when not.
 """
 
 from __future__ import annotations
@@ -159,6 +160,34 @@ def check_files(cfg: ServiceConfig) -> None:
         group_id(cfg.commands.group)
 
 
+def check_directory(key: str, path: Path) -> None:
+    """``path`` (named by ``key``) is a directory this process can write to, or one it can
+    create: the nearest existing directory above it is writable."""
+    p = path
+    try:
+        while not p.exists() and p != p.parent:
+            p = p.parent
+        is_dir = p.is_dir()
+    except OSError as exc:
+        raise ConfigError(key, f"cannot use {path}: {exc.strerror or exc}") from None
+    if not is_dir:
+        raise ConfigError(key, f"cannot use {path}: {p} is not a directory")
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise ConfigError(key, f"cannot use {path}: {p} is not writable")
+
+
+def check_machine(cfg: ServiceConfig) -> None:
+    """What the service's start needs of this machine, without taking anything a running
+    companion holds: the mocap addresses (:func:`~companion.service.mocap_receiver.check_addresses`:
+    the sources resolve, ``listen`` is an address here; its port may be busy) and the log
+    directory (there and writable, or creatable)."""
+    from companion.io.files import state_path
+    from companion.service.mocap_receiver import check_addresses
+
+    check_addresses(cfg.mocap)
+    check_directory("logging.directory", state_path(cfg.logging.directory))
+
+
 def check_layout_sanity(cfg: ServiceConfig) -> None:
     """The physical sanity of the configured layout (:func:`check_vehicle`: A_hat_0 full rank,
     yaw balanced, thrust-to-weight in range, a level hover within reach); ConfigError
@@ -175,6 +204,7 @@ def checked_config(data: Mapping[str, Any]) -> ServiceConfig:
     check_estimate(cfg)
     check_layout_sanity(cfg)
     check_files(cfg)
+    check_machine(cfg)
     return cfg
 
 

@@ -61,6 +61,7 @@ from companion.core.estimator import within_reach
 from companion.core.frames import ned_to_ctrl
 from companion.core.measurements import PositionSample
 from companion.io import rx_stamps
+from companion.io.instance import PortInUse, bind_udp
 from companion.io.rx_stamps import SenderClock
 from companion.mavlink.codec import LAYOUTS, ScanCounters, hot_frame, next_frame
 from companion.mavlink.env import mavlink  # sets MAVLINK20 before pymavlink
@@ -192,18 +193,62 @@ def _ned_position(msg: Any) -> NedPosition | None:
     return int(getattr(msg, stamp)), float(msg.x), float(msg.y), float(msg.z)
 
 
+def _resolve(key: str, host: str) -> str:
+    """The IPv4 address of ``host``; ConfigError naming ``key`` if it does not resolve."""
+    try:
+        return socket.gethostbyname(host)
+    except (OSError, UnicodeError) as exc:
+        why = getattr(exc, "strerror", None) or exc
+        raise ConfigError(key, f"cannot resolve {host!r}: {why}") from None
+
+
+def allowed_addresses(cfg: MocapConfig, prefix: str = "mocap") -> set[str]:
+    """The addresses of ``allowed_sources``; ConfigError naming the key for a name that does
+    not resolve."""
+    return {_resolve(f"{prefix}.allowed_sources", h) for h in cfg.allowed_sources}
+
+
+def bind_listen(sock: socket.socket, cfg: MocapConfig, port: int | None = None,
+                prefix: str = "mocap") -> None:  # fmt: skip
+    """Bind ``sock`` to ``listen`` (to ``port`` on its host instead when given: 0 probes the
+    address alone) without address reuse (:func:`companion.io.instance.bind_udp`:
+    :class:`~companion.io.instance.PortInUse` for a port another process holds); ConfigError
+    naming the key for a host that does not resolve or is not an address of this machine."""
+    key = f"{prefix}.listen"
+    host, listen_port = host_port(key, cfg.listen)
+    address = (_resolve(key, host), listen_port if port is None else port)
+    try:
+        bind_udp(sock, address, key)
+    except PortInUse:
+        raise
+    except OSError as exc:
+        raise ConfigError(key, f"cannot listen on {host}: {exc.strerror or exc}") from None
+
+
+def check_addresses(cfg: MocapConfig, prefix: str = "mocap") -> None:
+    """What :class:`MocapReceiver` needs of this machine, without taking its port (a running
+    companion may hold it): every allowed source resolves, ``listen`` is an address here."""
+    allowed_addresses(cfg, prefix)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        bind_listen(probe, cfg, 0, prefix)
+
+
 class MocapReceiver:
-    """A non-blocking UDP receiver of mocap positions; see the module docstring."""
+    """A non-blocking UDP receiver of mocap positions; see the module docstring.  A source or
+    listen address this machine cannot use is a ConfigError naming the key."""
 
     def __init__(self, cfg: MocapConfig, kernel_stamps: bool = False) -> None:
         self.cfg = cfg
         self.counters = MocapCounters()
-        self._allowed = {socket.gethostbyname(h) for h in cfg.allowed_sources}
+        self._allowed = allowed_addresses(cfg)
         self.clock = SenderClock(continuity=within_reach)
         self._next_resync_log = -math.inf
-        host, port = host_port("mocap.listen", cfg.listen)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((host, port))
+        try:
+            bind_listen(self.sock, cfg)
+        except BaseException:
+            self.sock.close()
+            raise
         self.sock.setblocking(False)
         self.address = self.sock.getsockname()
         #: arrival times from the kernel's receive stamps (False: the time of the read)

@@ -161,7 +161,11 @@ class Service:
         self.core = FlightCore(cfg)
         self.dt = self.core.dt
         self.paths = log_paths(cfg, run_id)
-        self.logs = LogDirectory(self.paths.directory, RetentionPolicy.from_config(cfg.logging))
+        try:
+            self.logs = LogDirectory(self.paths.directory, RetentionPolicy.from_config(cfg.logging))
+        except OSError as exc:  # config_check.check_directory passed, the kernel refuses
+            raise ConfigError("logging.directory", f"cannot create {self.paths.directory}: "
+                              f"{exc.strerror or exc}") from None  # fmt: skip
         #: one service per state directory: held until close() (companion.io.instance)
         self.instance = InstanceLock.acquire(lock_path(cfg.logging.directory))
         self.link = self._make_link()

@@ -109,10 +109,29 @@ CORPUS: dict[str, tuple[object, tuple[str, ...]]] = {
         .encode(),
         ("commands.group", "no such group"),
     ),  # fmt: skip
+    "mocap on an address not of this machine": (
+        example_with("listen", '"192.0.2.1:14600"', "mocap").encode(),
+        ("mocap.listen", "192.0.2.1"),
+    ),
+    "an unresolvable mocap source": (
+        example_with("allowed_sources", '["no-such-host.invalid"]', "mocap").encode(),
+        ("mocap.allowed_sources", "no-such-host.invalid"),
+    ),
+    "a log directory under a regular file": (
+        lambda tmp: _logs_under_a_file(tmp),
+        ("logging.directory", "not a directory"),
+    ),
     "a directory": (lambda tmp: tmp, ("is a directory",)),
     "a named pipe": (lambda tmp: _fifo(tmp / "fifo"), ("not a regular file",)),
     "a missing file": (lambda tmp: tmp / "none.toml", ("file not found",)),
 }
+
+
+def _logs_under_a_file(tmp: Path) -> Path:
+    (tmp / "a-file").write_text("")
+    path = tmp / "c.toml"
+    path.write_text(example_with("directory", f'"{tmp / "a-file" / "logs"}"', "logging"))
+    return path
 
 
 def _fifo(path: Path) -> Path:
@@ -183,6 +202,29 @@ def test_the_installed_commands_print_no_traceback(tmp_path, name):
                               text=True, timeout=60, cwd=tmp_path)  # fmt: skip
         assert_one_line_error(proc.returncode, proc.stderr, CORPUS[name][1], path)
         assert proc.stdout == ""
+
+
+@pytest.mark.parametrize(
+    ("name", "key"),
+    [("mocap on an address not of this machine", "mocap.listen"),
+     ("an unresolvable mocap source", "mocap.allowed_sources"),
+     ("a log directory under a regular file", "logging.directory")],
+)  # fmt: skip
+def test_what_the_machine_refuses_at_start_is_one_line_even_past_the_check(
+    tmp_path, capsys, monkeypatch, name, key
+):
+    """Should the machine change between the check and the start (an address removed, a name
+    no longer resolving), the service's own start refuses the same files with the same line."""
+    monkeypatch.setattr("companion.service.config_check.check_machine", lambda cfg: None)
+    text = make(tmp_path, name).read_text()
+    if key != "logging.directory":
+        text = text.replace('directory = "logs"', f'directory = "{tmp_path / "logs"}"', 1)
+    text = text.replace("[telemetry]\n# publish telemetry over Zenoh\nenabled = true",
+                        "[telemetry]\nenabled = false", 1)  # fmt: skip
+    path = tmp_path / "past-the-check.toml"
+    path.write_text(text.replace('"run-state.json"', f'"{tmp_path / "run-state.json"}"', 1))
+    status = main(["run", "--config", str(path), "--no-commands"])
+    assert_one_line_error(status, capsys.readouterr().err, (key,), path)
 
 
 def mutate(text: bytes, edits: list[tuple[int, int, int]]) -> bytes:
