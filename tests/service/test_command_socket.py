@@ -22,6 +22,7 @@ from companion.service.command_socket import (
     HANDLE_BUDGET,
     Authorizer,
     CommandClientError,
+    CommandsConfig,
     CommandSocket,
     Peer,
     default_socket,
@@ -29,6 +30,7 @@ from companion.service.command_socket import (
     send_command,
     unix_address,
 )
+from companion.service.config import service_config_from_mapping
 from tests.e2e_helpers import FakeAutopilot, free_udp_ports, wait_for
 from tests.service.test_service import Running, service_config
 
@@ -246,6 +248,12 @@ def test_a_burst_is_read_within_the_budgets_and_the_excess_dropped(served):
         except BlockingIOError:
             break
     assert replies == 0, "no work spent on replies to dropped datagrams"
+
+
+def test_the_local_command_channel_is_off_by_default():
+    """A configuration that does not ask for it serves no local command channel at all."""
+    assert CommandsConfig().enabled is False
+    assert service_config_from_mapping({}).commands.enabled is False
 
 
 def test_runtime_paths_and_the_clients_default():
