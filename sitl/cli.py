@@ -17,13 +17,9 @@ def _signing_key(path: str | None) -> bytes | None:
         return None
     from pathlib import Path
 
-    from companion.mavlink.signing import parse_key
+    from companion.mavlink.signing import parse_key, read_key_file
 
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise ConfigError("--signing-key", f"cannot read {path}: {exc.strerror}") from None
-    return parse_key(data, "auto", "--signing-key")
+    return parse_key(read_key_file(Path(path), "--signing-key"), "auto", "--signing-key")
 
 
 def _serve(args: argparse.Namespace) -> int:

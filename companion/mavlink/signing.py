@@ -34,6 +34,7 @@ import hashlib
 import hmac
 import os
 import re
+import stat
 import struct
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -139,14 +140,34 @@ def key_path(cfg: Any, env: Mapping[str, str] | None = None) -> tuple[Path, str]
     return Path(creds) / cfg.credential_name, "signing.credential_name"
 
 
-def load_key(cfg: Any, env: Mapping[str, str] | None = None) -> bytes:
-    """Read the key configured in ``cfg`` (a :class:`SigningConfig`); errors name the key."""
-    path, where = key_path(cfg, env)
+#: the largest key file read (a passphrase of a few kB at most; a raw or hex key is 32 / 64)
+MAX_KEY_FILE_BYTES = 4096
+
+
+def read_key_file(path: Path, where: str) -> bytes:
+    """The bytes of the key file ``path``: a regular file of at most
+    :data:`MAX_KEY_FILE_BYTES` (a device, a pipe or a directory is refused before it is
+    opened, so it can neither block nor be read forever); ConfigError naming ``where``."""
     try:
-        data = path.read_bytes()
+        st = path.stat()
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(where, f"the signing key {path} is not a regular file")
+        with path.open("rb") as fh:
+            data = fh.read(MAX_KEY_FILE_BYTES + 1)
     except OSError as exc:
-        raise ConfigError(where, f"cannot read the signing key {path}: {exc.strerror}") from None
-    return parse_key(data, cfg.key_format, where)
+        why = exc.strerror or exc
+        raise ConfigError(where, f"cannot read the signing key {path}: {why}") from None
+    if len(data) > MAX_KEY_FILE_BYTES:
+        raise ConfigError(where, f"the signing key {path} is too large "
+                          f"(> {MAX_KEY_FILE_BYTES} bytes)")  # fmt: skip
+    return data
+
+
+def load_key(cfg: Any, env: Mapping[str, str] | None = None) -> bytes:
+    """Read the key configured in ``cfg`` (a :class:`SigningConfig`, :func:`read_key_file`);
+    errors name the key."""
+    path, where = key_path(cfg, env)
+    return parse_key(read_key_file(path, where), cfg.key_format, where)
 
 
 @dataclass

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import socket
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -75,6 +77,27 @@ def test_missing_key_names_the_source(tmp_path):
     assert exc.value.field == "signing.key_file"
     with pytest.raises(ConfigError, match="cannot read"):
         load_key(replace(SigningConfig(enabled=True)), env={"CREDENTIALS_DIRECTORY": str(tmp_path)})
+
+
+@pytest.mark.parametrize("special", ["/dev/zero", "fifo", "directory"])
+def test_a_key_file_that_is_not_a_regular_file_is_refused_without_reading_it(tmp_path, special):
+    """/dev/zero as the key file made check-config and run read forever; a named pipe would
+    block them on its open."""
+    path = {"/dev/zero": Path("/dev/zero"), "fifo": tmp_path / "fifo", "directory": tmp_path}[
+        special
+    ]
+    if special == "fifo":
+        os.mkfifo(path)
+    with pytest.raises(ConfigError, match="not a regular file") as exc:
+        load_key(SigningConfig(enabled=True, key_file=str(path)), env={})
+    assert exc.value.field == "signing.key_file" and str(path) in str(exc.value)
+
+
+def test_an_oversized_key_file_is_refused(tmp_path):
+    (tmp_path / "big").write_bytes(b"x" * 100_000)
+    with pytest.raises(ConfigError, match="too large") as exc:
+        load_key(SigningConfig(enabled=True, key_file=str(tmp_path / "big")), env={})
+    assert exc.value.field == "signing.key_file"
 
 
 def test_config_validation():
