@@ -81,6 +81,9 @@ class MocapConfig:
         host_port(f"{prefix}.listen", self.listen)
         if not self.allowed_sources:
             raise ConfigError(f"{prefix}.allowed_sources", "must list at least one source address")
+        if not all(isinstance(h, str) and h.strip() for h in self.allowed_sources):
+            raise ConfigError(f"{prefix}.allowed_sources", "an empty address (it would match no "
+                              f"sender): {list(self.allowed_sources)!r}")  # fmt: skip
         if not (0.0 <= self.latency < 1.0):
             raise ConfigError(f"{prefix}.latency", f"must be in [0, 1) s, got {self.latency}")
         check_positive(f"{prefix}.max_position", self.max_position)

@@ -117,6 +117,10 @@ CORPUS: dict[str, tuple[object, tuple[str, ...]]] = {
         example_with("allowed_sources", '["no-such-host.invalid"]', "mocap").encode(),
         ("mocap.allowed_sources", "no-such-host.invalid"),
     ),
+    "an empty mocap source": (
+        example_with("allowed_sources", '["192.168.1.10", ""]', "mocap").encode(),
+        ("mocap.allowed_sources", "empty"),
+    ),
     "a log directory under a regular file": (
         lambda tmp: _logs_under_a_file(tmp),
         ("logging.directory", "not a directory"),
