@@ -36,6 +36,7 @@ def _counts_text(r: Result) -> str:
     rejected = c.pop("companion_rejected", {})
     keep = []
     for k in ("stalls", "stall_ms_max", "bursts", "future_frames", "random_time_frames",
+              "shifted_frames",
               "junk_sent", "rate", "sent", "sent_back", "sent_back_mavlink", "spoofed_sent",
               "bad_frames_sent", "unsigned_sent", "noise_kB_per_s", "delivered", "accepted",
               "intruder_exit", "landed", "took_off_again", "took_over_in_air",

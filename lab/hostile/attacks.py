@@ -119,7 +119,9 @@ class MocapRelay(_Thread):
     * :meth:`future_frame` -- after the next real frame, one copy with ``time_usec`` ``jump`` s
       ahead;
     * :meth:`random_times` -- after every real frame a copy with a uniformly random
-      ``time_usec`` in [0, 2^42) us.
+      ``time_usec`` in [0, 2^42) us;
+    * :meth:`shift_times` -- every real frame forwarded with ``time_usec`` ``jump`` s later (a
+      sender whose clock jumped; :meth:`passthrough` jumps it back).
     """
 
     def __init__(self, dst_port: int) -> None:
@@ -139,14 +141,16 @@ class MocapRelay(_Thread):
         self._next_release = 0.0
         self._future_us: int | None = None
         self._random: np.random.Generator | None = None
+        self._shift_us = 0
         self.forwarded = 0
+        self.shifted = 0
         self.bursts = 0
         self.injected = 0
         self.start()
 
     def passthrough(self) -> None:
         with self._lock:
-            self._burst, self._random, self._future_us = None, None, None
+            self._burst, self._random, self._future_us, self._shift_us = None, None, None, 0
         self._release()
 
     def burst(self, period: float) -> None:
@@ -161,6 +165,30 @@ class MocapRelay(_Thread):
     def random_times(self, rng: np.random.Generator) -> None:
         with self._lock:
             self._random = rng
+
+    def shift_times(self, jump: float) -> None:
+        with self._lock:
+            self._shift_us = round(jump * 1e6)
+
+    def _reencoded(self, msg, stamp: int) -> bytes:
+        """``msg`` (an ATT_POS_MOCAP) again with ``time_usec`` ``stamp``, a valid CRC."""
+        self._encoder.seq = (msg.get_seq() + 1) % 256
+        return bytes(self._encoder.att_pos_mocap_encode(stamp, msg.q, msg.x, msg.y, msg.z)
+                     .pack(self._encoder))  # fmt: skip
+
+    def _position(self, data: bytes):
+        msgs = self._parser.parse_buffer(data) or []
+        return next((m for m in msgs if m.get_type() == "ATT_POS_MOCAP"), None)
+
+    def _shifted(self, data: bytes) -> bytes:
+        """``data`` as the current clock shift forwards it."""
+        with self._lock:
+            shift = self._shift_us
+        msg = self._position(data) if shift else None
+        if msg is None:
+            return data
+        self.shifted += 1
+        return self._reencoded(msg, msg.time_usec + shift)
 
     def _send(self, data: bytes) -> None:
         with contextlib.suppress(OSError):
@@ -182,14 +210,11 @@ class MocapRelay(_Thread):
             self._future_us = None
         if future is None and rng is None:
             return None
-        msgs = self._parser.parse_buffer(data) or []
-        msg = next((m for m in msgs if m.get_type() == "ATT_POS_MOCAP"), None)
+        msg = self._position(data)
         if msg is None:
             return None
         stamp = msg.time_usec + future if future is not None else int(rng.integers(0, 2**42))
-        self._encoder.seq = (msg.get_seq() + 1) % 256
-        copy = self._encoder.att_pos_mocap_encode(stamp, msg.q, msg.x, msg.y, msg.z)
-        return bytes(copy.pack(self._encoder))
+        return self._reencoded(msg, stamp)
 
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -202,6 +227,7 @@ class MocapRelay(_Thread):
                     data, _ = self.rx.recvfrom(65536)
                 except OSError:
                     continue
+                data = self._shifted(data)
                 extra = self._extra(data)
                 if extra is not None:
                     self.injected += 1

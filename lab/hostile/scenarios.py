@@ -194,6 +194,22 @@ def mocap_random_time(ctx: Context) -> Outcome:
     return _window(ctx, body)
 
 
+def mocap_clock_jump(ctx: Context) -> Outcome:
+    """The mocap sender's clock jumps 100 s ahead for the attack, and back at its end."""
+    relay = ctx.stack.mocap_relay
+
+    def body() -> dict:
+        before = relay.get("shifted")
+        relay.call("shift_times", 100.0)
+        try:
+            ctx.stack.sleep(ctx.durations.attack)
+        finally:
+            relay.call("passthrough")
+        return {"shifted_frames": relay.get("shifted") - before}
+
+    return _window(ctx, body)
+
+
 def _flood_targets(ctx: Context, which: str) -> list[tuple[str, int]]:
     st = ctx.stack
     if which == "mavlink":
@@ -401,6 +417,9 @@ SCENARIOS: tuple[Scenario, ...] = (
        "one mocap frame with time_usec 10 s ahead"),
     _s("mocap_random_time", "udp", mocap_random_time,
        "a copy of every mocap frame with a random time_usec (allowed source)"),
+    _s("mocap_clock_jump", "udp", mocap_clock_jump,
+       "the mocap sender's clock jumps 100 s ahead, and back after the attack",
+       max_error_m=0.05),
     _s("flood_mavlink", "udp", _flood("mavlink"), "junk datagrams on the MAVLink port",
        max_late_percent=1.0),
     _s("flood_mocap", "udp", _flood("mocap"), "junk datagrams on the mocap port",

@@ -96,6 +96,7 @@ def _attack_counted(name: str, fig: Figures) -> str | None:
         "mocap_burst_50": c.get("bursts", 0) > 0,
         "mocap_future_frame": c.get("future_frames", 0) == 1,
         "mocap_random_time": c.get("random_time_frames", 0) > 0,
+        "mocap_clock_jump": c.get("shifted_frames", 0) > 0 and rejected > 0,
         "flood_mavlink": c.get("junk_sent", 0) > 0 and rejected > 0,
         "flood_mocap": c.get("junk_sent", 0) > 0 and rejected > 0,
         "flood_commands": c.get("junk_sent", 0) > 0,
@@ -234,6 +235,15 @@ def test_mocap_relay_bursts_and_restamps():
         real, copy = sink.recv(1000), sink.recv(1000)
         (m,) = parser.parse_buffer(copy)
         assert m.get_type() == "ATT_POS_MOCAP" and m.time_usec != 6000 and m.x == 1.0
+        relay.passthrough()
+        relay.shift_times(100.0)  # the real frames themselves, 100 s later, nothing added
+        send(7000)
+        (m,) = parser.parse_buffer(sink.recv(1000))
+        assert m.time_usec == 7000 + 100_000_000 and m.x == 1.0 and relay.shifted == 1
+        relay.passthrough()
+        send(8000)
+        (m,) = parser.parse_buffer(sink.recv(1000))
+        assert m.time_usec == 8000
     finally:
         relay.close()
         sink.close()
