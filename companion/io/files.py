@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+import sys
 import tomllib
 from collections.abc import Mapping
 from pathlib import Path
@@ -56,8 +57,13 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), f"not valid TOML: {exc}") from None
-    except (ValueError, RecursionError, MemoryError) as exc:  # a 5,000-digit integer, nesting
+    except ValueError as exc:  # Python's own limit, hit by a number of thousands of digits
+        if "integer string conversion" in str(exc):
+            raise ConfigError(str(path), "not usable TOML: an integer of more than "
+                              f"{sys.get_int_max_str_digits()} digits") from None  # fmt: skip
         raise ConfigError(str(path), f"not usable TOML: {type(exc).__name__}: {exc}") from None
+    except (RecursionError, MemoryError) as exc:  # nesting too deep, a file too large to hold
+        raise ConfigError(str(path), f"not usable TOML: {type(exc).__name__}") from None
 
 
 def load_trajectory(path: str | Path) -> Trajectory:

@@ -50,7 +50,7 @@ CORPUS: dict[str, tuple[object, tuple[str, ...]]] = {
     "a UTF-16 byte-order mark": (b"\xff\xfe" + EXAMPLE.encode(), ("not UTF-8",)),
     "a 5,000-digit integer": (
         example_with("keep", "9" * 5000, "logging").encode(),
-        ("not usable TOML", "digits"),
+        ("not usable TOML", "an integer of more than"),
     ),
     "a 4,000-digit integer for a float": (
         example_with("max_altitude", "9" * 4000, "mission").encode(),
