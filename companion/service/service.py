@@ -76,6 +76,7 @@ from companion.autopilot.interface import (
     ParamRequest,
 )
 from companion.core.commands import Command, CommandError, airborne, apply_command, check_limits
+from companion.core.errors import ConfigError
 from companion.core.flight import FLYING, Event, FlightCore
 from companion.core.sequence import (
     Action,
