@@ -9,7 +9,9 @@ critically damped references (:class:`~companion.core.trajectory.ReferenceAxis`)
 motor commands equal FlightCore's (``tests/core/test_flight_batch.py``).
 
 Not covered (FlightCore only): landing, mocap loss / blind descent, sample rejection,
-trajectories, the tracking law.
+trajectories, the tracking law, and the lift-off check
+(:class:`~companion.core.spinup.LiftOffCheck`;
+``sitl liftoff`` flies the campaign's random vehicles through FlightCore with it).
 """
 
 from __future__ import annotations
