@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -148,22 +149,32 @@ def stalls(ctx: Context) -> Outcome:
     return _window(ctx, lambda: _attack(ctx, [s]))
 
 
-def _burst(period: float) -> Callable[[Context], Outcome]:
+def _relay_mode(
+    mode: str, arg: Callable[[Context], Any], counter: str, result: str
+) -> Callable[[Context], Outcome]:
+    """The mocap relay in ``mode`` (its argument ``arg(ctx)``) for the attack, pass-through
+    after it; the outcome counts ``result``: how much the relay's ``counter`` grew."""
+
     def run(ctx: Context) -> Outcome:
         relay = ctx.stack.mocap_relay
 
         def body() -> dict:
-            before = relay.get("bursts")
-            relay.call("burst", period)
+            before = relay.get(counter)
+            relay.call(mode, arg(ctx))
             try:
                 ctx.stack.sleep(ctx.durations.attack)
             finally:
                 relay.call("passthrough")
-            return {"bursts": relay.get("bursts") - before}
+            return {result: relay.get(counter) - before}
 
         return _window(ctx, body)
 
     return run
+
+
+def _burst(period: float) -> Callable[[Context], Outcome]:
+    """Mocap delivered in bursts every ``period`` s."""
+    return _relay_mode("burst", lambda _ctx: period, "bursts", "bursts")
 
 
 def mocap_future_frame(ctx: Context) -> Outcome:
@@ -179,35 +190,11 @@ def mocap_future_frame(ctx: Context) -> Outcome:
     return _window(ctx, body)
 
 
-def mocap_random_time(ctx: Context) -> Outcome:
-    relay = ctx.stack.mocap_relay
+#: a copy of every mocap frame with a random time_usec, from the allowed source
+mocap_random_time = _relay_mode("random_times", _rng, "injected", "random_time_frames")
 
-    def body() -> dict:
-        before = relay.get("injected")
-        relay.call("random_times", _rng(ctx))
-        try:
-            ctx.stack.sleep(ctx.durations.attack)
-        finally:
-            relay.call("passthrough")
-        return {"random_time_frames": relay.get("injected") - before}
-
-    return _window(ctx, body)
-
-
-def mocap_clock_jump(ctx: Context) -> Outcome:
-    """The mocap sender's clock jumps 100 s ahead for the attack, and back at its end."""
-    relay = ctx.stack.mocap_relay
-
-    def body() -> dict:
-        before = relay.get("shifted")
-        relay.call("shift_times", 100.0)
-        try:
-            ctx.stack.sleep(ctx.durations.attack)
-        finally:
-            relay.call("passthrough")
-        return {"shifted_frames": relay.get("shifted") - before}
-
-    return _window(ctx, body)
+#: the mocap sender's clock jumps 100 s ahead for the attack, and back at its end
+mocap_clock_jump = _relay_mode("shift_times", lambda _ctx: 100.0, "shifted", "shifted_frames")
 
 
 def _flood_targets(ctx: Context, which: str) -> list[tuple[str, int]]:
