@@ -175,7 +175,8 @@ class Autopilot(Protocol):
 
     status: AutopilotStatus
     counters: Any  # a dataclass with rejected() (Counters)
-    last_attitude_ns: int  # time.perf_counter_ns() at the newest attitude's arrival
+    #: perf_counter_ns() at the newest attitude coming in: read (lockstep) or arrival (realtime)
+    last_attitude_ns: int
 
     @property
     def reads_late(self) -> bool: ...

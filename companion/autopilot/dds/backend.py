@@ -310,8 +310,20 @@ class DdsAutopilot:
         else:
             t = self._service_time(r)
             self._px4_clock = (t, t_us)
-        self.last_attitude_ns = time.perf_counter_ns() - round((r.taken_at - r.arrived_at) * 1e9)
+        self.last_attitude_ns = self._attitude_in_ns(r)
         out.append(AttitudeSample(t, *ned_attitude_to_ctrl(roll, pitch, yaw, p, q_rate, r_rate)))
+
+    def _attitude_in_ns(self, r: Received) -> int:
+        """``perf_counter_ns()`` of ``r``'s attitude coming in, the start of the reaction time
+        (:attr:`~companion.autopilot.interface.Autopilot.last_attitude_ns`), defined as on the
+        MAVLink link: in lockstep the service's take of the sample (MAVLink: its read of the
+        datagram; neither includes the wake-up that precedes it), in realtime its arrival
+        (MAVLink: the kernel's receive stamp; here the writer's source timestamp, exact on this
+        host)."""
+        now = time.perf_counter_ns()
+        if self.clock.lockstep:
+            return now
+        return now - round((r.taken_at - r.arrived_at) * 1e9)
 
     def _on_status(self, r: Received) -> None:
         msg, st = r.data, self.status

@@ -17,6 +17,7 @@ from companion.autopilot.dds.backend import (
     motor_controls,
     visual_odometry,
 )
+from companion.autopilot.dds.transport import Received
 from companion.autopilot.interface import (
     ArmRequest,
     AutopilotConfig,
@@ -26,7 +27,7 @@ from companion.autopilot.interface import (
 )
 from companion.autopilot.mavlink_link import LinkConfig
 from companion.core.measurements import PositionSample
-from companion.io.clock import RealtimeClock
+from companion.io.clock import LockstepClock, RealtimeClock
 from tests.autopilot.dds.fake_px4 import NAV_OFFBOARD, FakePx4
 
 DEADLINE = 20.0  # s: discovery on a loaded 2-core machine can take seconds
@@ -446,3 +447,21 @@ def test_forward_mocap_off_writes_no_visual_odometry(pair):
     t0 = connected_and_quiet(ap, fake)
     ap.send_position(PositionSample(t0, 0.0, 0.0, 1.0), reset_counter=0)
     assert ap.counters.positions_sent == 0 and ap.counters.sent == 0
+
+
+@pytest.mark.parametrize("lockstep", [False, True])
+def test_the_reaction_time_starts_as_on_the_mavlink_link(lockstep):
+    """The start of attitude in -> motors out (``last_attitude_ns``): in realtime the sample's
+    arrival (5 ms before it was taken here), in lockstep its take by the service, as the MAVLink
+    link's read of the datagram (no wake-up before it counted on either)."""
+    clock = LockstepClock() if lockstep else RealtimeClock()
+    ap = DdsAutopilot(AutopilotConfig(backend="px4-dds"), LinkConfig(), clock)
+    now = time.monotonic()
+    r = Received(data=None, source_time_ns=0, taken_at=now, arrived_at=now - 0.005)
+    before = time.perf_counter_ns()
+    start = ap._attitude_in_ns(r)
+    age_ms = (time.perf_counter_ns() - start) / 1e6
+    if lockstep:
+        assert start >= before and age_ms < 5.0
+    else:
+        assert 5.0 <= age_ms < 50.0
