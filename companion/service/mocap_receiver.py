@@ -61,7 +61,7 @@ from companion.core.estimator import within_reach
 from companion.core.frames import ned_to_ctrl
 from companion.core.measurements import PositionSample
 from companion.io import rx_stamps
-from companion.io.instance import PortInUse, bind_udp
+from companion.io.instance import bind_udp
 from companion.io.rx_stamps import SenderClock
 from companion.mavlink.codec import LAYOUTS, ScanCounters, hot_frame, next_frame
 from companion.mavlink.env import mavlink  # sets MAVLINK20 before pymavlink
@@ -221,9 +221,7 @@ def bind_listen(sock: socket.socket, cfg: MocapConfig, port: int | None = None,
     host, listen_port = host_port(key, cfg.listen)
     address = (_resolve(key, host), listen_port if port is None else port)
     try:
-        bind_udp(sock, address, key)
-    except PortInUse:
-        raise
+        bind_udp(sock, address, key)  # PortInUse is not an OSError: it passes through
     except OSError as exc:
         raise ConfigError(key, f"cannot listen on {host}: {exc.strerror or exc}") from None
 
