@@ -411,15 +411,12 @@ class Service:
     def _event(self, t: float, kind: str, detail: str) -> None:
         self.core.events.append(Event(t, kind, detail))
 
-    def rejected_counts(self) -> dict[str, int]:
-        return self.inputs.rejected_counts()
-
     def _log_counters(self, force: bool = False) -> None:
         wall = time.monotonic()
         if not force and wall < self._next_counter_log:
             return
         self._next_counter_log = wall + COUNTER_LOG_PERIOD
-        counts = self.rejected_counts()
+        counts = self.inputs.rejected_counts()
         changed = {k: v for k, v in counts.items() if v != self._last_rejected.get(k, 0)}
         if changed:
             self._last_rejected = counts
@@ -441,7 +438,7 @@ class Service:
             "mode": self.core.mode.value,
             "link": asdict(self.link.counters),
             "mocap_accepted": self.mocap.counters.accepted,
-            "rejected": {k: v for k, v in self.rejected_counts().items() if v},
+            "rejected": {k: v for k, v in self.inputs.rejected_counts().items() if v},
             "state_log": self.state_log.summary() if self.state_log is not None else None,
         }
 
@@ -501,7 +498,7 @@ class Service:
             "adaptation": self.core.adaptation_enabled,
             "control_mode": self.cfg.control.mode,
             "cycles": self.stats.cycles,
-            "rejected": {k: v for k, v in self.rejected_counts().items() if v},
+            "rejected": {k: v for k, v in self.inputs.rejected_counts().items() if v},
         }
 
     # -- the sequence ------------------------------------------------------------------------
