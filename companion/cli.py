@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from companion.autopilot.interface import PX4_VERSIONS
 from companion.core.commands import MAX_COMMAND_BYTES
 from companion.core.errors import ConfigError, run_command
 from companion.core.trajectory import trajectory_from_mapping
@@ -203,7 +204,7 @@ def _add_run(sub) -> None:
     )
     p.add_argument("--config", help="service configuration (TOML); flags override its keys")
     p.add_argument("--autopilot", choices=("mavlink", "px4-dds"), help="autopilot.backend")
-    p.add_argument("--px4-version", choices=("auto", "1.13", "1.15", "1.16"),
+    p.add_argument("--px4-version", choices=PX4_VERSIONS,
                    help="autopilot.px4_version")  # fmt: skip
     p.add_argument("--dds-domain-id", type=int, help="autopilot.domain_id (px4-dds)")
     p.add_argument("--dds-namespace", help="autopilot.namespace (px4-dds)")

@@ -56,7 +56,7 @@ SECTIONS = {
     "lift-off check'): motors stopped and disarmed when the vehicle's response says the layout "
     "is wrong.",
     "autopilot": "Which autopilot backend: MAVLink (PX4 v1.13, the SITL) or PX4 uXRCE-DDS "
-    "(v1.15 / v1.16, docs/px4-dds.md).",
+    "(v1.15 to v1.17, docs/px4-dds.md).",
     "link": "The MAVLink link to the autopilot (TELEM2 at 921600 on a Pixhawk).",
     "mocap": "Motion-capture input: ATT_POS_MOCAP / VISION_POSITION_ESTIMATE over UDP.",
     "sequence": "What the service does by itself once the link is up (deploy/README.md, "
@@ -181,7 +181,7 @@ DESCRIPTIONS = {
     "failsafe.blind_margin": "s of extra descent after the dead-reckoned ground",
     "autopilot.backend": "'mavlink' (the [link] table) or 'px4-dds' (PX4 v1.15 and later: "
     "MAVLink cannot command motors there)",
-    "autopilot.px4_version": "'1.13', '1.15', '1.16' or 'auto' (1.13 for mavlink, 1.16 for "
+    "autopilot.px4_version": "'1.13', '1.15', '1.16', '1.17' or 'auto' (1.13 for mavlink, 1.16 for "
     "px4-dds)",
     "autopilot.namespace": "px4-dds: PX4's uxrce_dds_client namespace (-n); empty: none",
     "autopilot.domain_id": "px4-dds: DDS domain id, PX4's UXRCE_DDS_DOM_ID, 0..232",

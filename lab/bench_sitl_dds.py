@@ -19,6 +19,7 @@ import math
 import time
 
 from companion.autopilot.dds.transport import DdsTransport
+from companion.autopilot.interface import DDS_DEFAULT, DDS_RELEASES
 from companion.mavlink.env import mavutil
 from lab.bench_dds import percentile
 from lab.bench_server import ServerProcess
@@ -125,7 +126,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=200, help="steps per block")
     ap.add_argument("--blocks", type=int, default=5)
-    ap.add_argument("--px4-version", default="1.16", choices=("1.15", "1.16"))
+    ap.add_argument("--px4-version", default=DDS_DEFAULT, choices=DDS_RELEASES)
     ap.add_argument("--domain-id", type=int, default=91)
     a = ap.parse_args()
     rtts = run(a.steps, a.blocks, a.px4_version, a.domain_id)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
+from companion.autopilot.interface import DDS_DEFAULT, DDS_RELEASES, MAVLINK_MAX_PX4, dds_release
 from companion.core.errors import ConfigError
 
 
@@ -22,9 +23,7 @@ def _experiment(args: argparse.Namespace) -> int:
 
     if args.autopilot == "px4-dds":
         check_domain_id(args.dds_domain_id)
-        version = args.px4_version or "1.16"
-        if version not in ("1.15", "1.16"):
-            raise ConfigError("--px4-version", f"px4-dds speaks PX4 1.15 or 1.16, not {version}")
+        version = dds_release(args.px4_version, "--px4-version")
     elif args.px4_version not in (None, "1.13"):
         raise ConfigError("--px4-version", f"MAVLink speaks PX4 1.13, not {args.px4_version}")
     else:
@@ -51,10 +50,10 @@ def add_experiment(sub) -> None:
         "report",
     )
     p.add_argument("--autopilot", choices=("mavlink", "px4-dds"), default="mavlink",
-                   help="mavlink: PX4 1.13's MAVLink; px4-dds: PX4 1.15 / 1.16's uXRCE-DDS "
+                   help="mavlink: PX4 1.13's MAVLink; px4-dds: PX4 1.15+'s uXRCE-DDS "
                    "topics (sitl serve --interface px4-dds)")  # fmt: skip
-    p.add_argument("--px4-version", choices=("1.13", "1.15", "1.16"),
-                   help="1.13 (mavlink), 1.16 (px4-dds)")  # fmt: skip
+    p.add_argument("--px4-version", choices=(MAVLINK_MAX_PX4, *DDS_RELEASES),
+                   help=f"{MAVLINK_MAX_PX4} (mavlink), {DDS_DEFAULT} (px4-dds)")  # fmt: skip
     p.add_argument("--dds-domain-id", type=int, default=0, help="px4-dds: DDS domain (0..232)")
     p.add_argument("--json", help="also write the summary there (the shape of sitl paper --json)")
     p.add_argument("--realtime", action="store_true", help="wall-clock speed (default lockstep)")

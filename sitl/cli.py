@@ -6,6 +6,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
+from companion.autopilot.interface import DDS_DEFAULT, DDS_RELEASES, MAVLINK_MAX_PX4, dds_release
 from companion.cli import add_lab_commands
 from companion.core.errors import ConfigError, run_command
 
@@ -98,15 +99,13 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _serve_dds(args: argparse.Namespace, autopilot) -> int:
-    """``sitl serve --interface px4-dds``: PX4 1.15 / 1.16's uXRCE-DDS bridge (sitl.dds_server)."""
+    """``sitl serve --interface px4-dds``: PX4 1.15+'s uXRCE-DDS bridge (sitl.dds_server)."""
     from companion.autopilot.dds.cyclone_config import DOMAIN_ID_MAX
     from companion.autopilot.dds.topics import check_namespace
     from sitl.dds_server import DdsServerConfig, serve_dds
     from sitl.server import parse_address
 
-    version = args.px4_version or "1.16"
-    if version not in ("1.15", "1.16"):
-        raise ConfigError("--px4-version", f"px4-dds speaks PX4 1.15 or 1.16, not {version}")
+    version = dds_release(args.px4_version, "--px4-version")
     if not 0 <= args.dds_domain_id <= DOMAIN_ID_MAX:
         raise ConfigError(
             "--dds-domain-id", f"must be in 0..{DOMAIN_ID_MAX}, not {args.dds_domain_id}"
@@ -145,18 +144,20 @@ def _serve_dds(args: argparse.Namespace, autopilot) -> int:
 def _add_serve(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser(
         "serve",
-        help="a PX4-like autopilot over MAVLink (1.13) or uXRCE-DDS (1.15, 1.16), with mocap",
+        help="a PX4-like autopilot over MAVLink (1.13) or uXRCE-DDS (1.15+), with mocap",
     )
     s.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime")
     s.add_argument(
         "--interface",
         choices=("mavlink", "px4-dds"),
         default="mavlink",
-        help="mavlink: PX4 1.13 over MAVLink (UDP / serial); px4-dds: PX4 1.15 / 1.16's "
+        help="mavlink: PX4 1.13 over MAVLink (UDP / serial); px4-dds: PX4 1.15+'s "
         "uXRCE-DDS bridge topics on 127.0.0.1 (lockstep on each actuator_motors)",
     )
     s.add_argument(
-        "--px4-version", choices=("1.13", "1.15", "1.16"), help="1.13 (mavlink), 1.16 (px4-dds)"
+        "--px4-version",
+        choices=(MAVLINK_MAX_PX4, *DDS_RELEASES),
+        help=f"{MAVLINK_MAX_PX4} (mavlink), {DDS_DEFAULT} (px4-dds)",
     )
     s.add_argument("--dds-domain-id", type=int, default=0, help="px4-dds: DDS domain (0..232)")
     s.add_argument("--dds-namespace", help="px4-dds: PX4's client namespace (rt/<ns>/fmu/...)")

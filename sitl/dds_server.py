@@ -1,4 +1,4 @@
-"""``sitl serve --interface px4-dds``: the SITL's autopilot as PX4 v1.15 / v1.16's uXRCE-DDS bridge.
+"""``sitl serve --interface px4-dds``: the SITL's autopilot as PX4 v1.15+'s uXRCE-DDS bridge.
 
 The I/O shell around :class:`sitl.px4.dds_face.DdsFace`: one DDS participant
 (:class:`companion.autopilot.dds.transport.DdsTransport`, Cyclone DDS on 127.0.0.1) with PX4's

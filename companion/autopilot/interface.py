@@ -21,7 +21,7 @@ The service talks to an :class:`Autopilot` only.  What crosses it is plain data:
 
 * ``backend = "mavlink"`` (:mod:`companion.autopilot.mavlink_link`): PX4 v1.13 (or ``sitl
   serve``), per-motor commands as SET_ACTUATOR_CONTROL_TARGET;
-* ``backend = "px4-dds"`` (:mod:`companion.autopilot.dds.backend`): PX4 v1.15 / v1.16 over
+* ``backend = "px4-dds"`` (:mod:`companion.autopilot.dds.backend`): PX4 v1.15 to v1.17 over
   uXRCE-DDS, per-motor commands as ActuatorMotors.
 
 PX4 removed SET_ACTUATOR_CONTROL_TARGET with its actuator_controls interface (PX4-Autopilot
@@ -48,6 +48,23 @@ _MAIN_MODE_NAV_STATE = {1: 0, 2: 1, 3: 2, 5: 10, 6: NAV_STATE_OFFBOARD, 7: 15}
 #: PX4 AUTO sub modes (main mode 4) -> ``nav_state``
 _AUTO_SUB_MODE_NAV_STATE = {2: 17, 3: 4, 4: 3, 5: 5, 6: 18, 8: 19, 9: 20, 10: 22}
 MAVLINK_MAX_PX4 = "1.13"  # the newest PX4 release the MAVLink backend drives
+#: the PX4 releases the DDS backend drives, one folder of message definitions each
+#: (``companion/autopilot/dds/msg/v<release>``, :func:`~companion.autopilot.dds.messages.
+#: supported_releases`)
+DDS_RELEASES = ("1.15", "1.16", "1.17")
+#: ``px4_version = "auto"`` over DDS (1.16 and 1.17 name and lay out every topic used alike)
+DDS_DEFAULT = "1.16"
+#: every value of ``[autopilot] px4_version``
+PX4_VERSIONS = ("auto", MAVLINK_MAX_PX4, *DDS_RELEASES)
+
+
+def dds_release(version: str | None, key: str) -> str:
+    """``version`` (None: :data:`DDS_DEFAULT`) if the DDS backend drives that PX4 release; a
+    ConfigError naming ``key`` otherwise."""
+    release = DDS_DEFAULT if version is None else version
+    if release not in DDS_RELEASES:
+        raise ConfigError(key, f"px4-dds speaks PX4 {', '.join(DDS_RELEASES)}, not {release}")
+    return release
 
 
 def nav_state_of_custom_mode(custom_mode: int) -> int:
@@ -231,7 +248,7 @@ class AutopilotConfig:
     """
 
     backend: Literal["mavlink", "px4-dds"] = "mavlink"
-    px4_version: Literal["auto", "1.13", "1.15", "1.16"] = "auto"
+    px4_version: Literal["auto", "1.13", "1.15", "1.16", "1.17"] = "auto"
     namespace: str = ""
     domain_id: int = 0
     link_timeout: float = 1.5
@@ -244,7 +261,7 @@ class AutopilotConfig:
         """The PX4 release, with the backend's default filled in."""
         if self.px4_version != "auto":
             return self.px4_version
-        return MAVLINK_MAX_PX4 if self.backend == "mavlink" else "1.16"
+        return MAVLINK_MAX_PX4 if self.backend == "mavlink" else DDS_DEFAULT
 
     def validate(self, prefix: str = "autopilot") -> None:
         if self.backend == "mavlink" and self.release != MAVLINK_MAX_PX4:
@@ -257,7 +274,8 @@ class AutopilotConfig:
             if self.release == MAVLINK_MAX_PX4:
                 raise ConfigError(
                     f"{prefix}.px4_version",
-                    f'"px4-dds" needs PX4 1.15 or 1.16 (uXRCE-DDS), got {self.release}',
+                    f'"px4-dds" needs PX4 {", ".join(DDS_RELEASES)} (uXRCE-DDS), '
+                    f"got {self.release}",
                 )
             from companion.autopilot.dds.cyclone_config import check_domain_id
             from companion.autopilot.dds.topics import check_namespace

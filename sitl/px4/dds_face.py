@@ -1,4 +1,4 @@
-"""The uXRCE-DDS face of the SITL's autopilot: PX4 v1.15 / v1.16 as its DDS bridge shows it.
+"""The uXRCE-DDS face of the SITL's autopilot: PX4 v1.15 to v1.17 as its DDS bridge shows it.
 
 :class:`DdsFace` turns samples of the topics PX4 subscribes to into calls on a
 :class:`~sitl.px4.commander.Commander`, and the Commander's state into samples of the topics PX4

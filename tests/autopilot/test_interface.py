@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import typing
+
 import pytest
 
 from companion.autopilot.dds.backend import DdsAutopilot
 from companion.autopilot.factory import MavlinkSigning, make_autopilot
 from companion.autopilot.interface import (
+    DDS_DEFAULT,
+    DDS_RELEASES,
     NAV_STATE_OFFBOARD,
+    PX4_VERSIONS,
     AutopilotConfig,
+    dds_release,
     nav_state_of_custom_mode,
 )
 from companion.autopilot.mavlink_link import AutopilotLink, LinkConfig, SignedAutopilotLink
@@ -16,6 +22,7 @@ from companion.cli import build_parser, run_config
 from companion.core.errors import ConfigError
 from companion.io.clock import RealtimeClock
 from companion.service.config import service_config_from_mapping
+from sitl.cli import build_parser as sitl_parser
 
 
 def config_error(data: dict) -> ConfigError:
@@ -30,7 +37,7 @@ def test_defaults_are_mavlink_on_px4_1_13():
     assert AutopilotConfig(backend="px4-dds").release == "1.16"
 
 
-@pytest.mark.parametrize("version", ["1.15", "1.16"])
+@pytest.mark.parametrize("version", DDS_RELEASES)
 def test_mavlink_refused_on_px4_1_15_and_later(version):
     exc = config_error({"autopilot": {"backend": "mavlink", "px4_version": version}})
     assert exc.field == "autopilot.backend"
@@ -79,6 +86,28 @@ def test_run_flags_select_the_dds_backend():
     with pytest.raises(ConfigError) as info:
         run_config(build_parser().parse_args(["run", "--px4-version", "1.16"]))
     assert info.value.field == "autopilot.backend"
+
+
+@pytest.mark.parametrize("release", DDS_RELEASES)
+def test_every_dds_release_is_a_px4_version_of_the_table_and_of_each_command(release):
+    assert typing.get_args(typing.get_type_hints(AutopilotConfig)["px4_version"]) == PX4_VERSIONS
+    cfg = service_config_from_mapping({"autopilot": {"backend": "px4-dds", "px4_version": release}})
+    assert cfg.autopilot.release == release
+    run = run_config(build_parser().parse_args(["run", "--autopilot", "px4-dds", "--px4-version",
+                                                release]))  # fmt: skip
+    assert run.autopilot.release == release
+    sitl = sitl_parser().parse_args(["serve", "--interface", "px4-dds", "--px4-version", release])
+    assert dds_release(sitl.px4_version, "--px4-version") == release
+    experiment = build_parser().parse_args(["experiment", "--autopilot", "px4-dds",
+                                            "--px4-version", release])  # fmt: skip
+    assert experiment.px4_version == release
+
+
+def test_a_dds_release_without_definitions_names_the_flag():
+    with pytest.raises(ConfigError, match="px4-dds speaks PX4 1.15, 1.16, 1.17, not 1.18") as info:
+        dds_release("1.18", "--px4-version")
+    assert info.value.field == "--px4-version"
+    assert dds_release(None, "--px4-version") == DDS_DEFAULT
 
 
 def test_nav_state_of_px4_custom_modes():

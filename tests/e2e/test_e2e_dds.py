@@ -22,6 +22,7 @@ import pytest
 
 from companion.autopilot.dds import topics
 from companion.autopilot.dds.transport import DdsTransport
+from companion.autopilot.interface import DDS_RELEASES
 from lab.experiment import analyse_state_log, fly_experiment
 from lab.harness import Proc
 from sitl.truth_log import read_truth_log
@@ -65,7 +66,7 @@ def statuses(tr: DdsTransport, duration: float) -> list:
     return out
 
 
-@pytest.mark.parametrize("px4_version", ["1.15", "1.16"])
+@pytest.mark.parametrize("px4_version", DDS_RELEASES)
 def test_take_off_hover_land_over_dds(dds_flight, px4_version):
     f = dds_flight(px4_version=px4_version, sequence={"land_after": 10.0, "exit_when_landed": True})
     assert f.companion.wait(timeout=90.0) == 0, f.companion.output()[-3000:]

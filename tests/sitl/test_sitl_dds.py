@@ -11,6 +11,7 @@ import time
 import pytest
 
 from companion.autopilot.dds.transport import DdsTransport
+from companion.autopilot.interface import DDS_RELEASES
 from lab.bench_server import ServerProcess
 from sitl.dds_server import DdsServer, DdsServerConfig
 from sitl.plant.vehicle import load_vehicle
@@ -108,15 +109,13 @@ def step(client: Client, server: DdsServer, c, keepalive: bool = True):
     return client.until("vehicle_attitude", lambda a: a.timestamp == expected, f"t={expected}")
 
 
-@pytest.mark.parametrize("sitl", ["1.15", "1.16"], indirect=True)
+@pytest.mark.parametrize("sitl", DDS_RELEASES, indirect=True)
 def test_offboard_flight_over_dds_in_lockstep_and_the_keepalive_loss_lands(sitl):
     server, client = sitl
     client.wait_matched()
     names = server.transport.topic_names
-    if server.transport.px4_version == "1.16":
-        assert names["vehicle_status"] == "rt/fmu/out/vehicle_status_v1"
-    else:
-        assert names["vehicle_status"] == "rt/fmu/out/vehicle_status"
+    suffix = "" if server.transport.px4_version == "1.15" else "_v1"  # VehicleStatus v1 from 1.16
+    assert names["vehicle_status"] == f"rt/fmu/out/vehicle_status{suffix}"
     st = client.until("vehicle_status", lambda s: True, "any")
     assert (st.nav_state, st.arming_state, st.system_id) == (NAV_LOITER, DISARMED, 1)
     # no keep-alive yet: OFFBOARD refused

@@ -1,4 +1,4 @@
-"""PX4 v1.15 / v1.16 over uXRCE-DDS: the :class:`~companion.autopilot.interface.Autopilot`
+"""PX4 v1.15 to v1.17 over uXRCE-DDS: the :class:`~companion.autopilot.interface.Autopilot`
 on :class:`~companion.autopilot.dds.transport.DdsTransport`.
 
 Topics (names per release and namespace: :mod:`companion.autopilot.dds.topics`):

@@ -301,7 +301,7 @@ def parse_msg(name: str, text: str, source: str = "<msg>") -> MessageSpec:
 
 
 def supported_releases() -> tuple[str, ...]:
-    """The PX4 releases with shipped definitions, oldest first (``("1.15", "1.16")``)."""
+    """The PX4 releases with shipped definitions, oldest first (``("1.15", "1.16", "1.17")``)."""
     names = [p.name[1:] for p in MSG_DIR.iterdir() if p.is_dir() and p.name.startswith("v")]
     return tuple(sorted(names, key=version_tuple))
 

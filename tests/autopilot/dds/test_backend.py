@@ -19,6 +19,7 @@ from companion.autopilot.dds.backend import (
 )
 from companion.autopilot.dds.transport import Received
 from companion.autopilot.interface import (
+    DDS_RELEASES,
     ArmRequest,
     AutopilotConfig,
     ModeRequest,
@@ -71,7 +72,7 @@ def pair(domain_id):
         thing.close()
 
 
-@pytest.mark.parametrize("release", ["1.15", "1.16"])
+@pytest.mark.parametrize("release", DDS_RELEASES)
 def test_status_and_attitude_samples(pair, release):
     ap, fake = pair(release)
     samples = []
@@ -371,7 +372,7 @@ def test_parameters_are_not_available_over_dds_and_it_says_so():
 
 
 # -- mocap to PX4's estimator: vehicle_visual_odometry ---------------------------------------------
-@pytest.mark.parametrize("release", ["1.15", "1.16"])
+@pytest.mark.parametrize("release", DDS_RELEASES)
 def test_visual_odometry_of_a_mocap_sample(release):
     cls = messages.idl_type(release, "VehicleOdometry")
     msg = visual_odometry(cls, PositionSample(2.5, 1.0, 2.0, 3.0), 1_234_567, 257, 0.0004)
@@ -401,7 +402,7 @@ def connected_and_quiet(ap: DdsAutopilot, fake) -> float:
     return samples[-1].t
 
 
-@pytest.mark.parametrize("release", ["1.15", "1.16"])
+@pytest.mark.parametrize("release", DDS_RELEASES)
 def test_accepted_mocap_reaches_px4_on_its_clock(pair, release):
     ap, fake = pair(release, clock_us=7_000_000, cfg_kw={"mocap_position_std": 0.002})
     assert ap.transport.topic_names["vehicle_visual_odometry"] == (

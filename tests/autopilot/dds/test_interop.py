@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from companion.autopilot.dds.transport import DdsTransport
+from companion.autopilot.interface import DDS_RELEASES
 
 ROOT = Path(__file__).resolve().parents[3]
 TIMEOUT_S = 30.0
@@ -59,7 +60,7 @@ def motors_for(i: int) -> list[float]:
     return [math.nan if m == 11 else (i % 100) / 100 + m / 1000 for m in range(12)]
 
 
-@pytest.mark.parametrize("release", ["1.15", "1.16"])
+@pytest.mark.parametrize("release", DDS_RELEASES)
 def test_independent_reader_sees_types_qos_and_values(domain_id, release):
     def write(transport, i):
         transport.write(

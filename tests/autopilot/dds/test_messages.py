@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from companion.autopilot.dds import messages
+from companion.autopilot.interface import DDS_RELEASES
 from companion.core.errors import ConfigError
 
 NEEDED = {
@@ -20,8 +21,9 @@ NEEDED = {
 }
 
 
-def test_both_releases_ship_every_needed_message():
-    assert messages.supported_releases() == ("1.15", "1.16")
+def test_every_release_ships_every_needed_message():
+    # the backend's list of releases is the shipped folders of definitions, no more, no less
+    assert messages.supported_releases() == DDS_RELEASES == ("1.15", "1.16", "1.17")
     for release in messages.supported_releases():
         assert set(messages.definitions(release)) >= NEEDED
 
@@ -44,6 +46,21 @@ def test_message_versions_of_v1_16():
     assert versions["VehicleAttitude"] == 0
     assert versions["ActuatorMotors"] == 0
     assert all(spec.message_version == 0 for spec in messages.definitions("1.15").values())
+
+
+def test_v1_17_changes_constants_and_one_version_not_layouts():
+    """v1.17 against v1.16 (px4_msgs tags v1.16.2 and v1.17.0): VehicleLocalPosition goes to
+    ``MESSAGE_VERSION`` 1, VehicleStatus and VehicleCommand gain or rename constants; no field
+    of any shipped message moves."""
+    for name, spec in messages.definitions("1.17").items():
+        assert spec.fields == messages.definition("1.16", name).fields, name
+    assert messages.definition("1.17", "VehicleLocalPosition").message_version == 1
+    status = messages.idl_type("1.17", "VehicleStatus")
+    assert status.NAVIGATION_STATE_ALTITUDE_CRUISE == 8 and status.VEHICLE_TYPE_UNSPECIFIED == 0
+    assert not hasattr(status, "NAVIGATION_STATE_FREE4")
+    assert status.NAVIGATION_STATE_OFFBOARD == 14
+    command = messages.idl_type("1.17", "VehicleCommand")
+    assert command.VEHICLE_CMD_EXTERNAL_ATTITUDE_ESTIMATE == 620
 
 
 def test_vehicle_status_differs_between_releases():
@@ -84,7 +101,7 @@ def test_release_of_a_version(version):
     assert messages.px4_release(version) == version.lstrip("v")[:4]
 
 
-@pytest.mark.parametrize("version", ["1.13", "1.17", "2.0"])
+@pytest.mark.parametrize("version", ["1.13", "1.18", "2.0"])
 def test_versions_without_definitions_name_the_key(version):
     with pytest.raises(ConfigError, match="supported: 1.15, 1.16") as info:
         messages.px4_release(version)

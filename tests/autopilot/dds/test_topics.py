@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from cyclonedds.qos import Policy
 
-from companion.autopilot.dds import topics
+from companion.autopilot.dds import messages, topics
 from companion.autopilot.dds.topics import Direction
 from companion.core.errors import ConfigError
 
@@ -38,6 +38,20 @@ def test_v1_16_suffixes_only_versioned_messages():
     assert got["actuator_motors"] == "rt/fmu/in/actuator_motors"
     changed = {k for k in got if got[k] != names("1.15")[k]}
     assert changed == {"vehicle_status"}
+
+
+def test_v1_17_names_every_topic_used_as_v1_16_does():
+    assert names("1.17") == names("1.16")
+    assert names("1.17", "uav_1") == names("1.16", "uav_1")
+
+
+def test_v1_17_suffixes_vehicle_local_position_from_its_definition():
+    """The suffix comes from each release's own definition: VehicleLocalPosition has
+    ``MESSAGE_VERSION`` 1 in v1.17, 0 in v1.16."""
+    for px4, suffix in (("1.16", ""), ("1.17", "_v1")):
+        version = messages.definition(px4, "VehicleLocalPosition").message_version
+        name = topics.dds_topic_name(Direction.OUT, "vehicle_local_position", version, px4)
+        assert name == f"rt/fmu/out/vehicle_local_position{suffix}"
 
 
 def test_vehicle_odometry_is_read_from_fmu_out():

@@ -12,6 +12,7 @@ import pytest
 from companion.autopilot.dds import topics
 from companion.autopilot.dds.cyclone_config import loopback_config
 from companion.autopilot.dds.transport import DdsTransport, open_domain
+from companion.autopilot.interface import DDS_RELEASES
 
 WAIT_S = 10.0
 
@@ -53,7 +54,7 @@ def poll_until(transport: DdsTransport, topic: str, count: int) -> list:
     return _HELD.pop((id(transport), topic), [])
 
 
-@pytest.fixture(params=["1.15", "1.16"])
+@pytest.fixture(params=DDS_RELEASES)
 def pair(request, domain_id):
     _HELD.clear()
     px4 = px4_side(request.param, domain_id)

@@ -1,0 +1,27 @@
+# VehicleOdometry, PX4 v1.17: mirrors uORB msg/VehicleOdometry.msg of PX4 v1.17.0
+# (px4_msgs tag v1.17.0). Field names, types, array sizes, order and
+# constants follow that definition; the comments are this project's.
+# Pose and velocity; the companion writes mocap as vehicle_visual_odometry.
+# uORB topics of this type: vehicle_odometry vehicle_mocap_odometry vehicle_visual_odometry estimator_odometry
+
+uint32 MESSAGE_VERSION = 0
+uint64 timestamp
+uint64 timestamp_sample
+uint8 POSE_FRAME_UNKNOWN = 0
+uint8 POSE_FRAME_NED = 1
+uint8 POSE_FRAME_FRD = 2
+uint8 pose_frame
+float32[3] position  # m, in pose_frame
+float32[4] q  # w, x, y, z; body FRD to the pose frame
+uint8 VELOCITY_FRAME_UNKNOWN = 0
+uint8 VELOCITY_FRAME_NED = 1
+uint8 VELOCITY_FRAME_FRD = 2
+uint8 VELOCITY_FRAME_BODY_FRD = 3
+uint8 velocity_frame
+float32[3] velocity
+float32[3] angular_velocity
+float32[3] position_variance
+float32[3] orientation_variance
+float32[3] velocity_variance
+uint8 reset_counter
+int8 quality
