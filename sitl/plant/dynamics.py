@@ -495,7 +495,9 @@ class Multirotor:
         h2 = 0.5 * h
         h6 = h / 6.0
         h4, h12 = 0.5 * h2, 0.5 * h6  # the quaternion's stage factors (deriv gives 2 q_dot)
-        deriv = self._deriv
+        two_inv_m = 2.0 * self._inv_m  # deriv's constants (_make_deriv)
+        lin, ang, g = self._lin, self._ang, G
+        j00, j01, j02, j10, j11, j12, j20, j21, j22 = self._Iinv
         weight = self._weight
         on_ground = self.on_ground
         aero = self.aero is not None
@@ -534,37 +536,94 @@ class Multirotor:
             tyb = y0 + (y1 + y2 * em) * em
             tzb = z0 + (z1 + z2 * em) * em
 
-            # RK4; the stage derivatives are unpacked (cheaper than indexing tuples)
-            a1x, a1y, a1z, d1w, d1x, d1y, d1z, b1x, b1y, b1z = deriv(
-                vx, vy, vz, qw, qx, qy, qz, lx, ly, lz, fa, txa, tya, tza
-            )
+            # RK4 of _make_deriv's deriv, written out stage by stage (the same operations in the
+            # same order, so the same bits as four calls of it, which cost a fifth of the step)
+            ac = fa * two_inv_m
+            wx = j00 * lx + j01 * ly + j02 * lz
+            wy = j10 * lx + j11 * ly + j12 * lz
+            wz = j20 * lx + j21 * ly + j22 * lz
+            a1x = ac * (qx * qz + qw * qy) - lin * vx
+            a1y = ac * (qy * qz - qw * qx) - lin * vy
+            a1z = ac * (0.5 - qx * qx - qy * qy) - g - lin * vz
+            d1w = -(qx * wx + qy * wy + qz * wz)
+            d1x = qw * wx + qy * wz - qz * wy
+            d1y = qw * wy - qx * wz + qz * wx
+            d1z = qw * wz + qx * wy - qy * wx
+            b1x = txa - ang * wx - (wy * lz - wz * ly)
+            b1y = tya - ang * wy - (wz * lx - wx * lz)
+            b1z = tza - ang * wz - (wx * ly - wy * lx)
             v2x = vx + h2 * a1x
             v2y = vy + h2 * a1y
             v2z = vz + h2 * a1z
-            a2x, a2y, a2z, d2w, d2x, d2y, d2z, b2x, b2y, b2z = deriv(
-                v2x, v2y, v2z,
-                qw + h4 * d1w, qx + h4 * d1x, qy + h4 * d1y, qz + h4 * d1z,
-                lx + h2 * b1x, ly + h2 * b1y, lz + h2 * b1z,
-                fb, txb, tyb, tzb,
-            )  # fmt: skip
+            q2w = qw + h4 * d1w
+            q2x = qx + h4 * d1x
+            q2y = qy + h4 * d1y
+            q2z = qz + h4 * d1z
+            l2x = lx + h2 * b1x
+            l2y = ly + h2 * b1y
+            l2z = lz + h2 * b1z
+            ac = fb * two_inv_m
+            wx = j00 * l2x + j01 * l2y + j02 * l2z
+            wy = j10 * l2x + j11 * l2y + j12 * l2z
+            wz = j20 * l2x + j21 * l2y + j22 * l2z
+            a2x = ac * (q2x * q2z + q2w * q2y) - lin * v2x
+            a2y = ac * (q2y * q2z - q2w * q2x) - lin * v2y
+            a2z = ac * (0.5 - q2x * q2x - q2y * q2y) - g - lin * v2z
+            d2w = -(q2x * wx + q2y * wy + q2z * wz)
+            d2x = q2w * wx + q2y * wz - q2z * wy
+            d2y = q2w * wy - q2x * wz + q2z * wx
+            d2z = q2w * wz + q2x * wy - q2y * wx
+            b2x = txb - ang * wx - (wy * l2z - wz * l2y)
+            b2y = tyb - ang * wy - (wz * l2x - wx * l2z)
+            b2z = tzb - ang * wz - (wx * l2y - wy * l2x)
             v3x = vx + h2 * a2x
             v3y = vy + h2 * a2y
             v3z = vz + h2 * a2z
-            a3x, a3y, a3z, d3w, d3x, d3y, d3z, b3x, b3y, b3z = deriv(
-                v3x, v3y, v3z,
-                qw + h4 * d2w, qx + h4 * d2x, qy + h4 * d2y, qz + h4 * d2z,
-                lx + h2 * b2x, ly + h2 * b2y, lz + h2 * b2z,
-                fb, txb, tyb, tzb,
-            )  # fmt: skip
+            q3w = qw + h4 * d2w
+            q3x = qx + h4 * d2x
+            q3y = qy + h4 * d2y
+            q3z = qz + h4 * d2z
+            l3x = lx + h2 * b2x
+            l3y = ly + h2 * b2y
+            l3z = lz + h2 * b2z
+            ac = fb * two_inv_m
+            wx = j00 * l3x + j01 * l3y + j02 * l3z
+            wy = j10 * l3x + j11 * l3y + j12 * l3z
+            wz = j20 * l3x + j21 * l3y + j22 * l3z
+            a3x = ac * (q3x * q3z + q3w * q3y) - lin * v3x
+            a3y = ac * (q3y * q3z - q3w * q3x) - lin * v3y
+            a3z = ac * (0.5 - q3x * q3x - q3y * q3y) - g - lin * v3z
+            d3w = -(q3x * wx + q3y * wy + q3z * wz)
+            d3x = q3w * wx + q3y * wz - q3z * wy
+            d3y = q3w * wy - q3x * wz + q3z * wx
+            d3z = q3w * wz + q3x * wy - q3y * wx
+            b3x = txb - ang * wx - (wy * l3z - wz * l3y)
+            b3y = tyb - ang * wy - (wz * l3x - wx * l3z)
+            b3z = tzb - ang * wz - (wx * l3y - wy * l3x)
             v4x = vx + h * a3x
             v4y = vy + h * a3y
             v4z = vz + h * a3z
-            a4x, a4y, a4z, d4w, d4x, d4y, d4z, b4x, b4y, b4z = deriv(
-                v4x, v4y, v4z,
-                qw + h2 * d3w, qx + h2 * d3x, qy + h2 * d3y, qz + h2 * d3z,
-                lx + h * b3x, ly + h * b3y, lz + h * b3z,
-                fc, txc, tyc, tzc,
-            )  # fmt: skip
+            q4w = qw + h2 * d3w
+            q4x = qx + h2 * d3x
+            q4y = qy + h2 * d3y
+            q4z = qz + h2 * d3z
+            l4x = lx + h * b3x
+            l4y = ly + h * b3y
+            l4z = lz + h * b3z
+            ac = fc * two_inv_m
+            wx = j00 * l4x + j01 * l4y + j02 * l4z
+            wy = j10 * l4x + j11 * l4y + j12 * l4z
+            wz = j20 * l4x + j21 * l4y + j22 * l4z
+            a4x = ac * (q4x * q4z + q4w * q4y) - lin * v4x
+            a4y = ac * (q4y * q4z - q4w * q4x) - lin * v4y
+            a4z = ac * (0.5 - q4x * q4x - q4y * q4y) - g - lin * v4z
+            d4w = -(q4x * wx + q4y * wy + q4z * wz)
+            d4x = q4w * wx + q4y * wz - q4z * wy
+            d4y = q4w * wy - q4x * wz + q4z * wx
+            d4z = q4w * wz + q4x * wy - q4y * wx
+            b4x = txc - ang * wx - (wy * l4z - wz * l4y)
+            b4y = tyc - ang * wy - (wz * l4x - wx * l4z)
+            b4z = tzc - ang * wz - (wx * l4y - wy * l4x)
             px += h6 * (vx + 2.0 * (v2x + v3x) + v4x)
             py += h6 * (vy + 2.0 * (v2y + v3y) + v4y)
             pz += h6 * (vz + 2.0 * (v2z + v3z) + v4z)
