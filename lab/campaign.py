@@ -35,6 +35,7 @@ from companion.core.adaptive import check_bias_gain
 from companion.core.config import FlightConfig
 from companion.core.errors import ConfigError
 from companion.core.flight import FLYING, CycleOutput, FlightCore
+from lab.indi import IndiBaseline
 from lab.metrics import FlightMetrics, MetricWindow
 from lab.scenarios import CONTROLLERS, OUTER_LOOPS, ScenarioSpec, campaign_scenarios
 from sitl.plant.dynamics import Multirotor
@@ -69,6 +70,11 @@ def make_core(controller: str, vehicle: VehicleParams, config: FlightConfig | No
         r = cfg.control.robustness
         pid = PidBaseline(a0, rate_hz=cfg.control.rate_hz, c_limits=(r.c_min, r.c_max))
         return FlightCore(cfg, controller=pid)
+    if controller == "indi":
+        r = cfg.control.robustness
+        indi = IndiBaseline(vehicle.nominal_matrix(), rate_hz=cfg.control.rate_hz,
+                            c_limits=(r.c_min, r.c_max))  # fmt: skip
+        return FlightCore(cfg, controller=indi)
     raise ValueError(f"unknown controller {controller!r}; one of {CONTROLLERS}")
 
 

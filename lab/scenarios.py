@@ -32,14 +32,19 @@ from sitl.plant.vehicle import VehicleParams, load_vehicle, random_vehicle
 from sitl.plant.wind import WindConfig
 from sitl.simulate import Action, Scenario
 
-CONTROLLERS = ("adaptive", "nominal", "oracle", "pid")
+CONTROLLERS = ("adaptive", "nominal", "oracle", "pid", "indi")
 #: the outer loops a flight can fly: the paper's lateral PD (Sec. III-C) or the trajectory-grade
 #: loop (:class:`companion.core.lateral.TrackingLaw`)
 OUTER_LOOPS = ("paper", "tracking")
-#: the controllers of a hover scenario: every inner law behind the paper's lateral PD
-HOVER_VARIANTS = tuple((c, "paper") for c in CONTROLLERS)
-#: the controllers of a trajectory scenario: adaptive, oracle and PID behind both outer loops
-TRAJECTORY_VARIANTS = tuple((c, o) for c in ("adaptive", "oracle", "pid") for o in OUTER_LOOPS)
+#: the controllers of a hover scenario: the adaptive law, unadapted, the oracle and the PID behind
+#: the paper's lateral PD
+HOVER_VARIANTS = tuple((c, "paper") for c in ("adaptive", "nominal", "oracle", "pid"))
+#: the controllers of a trajectory scenario: adaptive, oracle, PID and INDI behind both outer loops
+TRAJECTORY_VARIANTS = tuple(
+    (c, o) for c in ("adaptive", "oracle", "pid", "indi") for o in OUTER_LOOPS
+)
+#: the trajectory-grade loop behind every inner law but the unadapted one
+_TRACKED = tuple((c, "tracking") for c in ("adaptive", "oracle", "pid", "indi"))
 TAKEOFF_AT = 0.5
 #: the campaign's wind: 3 m/s from the south-east (the air moves north-west), MIL-F-8785C
 #: low-altitude Dryden gusts for a 3 m/s wind at 20 ft (sigma_u = 0.59 m/s at 1 m), seeded
@@ -209,8 +214,7 @@ def campaign_scenarios(quick: bool = False, random_count: int | None = None) -> 
             (55.0, 75.0),
             23.0,
             mission=MissionConfig(),
-            variants=HOVER_VARIANTS
-            + (("adaptive", "tracking"), ("oracle", "tracking"), ("pid", "tracking")),
+            variants=HOVER_VARIANTS + (("indi", "paper"),) + _TRACKED,
         ),  # fmt: skip
     ]
     for n in (4, 6, 8):
@@ -268,8 +272,7 @@ def campaign_scenarios(quick: bool = False, random_count: int | None = None) -> 
             (20.0, 50.0),
             None,
             trajectory=(20.0, FigureEight()),
-            variants=HOVER_VARIANTS
-            + (("adaptive", "tracking"), ("oracle", "tracking"), ("pid", "tracking")),
+            variants=HOVER_VARIANTS + (("indi", "paper"),) + _TRACKED,
         ),  # fmt: skip
         *trajectory_scenarios(faults),
         ScenarioSpec(

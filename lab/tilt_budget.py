@@ -1,7 +1,7 @@
 """``python -m lab.tilt_budget``: where the tilt that carries a trajectory's drag comes from.
 
-One flight per inner law (adaptive, oracle, pid) behind the paper's lateral PD (Sec. III-C) on a
-campaign trajectory scenario (its first flight, the paper vehicle with sensor seed 1, i.e. the
+One flight per inner law (adaptive, oracle, pid, indi) behind the paper's lateral PD (Sec. III-C)
+on a campaign trajectory scenario (its first flight, the paper vehicle with sensor seed 1, i.e. the
 ``--quick`` flight, or another with ``--flight``), logging the true attitude, the attitude
 set-point, position, velocity and the reference every control cycle. On a figure-8 or a circle
 every signal is periodic, so each horizontal axis is taken at its harmonic k w of the
@@ -39,7 +39,7 @@ from lab.campaign import make_core
 from lab.scenarios import ScenarioSpec, scenario_by_name
 from sitl.simulate import Action, Scenario, fly
 
-LAWS = ("adaptive", "oracle", "pid")
+LAWS = ("adaptive", "oracle", "pid", "indi")
 COLUMNS = ("t", "x", "y", "z", "xd", "yd", "zd", "vx", "vy", "vz", "phi", "theta", "psi",
            "phi_d", "theta_d")  # fmt: skip
 

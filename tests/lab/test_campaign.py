@@ -13,7 +13,7 @@ from companion.core.config import FlightConfig
 from companion.core.flight import MOVING_HOLD, FlightCore
 from companion.core.measurements import AttitudeSample, PositionSample
 from lab.campaign import aggregate, check_targets, fly_flight, format_markdown, run_campaign
-from lab.scenarios import CONTROLLERS, FigureEight, PlantEvent, ScenarioSpec, VehicleSpec
+from lab.scenarios import HOVER_VARIANTS, FigureEight, PlantEvent, ScenarioSpec, VehicleSpec
 from sitl.plant.dynamics import Multirotor
 from sitl.plant.vehicle import load_vehicle, random_vehicle
 from sitl.simulate import Action, Scenario, fly
@@ -176,11 +176,12 @@ def test_a_vehicle_that_cannot_hover_fails_for_every_controller(tmp_path) -> Non
         plots=False,
         progress=False,
     )
-    assert {r["controller"] for r in res.rows} == set(CONTROLLERS)
+    hover = {c for c, _ in HOVER_VARIANTS}  # every inner law of a hover scenario
+    assert {r["controller"] for r in res.rows} == hover
     assert all(r["diverged"] and r["reason"] == "grounded" for r in res.rows)
     doc = json.loads((tmp_path / "c.json").read_text())
     results = doc["results"]
-    assert {r["controller"] for r in results} == set(CONTROLLERS)
+    assert {r["controller"] for r in results} == hover
     for r in results:
         assert r["scenario"] == "underpowered" and r["flights"] == 1 and r["diverged"] == 1
         for key in ("rms_z_m", "rms_att_rad", "max_att_rad", "settle_s"):
