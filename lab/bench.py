@@ -259,6 +259,16 @@ def run_bench(json_path: str | None = None, quick: bool = False) -> dict:
     return results
 
 
+def cpu_over_io_floor(r: dict) -> float | None:
+    """The service's CPU at 50 Hz on its own core over the CPU of its I/O alone (both from the
+    same run of :func:`run_bench`), or None when either is missing or zero."""
+    rt, io = r.get("service_realtime", {}), r.get("service_io_floor", {})
+    cpu, floor = rt.get("cpu_percent"), io.get("cpu_percent")
+    if not cpu or not floor or "skipped" in rt:
+        return None
+    return cpu / floor
+
+
 def bench_rows(r: dict) -> list[str]:
     """The table rows, one figure each (missing figures are left out)."""
     rows = header()
@@ -373,6 +383,12 @@ def bench_rows(r: dict) -> list[str]:
                 f"(reference: wake, drain {io['datagrams_per_cycle']:.1f} datagrams, send 1)",
             )
         )
+        ratio = cpu_over_io_floor(r)
+        if ratio is not None:
+            rows.append(
+                row("companion run CPU / its I/O alone, own core", f"{ratio:.1f}x", "",
+                    "(reference: the same run; the host's cost of a wake-up cancels)")
+            )  # fmt: skip
     if "link_flood" in r:
         rows += link_flood_rows(r["link_flood"])
     for cpu, w in r.get("cpu_wakes", {}).items():
