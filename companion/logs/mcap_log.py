@@ -92,6 +92,11 @@ TOPIC_SCHEMAS: dict[str, dict] = {
             "position": _arr("position, m, world (x north, y west, z up)", 3),
             "velocity": _arr("velocity, m/s, world", 3),
             "position_d": _arr("position set-point, m, world", 3),
+            "d_hat": _arr(
+                "torque-bias estimate [z, phi, theta, psi] (m/s^2, rad/s^2); only "
+                "with [control.robustness] torque_bias",
+                4,
+            ),  # fmt: skip
         },
     },
     "command_u": {

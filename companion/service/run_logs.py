@@ -101,6 +101,15 @@ def open_state_log(
     return QueuedStateLog(sink)
 
 
+def bias_estimate(controller: Any) -> list[float] | None:
+    """The torque-bias estimate d_hat [z, phi, theta, psi] (m/s^2, rad/s^2) of a law that has it
+    on (``[control.robustness] torque_bias``); None otherwise (baselines included)."""
+    robust = getattr(controller, "robust", None)
+    if robust is None or not robust.torque_bias:
+        return None
+    return list(controller.bias)
+
+
 class RunRecorder:
     """The core's events and the cycle records to the service log ``log``, the state log
     (if any) and telemetry."""
@@ -146,6 +155,9 @@ class RunRecorder:
             "latency_us": latency_us,
             "late_us": round(late_us, 1),
         }
+        bias = bias_estimate(core.controller)
+        if bias is not None:
+            extra["d_hat"] = bias
         self.state_log.record(cycle_record(out, core.controller.a_hat_flat, extra))
 
     def event(self, t: float, kind: str, detail: str) -> None:

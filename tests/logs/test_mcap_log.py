@@ -252,3 +252,18 @@ def test_the_service_writes_its_state_log_as_mcap_when_configured(tmp_path):
     ts = [r["t"] for r in log.records]
     assert ts == sorted(ts)
     assert "/vehicle1/tf" in contents.channels and "/vehicle1/log" in contents.channels
+
+
+def test_the_torque_bias_estimate_rides_in_the_state_message_and_comes_back(tmp_path):
+    logs = LogDirectory(tmp_path, RetentionPolicy())
+    m = McapStateLog(logs, {"source": "test", "n_rotors": 4, "a_hat_0": A0_ROWS}, "vehicle1")
+    for i in range(5):
+        m.record({**record(i), "d_hat": [0.0, 0.1 * i, -0.2, 0.01]})
+    m.close()
+    got, _ = state_log_from_mcap(m.path)
+    assert [r["d_hat"] for r in got.records] == [[0.0, 0.1 * i, -0.2, 0.01] for i in range(5)]
+    with m.path.open("rb") as fh:
+        summary = make_reader(fh).get_summary()
+    (state,) = [summary.schemas[c.schema_id] for c in summary.channels.values()
+                if c.topic == "/vehicle1/state"]  # fmt: skip
+    assert "rad/s^2" in json.loads(state.data)["properties"]["d_hat"]["description"]
