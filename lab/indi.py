@@ -37,11 +37,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.core.adaptive import AdaptiveGains, ControlOutput
-from companion.core.allocation import lower_collective
 from companion.core.constants import G
 from companion.core.dynamic_matrix import right_inverse
 from companion.core.errors import ConfigError
-from sitl.px4.cascade import PidGains
+from sitl.px4.cascade import PidGains, baseline_output, check_finite_errors, fixed_mix
 
 Vec3 = tuple[float, float, float]
 
@@ -162,9 +161,7 @@ class IndiBaseline:
         beta_dd_d: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
         tilt_cos: float = 1.0,
     ) -> ControlOutput:
-        vals = (*e, *e_dot, *beta_dd_d, tilt_cos)
-        if not all(math.isfinite(x) for x in vals):
-            raise ValueError(f"non-finite tracking error: e={e}, e_dot={e_dot}")
+        check_finite_errors(e, e_dot, beta_dd_d, tilt_cos)
         ea, rate_error, acc_d = np.array(e[1:]), np.array(e_dot[1:]), np.array(beta_dd_d[1:])
         measured = acc_d if self._prev_rate_error is None else (
             (rate_error - self._prev_rate_error) / self.dt + acc_d
@@ -176,26 +173,15 @@ class IndiBaseline:
         a_z, vz_err = self._altitude(e[0], e_dot[0], beta_dd_d[0])
         alt = self.gains.altitude
         thrust = a_z / max(tilt_cos, alt.min_tilt_cos) if alt.tilt_compensation else a_z
-        raw = self._mixer @ np.concatenate(([thrust], alpha))
-        u = lower_collective(raw[None, :], self._collective[None, :], self._u_max)[0]
-        limited = np.clip(u, self._u_min, self._u_max)
-        saturated = bool(np.any(raw > self._u_max) or np.any(limited != u))
+        v = np.concatenate(([thrust], alpha))
+        u, sat = fixed_mix(self._mixer[None], self._collective[None], v[None], self._u_min,
+                           self._u_max)  # fmt: skip
+        limited, saturated = u[0], bool(sat[0])
         if not saturated:
             self._i_z = float(np.clip(self._i_z + alt.z_vel_i * vz_err * self.dt,
                                       -alt.z_i_limit, alt.z_i_limit))  # fmt: skip
         self._applied.append(limited)
-        k = self.report_k
-        s = tuple(float(e_dot[i] + k[i] * e[i]) for i in range(4))
-        u0 = tuple(limited.tolist())
-        return ControlOutput(
-            u=u0,
-            c=tuple(math.sqrt(x) for x in u0),
-            s=s,
-            v=(float(a_z), *(float(x) for x in alpha)),
-            v_prime=0.5 * sum(x * x for x in s),
-            saturated=saturated,
-            adapted=False,
-        )
+        return baseline_output(limited, (a_z, *alpha), saturated, e, e_dot, self.report_k)
 
     def _actuator_estimate(self) -> np.ndarray:
         """The motor model's state: the commands applied ``delay_steps`` cycles back and

@@ -38,6 +38,7 @@ the velocity integrator removes the same steady error.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -174,12 +175,44 @@ class PidLaw:
         return u, np.column_stack([a_z, alpha]), saturated
 
     def _mix(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Fixed pseudo-inverse allocation, collective lowered first on upper saturation."""
-        raw = np.einsum("mnk,mk->mn", self.mixer, v)
-        u = lower_collective(raw, self._collective, self.u_max)
-        limited = np.clip(u, self.u_min, self.u_max)
-        saturated = np.any(raw > self.u_max, axis=1) | np.any(limited != u, axis=1)
-        return limited, saturated
+        return fixed_mix(self.mixer, self._collective, v, self.u_min, self.u_max)
+
+
+def fixed_mix(
+    mixer: np.ndarray, collective: np.ndarray, v: np.ndarray, u_min: float, u_max: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fixed pseudo-inverse allocation for M vehicles (``mixer`` (M, N, 4), ``collective`` (M, N),
+    ``v`` (M, 4)), the collective lowered first on upper saturation (PX4's desaturation keeps
+    the torques), then each u clipped to [u_min, u_max]: (u (M, N), saturated (M,))."""
+    raw = np.einsum("mnk,mk->mn", mixer, v)
+    u = lower_collective(raw, collective, u_max)
+    limited = np.clip(u, u_min, u_max)
+    saturated = np.any(raw > u_max, axis=1) | np.any(limited != u, axis=1)
+    return limited, saturated
+
+
+def check_finite_errors(e, e_dot, beta_dd_d, tilt_cos: float) -> None:
+    """The ValueError a baseline raises on a non-finite input (as the adaptive law does)."""
+    if not all(math.isfinite(x) for x in (*e, *e_dot, *beta_dd_d, tilt_cos)):
+        raise ValueError(f"non-finite tracking error: e={e}, e_dot={e_dot}")
+
+
+def baseline_output(
+    u: np.ndarray, v: Sequence[float], saturated: bool, e, e_dot, report_k: Sequence[float]
+) -> ControlOutput:
+    """A baseline's cycle as the adaptive law reports one: u, c = sqrt(u), the commanded v, and
+    s and V' with the adaptive law's K (``report_k``) for comparable logs; nothing adapted."""
+    s = tuple(float(e_dot[i] + report_k[i] * e[i]) for i in range(4))
+    u0 = tuple(float(x) for x in u)
+    return ControlOutput(
+        u=u0,
+        c=tuple(math.sqrt(x) for x in u0),
+        s=s,
+        v=tuple(float(x) for x in v),
+        v_prime=0.5 * sum(x * x for x in s),
+        saturated=bool(saturated),
+        adapted=False,
+    )
 
 
 @dataclass
@@ -223,21 +256,8 @@ class PidBaseline:
         beta_dd_d: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
         tilt_cos: float = 1.0,
     ) -> ControlOutput:
-        vals = (*e, *e_dot, *beta_dd_d, tilt_cos)
-        if not all(math.isfinite(x) for x in vals):
-            raise ValueError(f"non-finite tracking error: e={e}, e_dot={e_dot}")
+        check_finite_errors(e, e_dot, beta_dd_d, tilt_cos)
         u, v, sat = self.law.step(
             np.array([e]), np.array([e_dot]), np.array([beta_dd_d]), np.array([tilt_cos])
         )
-        k = self.report_k
-        s = tuple(float(e_dot[i] + k[i] * e[i]) for i in range(4))
-        u0 = tuple(u[0].tolist())
-        return ControlOutput(
-            u=u0,
-            c=tuple(math.sqrt(x) for x in u0),
-            s=s,
-            v=tuple(v[0].tolist()),
-            v_prime=0.5 * sum(x * x for x in s),
-            saturated=bool(sat[0]),
-            adapted=False,
-        )
+        return baseline_output(u[0], v[0], sat[0], e, e_dot, self.report_k)
