@@ -40,7 +40,13 @@ from companion.core.adaptive import AdaptiveGains, ControlOutput
 from companion.core.constants import G
 from companion.core.dynamic_matrix import right_inverse
 from companion.core.errors import ConfigError
-from sitl.px4.cascade import PidGains, baseline_output, check_finite_errors, fixed_mix
+from sitl.px4.cascade import (
+    FixedModelBaseline,
+    PidGains,
+    baseline_output,
+    check_finite_errors,
+    fixed_mix,
+)
 
 Vec3 = tuple[float, float, float]
 
@@ -103,27 +109,16 @@ class LowPass2:
 
 
 @dataclass
-class IndiBaseline:
-    """INDI behind the FlightCore's controller Protocol (one vehicle); ``a0`` is the crude
-    A_hat_0 (its attitude rows are the control effectiveness, its right inverse the mixer).
-    ``adapting`` and ``reference_moving`` are accepted and ignored; ``s`` and ``V'`` are
-    reported with the adaptive law's K for comparable logs."""
+class IndiBaseline(FixedModelBaseline):
+    """INDI behind the FlightCore's controller Protocol (one vehicle); the crude A_hat_0 ``a0``
+    (:class:`~sitl.px4.cascade.FixedModelBaseline`) gives the control effectiveness (its
+    attitude rows) and the mixer (its right inverse)."""
 
-    a0: np.ndarray
     gains: IndiGains = field(default_factory=IndiGains)
-    rate_hz: float = 50.0
-    c_limits: tuple[float, float] = (0.0, 1.0)
-    report_k: tuple[float, float, float, float] = AdaptiveGains().k
-    adapting: bool = False
-    reference_moving: bool = False
 
     def __post_init__(self) -> None:
         self.gains.validate(self.rate_hz)
-        self.a0 = np.asarray(self.a0, dtype=float)
-        if self.a0.ndim != 2 or self.a0.shape[0] != 4 or self.a0.shape[1] < 4:
-            raise ConfigError("a0", f"must be 4 x N with N >= 4, got {self.a0.shape}")
-        self.a_hat = self.a0.copy()
-        self.n = self.a0.shape[1]
+        super().__post_init__()
         self.tilt_compensated = self.gains.altitude.tilt_compensation
         self.dt = 1.0 / self.rate_hz
         self._mixer = right_inverse(self.a0)
@@ -138,11 +133,6 @@ class IndiBaseline:
         self._measured = LowPass2(self.gains.filter_hz, self.rate_hz, 3)
         self._modelled = LowPass2(self.gains.filter_hz, self.rate_hz, 3)
         self.reset()
-
-    @property
-    def a_hat_flat(self) -> list[float]:
-        """The fixed model row by row (``a_hat.ravel()``), as the adaptive law gives it."""
-        return self.a_hat.ravel().tolist()
 
     def reset(self, a_hat: np.ndarray | None = None) -> None:
         """Forget the filters, the motor model and the altitude integrator (the model is

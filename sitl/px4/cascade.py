@@ -216,34 +216,44 @@ def baseline_output(
 
 
 @dataclass
-class PidBaseline:
-    """The cascade behind the FlightCore's controller Protocol (one vehicle).
-
-    ``a_hat`` is the fixed mixer model A_hat_0; ``adapting`` and ``reference_moving`` are
-    accepted and ignored (nothing adapts).  ``s`` and ``V'`` are reported with the adaptive
-    law's K for comparable logs.
-    """
+class FixedModelBaseline:
+    """What a campaign baseline shares behind the FlightCore's controller Protocol (one
+    vehicle): ``a0``, the crude A_hat_0, is its fixed model (``a_hat``, never adapted);
+    ``adapting`` and ``reference_moving`` are accepted and ignored; ``s`` and ``V'`` are
+    reported with the adaptive law's K (``report_k``) for comparable logs."""
 
     a0: np.ndarray
-    gains: PidGains = field(default_factory=PidGains)
-    rate_hz: float = 50.0
-    c_limits: tuple[float, float] = (0.0, 1.0)
-    report_k: tuple[float, float, float, float] = AdaptiveGains().k
-    adapting: bool = False
-    reference_moving: bool = False
+    rate_hz: float = field(default=50.0, kw_only=True)
+    c_limits: tuple[float, float] = field(default=(0.0, 1.0), kw_only=True)
+    report_k: tuple[float, float, float, float] = field(default=AdaptiveGains().k, kw_only=True)
+    adapting: bool = field(default=False, kw_only=True)
+    reference_moving: bool = field(default=False, kw_only=True)
 
     def __post_init__(self) -> None:
         self.a0 = np.asarray(self.a0, dtype=float)
+        if self.a0.ndim != 2 or self.a0.shape[0] != 4 or self.a0.shape[1] < 4:
+            raise ConfigError("a0", f"must be 4 x N with N >= 4, got {self.a0.shape}")
         self.a_hat = self.a0.copy()
-        #: the cascade divides its thrust by the measured tilt itself (``gains.tilt_compensation``)
-        self.tilt_compensated = self.gains.tilt_compensation
-        self.law = PidLaw(self.a0, self.gains, self.rate_hz, self.c_limits)
-        self.n = self.law.n
+        self.n = self.a0.shape[1]
 
     @property
     def a_hat_flat(self) -> list[float]:
         """The fixed model row by row (``a_hat.ravel()``), as the adaptive law gives it."""
         return self.a_hat.ravel().tolist()
+
+
+@dataclass
+class PidBaseline(FixedModelBaseline):
+    """The cascade behind the FlightCore's controller Protocol (one vehicle); ``a_hat`` is the
+    fixed mixer model A_hat_0 (:class:`FixedModelBaseline`)."""
+
+    gains: PidGains = field(default_factory=PidGains)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        #: the cascade divides its thrust by the measured tilt itself (``gains.tilt_compensation``)
+        self.tilt_compensated = self.gains.tilt_compensation
+        self.law = PidLaw(self.a0, self.gains, self.rate_hz, self.c_limits)
 
     def reset(self, a_hat: np.ndarray | None = None) -> None:
         """Zero the integrators (the mixer model is fixed; ``a_hat`` is ignored)."""
