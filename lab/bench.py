@@ -478,6 +478,9 @@ def backend_rows(b: dict) -> list[str]:
                        f"{rt['cpu_percent']:.1f} %", "", "(reference)"))  # fmt: skip
     out.append(row("companion run CPU, PX4 1.16 DDS / MAVLink", f"{b['cpu_ratio']:.2f}x", "",
                    "same run, medians"))  # fmt: skip
+    if "realtime_factor_ratio" in b:
+        out.append(row("lockstep real-time factor, PX4 1.16 DDS / MAVLink",
+                       f"{b['realtime_factor_ratio']:.2f}x", "", "same run, medians"))  # fmt: skip
     return out
 
 

@@ -209,7 +209,8 @@ def bench_backends(lockstep_s: float = 30.0, hover_s: float = 10.0, runs: int = 
     state drifts): the lockstep paper flight (real-time factor; attitude-in -> motors-out
     latency) and the pinned realtime hover (CPU, period jitter), over MAVLink and over PX4
     1.16's DDS topics on ``domain_id``.  ``{"mavlink": ..., "px4-dds": ...}``, each the run of
-    median real-time factor / CPU, and ``cpu_ratio`` (px4-dds / mavlink, medians)."""
+    median real-time factor / CPU, and ``cpu_ratio`` and ``realtime_factor_ratio`` (px4-dds /
+    mavlink, medians)."""
     backends = {"mavlink": MAVLINK, "px4-dds": Autopilot("px4-dds", "1.16", domain_id)}
     lock: dict[str, list[dict]] = {k: [] for k in backends}
     hover: dict[str, list[dict]] = {k: [] for k in backends}
@@ -226,6 +227,9 @@ def bench_backends(lockstep_s: float = 30.0, hover_s: float = 10.0, runs: int = 
                     "runs_cpu_percent": [r["cpu_percent"] for r in hover[key]]}  # fmt: skip
     out["cpu_ratio"] = out["px4-dds"]["realtime"]["cpu_percent"] / max(
         out["mavlink"]["realtime"]["cpu_percent"], 1e-9
+    )
+    out["realtime_factor_ratio"] = out["px4-dds"]["lockstep"]["realtime_factor"] / max(
+        out["mavlink"]["lockstep"]["realtime_factor"], 1e-9
     )
     return out
 
@@ -440,14 +444,17 @@ def main(argv: list[str] | None = None) -> int:
     for key, runs_of in results.items():
         for r in runs_of:
             print(f"{key:8s} load {r['load_average']:4.2f}  {_lockstep_line(r)}")
+    medians = {}
     for key, runs_of in results.items():
-        median = {
+        medians[key] = median = {
             "realtime_factor": float(np.median([r["realtime_factor"] for r in runs_of])),
             "latency_us": {
                 q: float(np.median([r["latency_us"][q] for r in runs_of])) for q in ("p50", "p99")
             },
         }
         print(f"{key:8s} median of {len(runs_of)}: {_lockstep_line(median)}")
+    ratio = medians["px4-dds"]["realtime_factor"] / max(medians["mavlink"]["realtime_factor"], 1e-9)
+    print(f"px4-dds / mavlink real-time factor, medians of the same runs: {ratio:.2f}")
     return 0
 
 

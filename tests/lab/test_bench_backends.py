@@ -22,10 +22,14 @@ def test_both_backends_are_measured_in_one_run(domain_id):
     assert b["cpu_ratio"] == pytest.approx(
         b["px4-dds"]["realtime"]["cpu_percent"] / b["mavlink"]["realtime"]["cpu_percent"]
     )
+    assert b["realtime_factor_ratio"] == pytest.approx(
+        b["px4-dds"]["lockstep"]["realtime_factor"] / b["mavlink"]["lockstep"]["realtime_factor"]
+    )
     rows = backend_rows(b)
     assert any("lockstep paper flight, PX4 1.16 DDS" in r for r in rows)
     assert any("attitude in -> motors out, lockstep, PX4 1.16 DDS" in r for r in rows)
     assert any("companion run CPU, PX4 1.16 DDS / MAVLink" in r for r in rows)
+    assert any("lockstep real-time factor, PX4 1.16 DDS / MAVLink" in r for r in rows)
 
 
 def test_the_lockstep_rows_alone_interleave_both_backends(domain_id, capsys):
@@ -40,3 +44,4 @@ def test_the_lockstep_rows_alone_interleave_both_backends(domain_id, capsys):
     assert main(["--runs", "1", "--seconds", "6"]) == 0
     out = capsys.readouterr().out
     assert "px4-dds  median of 1:" in out and "mavlink  median of 1:" in out
+    assert "px4-dds / mavlink real-time factor" in out
