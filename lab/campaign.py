@@ -44,6 +44,8 @@ from sitl.px4.cascade import PidBaseline
 from sitl.simulate import fly
 
 BATCH_MIN_FLIGHTS = 16  # below this, one-at-a-time is faster than numpy over few vehicles
+#: the inner laws the vectorized path flies (lab.batch.BATCH_CONTROLLERS); INDI flies one at a time
+BATCHED = ("adaptive", "nominal", "oracle", "pid")
 SERIES_EVERY = 5  # cycles between plotted samples (10 Hz at 50 Hz control)
 SUMMARY_KEYS = (
     "rms_z_m",
@@ -272,7 +274,7 @@ def plan_tasks(specs: Iterable[ScenarioSpec], workers: int) -> list[Task]:
     for spec in specs:
         n = len(spec.flights)
         for ctl, outer in spec.variants:
-            if spec.batch and n >= BATCH_MIN_FLIGHTS and outer == "paper":
+            if spec.batch and n >= BATCH_MIN_FLIGHTS and outer == "paper" and ctl in BATCHED:
                 chunks = max(1, min(workers, n // (BATCH_MIN_FLIGHTS // 2)))
                 for c in range(chunks):
                     idx = tuple(range(c, n, chunks))

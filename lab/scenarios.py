@@ -36,9 +36,8 @@ CONTROLLERS = ("adaptive", "nominal", "oracle", "pid", "indi")
 #: the outer loops a flight can fly: the paper's lateral PD (Sec. III-C) or the trajectory-grade
 #: loop (:class:`companion.core.lateral.TrackingLaw`)
 OUTER_LOOPS = ("paper", "tracking")
-#: the controllers of a hover scenario: the adaptive law, unadapted, the oracle and the PID behind
-#: the paper's lateral PD
-HOVER_VARIANTS = tuple((c, "paper") for c in ("adaptive", "nominal", "oracle", "pid"))
+#: the controllers of a hover scenario: every inner law behind the paper's lateral PD
+HOVER_VARIANTS = tuple((c, "paper") for c in CONTROLLERS)
 #: the controllers of a trajectory scenario: adaptive, oracle, PID and INDI behind both outer loops
 TRAJECTORY_VARIANTS = tuple(
     (c, o) for c in ("adaptive", "oracle", "pid", "indi") for o in OUTER_LOOPS
@@ -214,7 +213,7 @@ def campaign_scenarios(quick: bool = False, random_count: int | None = None) -> 
             (55.0, 75.0),
             23.0,
             mission=MissionConfig(),
-            variants=HOVER_VARIANTS + (("indi", "paper"),) + _TRACKED,
+            variants=HOVER_VARIANTS + _TRACKED,
         ),  # fmt: skip
     ]
     for n in (4, 6, 8):
@@ -272,7 +271,7 @@ def campaign_scenarios(quick: bool = False, random_count: int | None = None) -> 
             (20.0, 50.0),
             None,
             trajectory=(20.0, FigureEight()),
-            variants=HOVER_VARIANTS + (("indi", "paper"),) + _TRACKED,
+            variants=HOVER_VARIANTS + _TRACKED,
         ),  # fmt: skip
         *trajectory_scenarios(faults),
         ScenarioSpec(

@@ -13,7 +13,14 @@ from companion.core.config import FlightConfig
 from companion.core.flight import MOVING_HOLD, FlightCore
 from companion.core.measurements import AttitudeSample, PositionSample
 from lab.campaign import aggregate, check_targets, fly_flight, format_markdown, run_campaign
-from lab.scenarios import HOVER_VARIANTS, FigureEight, PlantEvent, ScenarioSpec, VehicleSpec
+from lab.scenarios import (
+    CONTROLLERS,
+    HOVER_VARIANTS,
+    FigureEight,
+    PlantEvent,
+    ScenarioSpec,
+    VehicleSpec,
+)
 from sitl.plant.dynamics import Multirotor
 from sitl.plant.vehicle import load_vehicle, random_vehicle
 from sitl.simulate import Action, Scenario, fly
@@ -176,7 +183,8 @@ def test_a_vehicle_that_cannot_hover_fails_for_every_controller(tmp_path) -> Non
         plots=False,
         progress=False,
     )
-    hover = {c for c, _ in HOVER_VARIANTS}  # every inner law of a hover scenario
+    hover = {c for c, _ in HOVER_VARIANTS}  # every inner law
+    assert hover == set(CONTROLLERS)
     assert {r["controller"] for r in res.rows} == hover
     assert all(r["diverged"] and r["reason"] == "grounded" for r in res.rows)
     doc = json.loads((tmp_path / "c.json").read_text())
@@ -187,8 +195,8 @@ def test_a_vehicle_that_cannot_hover_fails_for_every_controller(tmp_path) -> Non
         for key in ("rms_z_m", "rms_att_rad", "max_att_rad", "settle_s"):
             assert key in r
     table = (tmp_path / "campaign.md").read_text()
-    assert table.count("grounded 1") == 4
-    assert (tmp_path / "campaign.csv").read_text().count("grounded") == 4
+    assert table.count("grounded 1") == len(CONTROLLERS)
+    assert (tmp_path / "campaign.csv").read_text().count("grounded") == len(CONTROLLERS)
 
 
 def test_fixed_seed_gives_identical_results_and_another_seed_does_not() -> None:

@@ -12,9 +12,9 @@ from companion.core.constants import G
 from companion.core.dynamic_matrix import right_inverse
 from companion.core.errors import ConfigError
 from companion.core.flight import FlightCore
-from lab.campaign import make_core
+from lab.campaign import make_core, plan_tasks
 from lab.indi import IndiBaseline, IndiGains, LowPass2
-from lab.scenarios import HOVER_VARIANTS, TRAJECTORY_VARIANTS
+from lab.scenarios import HOVER_VARIANTS, TRAJECTORY_VARIANTS, campaign_scenarios
 from sitl.plant.vehicle import load_vehicle, random_vehicle
 from sitl.simulate import fly, paper_scenario
 
@@ -130,8 +130,13 @@ def test_indi_hovers_random_vehicles(seed) -> None:
     assert np.mean(np.abs(e[:, 0])) < 0.02
 
 
-def test_the_campaign_flies_indi_on_trajectories_not_in_hover() -> None:
+def test_the_campaign_flies_indi_everywhere_one_flight_at_a_time() -> None:
     assert ("indi", "paper") in TRAJECTORY_VARIANTS and ("indi", "tracking") in TRAJECTORY_VARIANTS
-    assert all(c != "indi" for c, _ in HOVER_VARIANTS)
+    assert ("indi", "paper") in HOVER_VARIANTS
+    (random_quads,) = [s for s in campaign_scenarios(quick=False) if s.name == "random_hover_4"]
+    tasks = [t for t in plan_tasks([random_quads], workers=2)]
+    assert {t.batch for t in tasks if t.controller == "indi"} == {False}
+    assert sum(len(t.indices) for t in tasks if t.controller == "indi") == len(random_quads.flights)
+    assert any(t.batch for t in tasks if t.controller == "adaptive")
     core = make_core("indi", load_vehicle("quad"))
     assert isinstance(core.controller, IndiBaseline)
