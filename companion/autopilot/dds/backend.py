@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -82,6 +83,17 @@ WAKE_ON = ("vehicle_attitude", "vehicle_status", "vehicle_command_ack")
 KEEPALIVE_PERIOD = 0.1  # s between OffboardControlMode samples (10 Hz; PX4 wants > 2 Hz)
 RATES_MAX_AGE = 0.05  # s between an attitude's arrival and that of the rates paired with it
 WRITER_CHECK_PERIOD = 1.0  # s between two looks for other writers of actuator_motors
+
+
+def _other_names(ours: str) -> re.Pattern[str] | None:
+    """The names of PX4's topic ``ours`` (``rt/[<ns>/]fmu/out/<name>[_v<N>]``) under any
+    namespace and any version suffix; None for a topic PX4 does not publish."""
+    m = re.fullmatch(r"rt/(?:.+/)?fmu/out/(.+?)(?:_v\d+)?", ours)
+    if m is None:
+        return None
+    return re.compile(rf"rt/(?:.+/)?fmu/out/{re.escape(m[1])}(?:_v\d+)?")
+
+
 STATUS_STALE_FACTOR = 4.0  # no vehicle_status for this many link_timeout: lost
 ATTITUDE_MAX_LAG_US = 100_000  # us: an attitude this far behind PX4's newest time is stale
 QUAT_NORM_TOLERANCE = 0.01  # | |q| - 1 | above this: not an attitude
@@ -173,6 +185,7 @@ class DdsAutopilot:
         self._target = (link.target_system, link.target_component)
         self._last_attitude_us = -1  # PX4 time of the newest accepted attitude
         self._next_writer_check = -math.inf
+        self._name_warnings: set[str] = set()  # other names of our topics, said once each
         self._newest_px4_us = -1  # the newest PX4 timestamp of any topic read
         #: (service time, PX4 us) of the newest accepted attitude: PX4's clock for positions
         self._px4_clock: tuple[float, int] | None = None
@@ -371,6 +384,7 @@ class DdsAutopilot:
         if self.transport is not None and wall >= self._next_writer_check:
             self._next_writer_check = wall + WRITER_CHECK_PERIOD
             self._check_motor_writers(self.transport.other_writers("actuator_motors"))
+            self._check_topic_names(self.transport.other_topics())
         if not st.connected:
             return
         if wall - self._last_sample_wall > timeout:
@@ -398,6 +412,32 @@ class DdsAutopilot:
         else:
             why = "no other DDS writer of actuator_motors any more"
         self._events.append(AutopilotEvent("warning", why))
+
+    def _check_topic_names(self, published: set[str]) -> None:
+        """A "warning" event, once for each name, when someone publishes a topic this backend
+        reads under another name while no writer matches the name read here: PX4's topic,
+        named by another release (another ``_v<N>``) or another client namespace. Nothing of
+        that topic would ever arrive, so the link would look dead, or acks would never come;
+        the event names both topics and the keys that choose the name here. (Other vehicles'
+        namespaces on the same domain say nothing while this vehicle's own topic arrives.)"""
+        tr = self.transport
+        for key in list(tr.readers):  # the topics read (a dropped one is not)
+            ours = tr.topic_names[key]
+            pattern = _other_names(ours)
+            if pattern is None:
+                continue
+            others = [n for n in sorted(published) if n != ours and pattern.fullmatch(n)]
+            others = [n for n in others if n not in self._name_warnings]
+            if not others or tr.matched(key):
+                continue
+            for name in others:
+                self._name_warnings.add(name)
+                self._events.append(AutopilotEvent("warning", (
+                    f"{name} is published, but {key} is read here as {ours} (autopilot."
+                    f"px4_version {self.cfg.release}, autopilot.namespace "
+                    f"{self.cfg.namespace!r}): set them to the vehicle's PX4 release and client "
+                    "namespace"
+                )))  # fmt: skip
 
     def _lose(self, why: str) -> None:
         self.status.connected = False

@@ -160,7 +160,8 @@ class DdsTransport:
         self._waitset = WaitSet(self.participant)  # the readers of wake_on
         self._publications: BuiltinDataReader | None = None  # made on first other_writers()
         self._publications_changed: ReadCondition | None = None  # a discovery sample unread
-        self._other_writers: dict[str, int] = {}  # topic name -> count, since the last change
+        #: the topic of each live publication of another participant, since the last change
+        self._other_publications: list[str] | None = None
         reader_q = topics.cyclone_qos(reader_qos)
         writer_q = topics.cyclone_qos(writer_qos)
         for spec in inputs:
@@ -273,27 +274,31 @@ class DdsTransport:
 
     def other_writers(self, topic: str) -> int:
         """How many live DDS writers of ``topic``'s name, by DDS discovery, belong to other
-        participants than this one (whether or not their QoS matches this transport's).
+        participants than this one (whether or not their QoS matches this transport's)."""
+        name = self.topic_names[topic]
+        return sum(1 for other in self._discovered() if other == name)
 
-        Counted from every publication discovery knows (about 1 ms for a few dozen) only when
-        discovery has said something new since the last count (a writer came, went or
-        changed); else the last count, at the cost of one condition check."""
+    def other_topics(self) -> set[str]:
+        """The topic names of every live DDS writer of another participant, by discovery
+        (whatever its type or QoS): what PX4's bridge, or anyone else, publishes."""
+        return set(self._discovered())
+
+    def _discovered(self) -> list[str]:
+        """The topic name of each live publication of another participant, from every
+        publication discovery knows (about 1 ms for a few dozen), read again only when
+        discovery has said something new since the last read (a writer came, went or changed);
+        else the last list, at the cost of one condition check."""
         if self._publications is None:
             self._publications = BuiltinDataReader(self.participant, BuiltinTopicDcpsPublication)
             self._publications_changed = ReadCondition(self._publications, _NOT_READ)
-        name = self.topic_names[topic]
-        if self._publications_changed.triggered:
-            self._other_writers.clear()
-        if name not in self._other_writers:
+        if self._publications_changed.triggered or self._other_publications is None:
             own = self.participant.guid
-            self._other_writers[name] = sum(
-                1
+            self._other_publications = [
+                p.topic_name
                 for p in self._publications.read(N=1024)  # every sample, each now read
-                if p.topic_name == name
-                and p.participant_key != own
-                and p.sample_info.instance_state == InstanceState.Alive
-            )
-        return self._other_writers[name]
+                if p.participant_key != own and p.sample_info.instance_state == InstanceState.Alive
+            ]
+        return self._other_publications
 
     def _drain_wake(self) -> None:
         if self._wake_r is None:

@@ -362,6 +362,65 @@ def test_another_writer_of_actuator_motors_is_reported(pair, domain_id):
     assert ap.counters.other_motor_writers == 0
 
 
+def _warnings_until(ap, done, fake=None, seconds: float = DEADLINE) -> list[str]:
+    """Housekeeping (past the check period each time) until ``done(warnings)`` or ``seconds``."""
+    now, seen = [0.0], []
+    ap.wall = lambda: now[0]
+    end = time.monotonic() + seconds
+    while not done(seen) and time.monotonic() < end:
+        if fake is not None:
+            fake.step()
+            ap.poll()
+        now[0] += 2.0
+        ap.housekeeping()
+        seen += [e.detail for e in ap.drain_events() if e.kind == "warning"]
+        time.sleep(0.05)
+    return seen
+
+
+@pytest.mark.parametrize(
+    ("px4", "px4_namespace", "ours", "our_namespace", "published"),
+    [
+        ("1.15", None, "1.16", "", "rt/fmu/out/vehicle_status"),  # a v1.15 bridge, 1.16 here
+        ("1.16", None, "1.15", "", "rt/fmu/out/vehicle_status_v1"),
+        ("1.16", "uav1", "1.16", "", "rt/uav1/fmu/out/vehicle_status_v1"),  # its namespace
+    ],
+)
+def test_a_bridge_of_another_release_or_namespace_is_named(
+    domain_id, px4, px4_namespace, ours, our_namespace, published
+):
+    """Nothing of PX4's would match, so the link would look dead: the backend says which name
+    PX4 publishes and which keys choose the one read here, once."""
+    cfg = AutopilotConfig(backend="px4-dds", px4_version=ours, namespace=our_namespace,
+                          domain_id=domain_id)  # fmt: skip
+    ap = DdsAutopilot(cfg, LinkConfig(), RealtimeClock())
+    fake = FakePx4(px4, domain_id, px4_namespace)
+    try:
+        assert ap.open()
+        seen = _warnings_until(ap, lambda w: any("vehicle_status" in x for x in w), fake)
+        (status,) = [x for x in seen if x.startswith(published + " is published")]
+        assert f"autopilot.px4_version {ours}" in status and "autopilot.namespace" in status
+        assert not ap.status.connected  # nothing of PX4's matched
+        again = _warnings_until(ap, lambda w: False, fake, seconds=1.0)  # said once
+        assert not [x for x in again if "vehicle_status" in x]
+    finally:
+        ap.close()
+        fake.close()
+
+
+def test_another_vehicles_namespace_says_nothing_while_ours_arrives(pair, domain_id):
+    ap, fake = pair("1.16", namespace="uav1")
+    other = FakePx4("1.16", domain_id, "uav2")
+    try:
+        assert pump(ap, fake, lambda: ap.status.connected)
+        # discovery has time to see uav2's topics
+        seen = _warnings_until(ap, lambda w: False, fake, seconds=3.0)
+        assert not [x for x in seen if "is published" in x]
+        assert "rt/uav2/fmu/out/vehicle_status_v1" in ap.transport.other_topics()
+    finally:
+        other.close()
+
+
 def test_parameters_are_not_available_over_dds_and_it_says_so():
     cfg = AutopilotConfig(backend="px4-dds", px4_version="1.16")
     ap = DdsAutopilot(cfg, LinkConfig(), RealtimeClock())
