@@ -101,6 +101,14 @@ def _check_vehicle(args: argparse.Namespace) -> int:
     return status
 
 
+def _check_link(args: argparse.Namespace) -> int:
+    from companion.service.link_check import check_link
+
+    status, lines = check_link(args.config, args.seconds)
+    print("\n".join(lines), file=sys.stdout if status == 0 else sys.stderr)
+    return status
+
+
 def _identify(args: argparse.Namespace) -> int:
     from companion.service.identify_log import identify_log
 
@@ -273,6 +281,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", help="the service configuration (TOML); default: the defaults")
     p.set_defaults(func=_check_vehicle)
+    p = sub.add_parser(
+        "check-link",
+        help="watch the autopilot and the mocap for a few seconds, commanding nothing "
+        "(exit 0 or 2)",
+    )
+    p.add_argument("--config", help="the service configuration (TOML); default: the defaults")
+    p.add_argument("--seconds", type=float, default=5.0, help="how long to watch (default 5)")
+    p.set_defaults(func=_check_link)
     p = sub.add_parser(
         "identify",
         help="identify A from a flight log (PX4 .ulg, the state log .jsonl or a MAVLink .tlog) "

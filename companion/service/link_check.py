@@ -1,0 +1,146 @@
+"""``companion check-link``: what the companion sees of the autopilot and the mocap, before flying.
+
+For ``seconds`` it opens the configured autopilot backend (MAVLink, signed if configured, or
+PX4's uXRCE-DDS topics) and the mocap socket as ``companion run`` does, reads everything, and
+commands nothing: no set-point, no offboard keep-alive, no mode or arming request (the MAVLink
+backend sends the companion's HEARTBEAT and asks for its message rates with
+MAV_CMD_SET_MESSAGE_INTERVAL, as it always does).  Then one line per finding,
+and ``OK`` or one ``FAIL:`` line per problem (exit status 0 or 2):
+
+* the autopilot: connected, with its status (armed or not, ``nav_state``), or not within the
+  time;
+* attitude samples and their rate: the control loop reads one per cycle, so below half the
+  control rate (``[control] rate_hz``) is a failure;
+* mocap positions accepted and their rate, each refusal counted by its reason;
+* the backend's warnings, e.g. over DDS a topic PX4 publishes for another release or namespace.
+
+A port the configuration binds that is already in use (``companion run`` is running) is one
+line naming the key, exit status 2.  The I/O shell is :func:`check_link`; :func:`findings` turns
+what was seen into the lines.
+"""
+
+from __future__ import annotations
+
+import errno
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from companion.autopilot.factory import MavlinkSigning, make_autopilot
+from companion.autopilot.interface import AutopilotStatus
+from companion.core.errors import ConfigError
+from companion.io.clock import RealtimeClock
+from companion.io.instance import StartError
+from companion.mavlink.signing import load_key
+from companion.service.config import ServiceConfig
+from companion.service.config_check import checked_config, error_line, load_toml
+from companion.service.mocap_receiver import MocapReceiver
+from companion.service.ports import port_in_use_error
+
+DEFAULT_SECONDS = 5.0
+POLL_S = 0.005  # s between two reads of both inputs
+
+
+@dataclass
+class Seen:
+    """What a check saw: ``attitude_t`` / ``mocap_t`` the service times of the samples."""
+
+    endpoint: str
+    mocap_listen: str
+    seconds: float
+    rate_hz: float
+    status: AutopilotStatus = field(default_factory=AutopilotStatus)
+    attitude_t: list[float] = field(default_factory=list)
+    mocap_t: list[float] = field(default_factory=list)
+    mocap_rejected: dict[str, int] = field(default_factory=dict)
+    link_rejected: dict[str, int] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _rate(times: list[float]) -> float:
+    """Samples per second over their own span (0 with fewer than two)."""
+    if len(times) < 2 or times[-1] <= times[0]:
+        return 0.0
+    return (len(times) - 1) / (times[-1] - times[0])
+
+
+def findings(seen: Seen) -> tuple[int, list[str]]:
+    """(exit status, lines) for what a check saw (pure)."""
+    lines, problems = [], []
+    st = seen.status
+    if st.connected:
+        lines.append(f"autopilot at {seen.endpoint}: connected, {st.describe()}")
+    else:
+        problems.append(f"no autopilot status at {seen.endpoint} within {seen.seconds:g} s")
+    att = _rate(seen.attitude_t)
+    lines.append(f"attitude: {len(seen.attitude_t)} samples, {att:.1f} Hz")
+    if not seen.attitude_t:
+        problems.append("no attitude sample")
+    elif att < 0.5 * seen.rate_hz:
+        problems.append(f"attitude at {att:.1f} Hz: the {seen.rate_hz:g} Hz control loop reads "
+                        "one per cycle (PX4: the link's ATTITUDE rate, or the bridge's rate "
+                        "limit of vehicle_attitude)")  # fmt: skip
+    pos = _rate(seen.mocap_t)
+    lines.append(f"mocap on {seen.mocap_listen}: {len(seen.mocap_t)} positions accepted, "
+                 f"{pos:.1f} Hz")  # fmt: skip
+    if not seen.mocap_t:
+        problems.append(f"no mocap position accepted on {seen.mocap_listen} "
+                        "([mocap] listen, allowed_sources)")  # fmt: skip
+    for what, counts in (("mocap", seen.mocap_rejected), ("autopilot", seen.link_rejected)):
+        refused = {k: v for k, v in counts.items() if v}
+        if refused:
+            lines.append(f"{what} refused: " + ", ".join(f"{k} {v}" for k, v in refused.items()))
+    lines += [f"warning: {w}" for w in seen.warnings]
+    if problems:
+        return 2, [*lines, *(f"FAIL: {p}" for p in problems)]
+    return 0, [*lines, "OK: autopilot connected, attitude and mocap arriving"]
+
+
+def check_link(path: str | Path | None, seconds: float = DEFAULT_SECONDS) -> tuple[int, list[str]]:
+    """(exit status, lines to print) for ``companion check-link [--config FILE] [--seconds S]``."""
+    try:
+        cfg = checked_config(dict(load_toml(path)) if path is not None else {})
+        if not (0.5 <= seconds <= 600.0):
+            raise ConfigError("--seconds", f"must be in [0.5, 600] s, got {seconds:g}")
+    except ConfigError as exc:
+        return 2, [error_line(exc, path)]
+    try:
+        seen = _watch(cfg, seconds)
+    except ConfigError as exc:
+        return 2, [error_line(exc, path)]
+    except StartError as exc:
+        return 2, [f"companion: cannot check: {exc}"]
+    return findings(seen)
+
+
+def _watch(cfg: ServiceConfig, seconds: float) -> Seen:
+    """Read the autopilot and the mocap for ``seconds``, commanding nothing."""
+    clock = RealtimeClock()
+    signing = None
+    if cfg.autopilot.backend == "mavlink" and cfg.signing.enabled:
+        signing = MavlinkSigning(load_key(cfg.signing), cfg.signing.link_id,
+                                 cfg.signing.allow_unsigned_in)  # fmt: skip
+    link = make_autopilot(cfg.autopilot, cfg.link, clock, signing=signing)
+    try:
+        mocap = MocapReceiver(cfg.mocap)
+    except OSError as exc:
+        if exc.errno != errno.EADDRINUSE:
+            raise
+        raise port_in_use_error(cfg) from None
+    seen = Seen(link.endpoint, cfg.mocap.listen, seconds, cfg.control.rate_hz)
+    try:
+        link.open()  # a link that does not open now is retried by its housekeeping
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            seen.attitude_t += [s.t for s in link.poll()]
+            seen.mocap_t += [p.t for p in mocap.poll(clock.now())]
+            link.housekeeping()
+            seen.warnings += [e.detail for e in link.drain_events() if e.kind == "warning"]
+            time.sleep(POLL_S)
+        seen.status = link.status
+        seen.mocap_rejected = mocap.counters.rejected()
+        seen.link_rejected = link.counters.rejected()
+    finally:
+        link.close()
+        mocap.close()
+    return seen

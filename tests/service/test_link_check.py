@@ -1,0 +1,119 @@
+"""``companion check-link``: what it reports, and that it commands nothing."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import pytest
+
+from companion.cli import main
+from companion.mavlink.env import mavlink
+from companion.service.link_check import Seen, check_link, findings
+from lab.harness import free_udp_ports
+from tests.autopilot.dds.fake_px4 import FakePx4
+from tests.e2e_helpers import FakeAutopilot
+
+
+def _seen(**kw) -> Seen:
+    base = dict(endpoint="udpin:127.0.0.1:14540", mocap_listen="127.0.0.1:14600", seconds=2.0,
+                rate_hz=50.0)  # fmt: skip
+    return Seen(**{**base, **kw})
+
+
+def _times(rate: float, n: int) -> list[float]:
+    return [i / rate for i in range(n)]
+
+
+def test_a_healthy_link_and_mocap_are_ok():
+    seen = _seen(attitude_t=_times(100.0, 200), mocap_t=_times(100.0, 200))
+    seen.status.connected, seen.status.nav_state = True, 4
+    status, lines = findings(seen)
+    assert status == 0 and lines[-1].startswith("OK")
+    assert "connected, disarmed, nav_state 4" in lines[0]
+    assert "attitude: 200 samples, 100.0 Hz" in lines
+
+
+def test_each_problem_is_a_fail_line():
+    status, lines = findings(_seen(attitude_t=_times(10.0, 20),
+                                   mocap_rejected={"wrong_source": 7, "absurd": 0},
+                                   warnings=["rt/fmu/out/x is published"]))  # fmt: skip
+    assert status == 2
+    fails = [x for x in lines if x.startswith("FAIL: ")]
+    assert fails[0] == "FAIL: no autopilot status at udpin:127.0.0.1:14540 within 2 s"
+    assert "attitude at 10.0 Hz: the 50 Hz control loop reads one per cycle" in fails[1]
+    assert "no mocap position accepted on 127.0.0.1:14600" in fails[2]
+    assert "mocap refused: wrong_source 7" in lines  # the zero counts are left out
+    assert "warning: rt/fmu/out/x is published" in lines
+    status, lines = findings(_seen())
+    assert "FAIL: no attitude sample" in lines
+
+
+def _config(tmp_path, text: str) -> str:
+    path = tmp_path / "companion.toml"
+    path.write_text(f'[logging]\ndirectory = "{tmp_path / "logs"}"\n' + text)
+    return str(path)
+
+
+def test_over_mavlink_it_sees_the_autopilot_and_the_mocap_and_commands_nothing(tmp_path):
+    link, mocap = free_udp_ports(2)
+    cfg = _config(tmp_path, f'[link]\nurl = "udpin:127.0.0.1:{link}"\n'
+                            f'[mocap]\nlisten = "127.0.0.1:{mocap}"\n')  # fmt: skip
+    with FakeAutopilot(link, lockstep=False, mocap_port=mocap) as ap:
+        status, lines = check_link(cfg, seconds=1.5)
+    assert status == 0, lines
+    assert lines[0].startswith(f"autopilot at udpin:127.0.0.1:{link}: connected, disarmed")
+    assert ap.actuators == []  # no set-point
+    # no mode, no arming: only the stream rates the link always asks for (SET_MESSAGE_INTERVAL)
+    assert set(ap.commands) <= {mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
+
+
+def test_over_dds_it_sees_px4s_topics_and_sends_no_keepalive(tmp_path, domain_id):
+    (mocap,) = free_udp_ports(1)
+    cfg = _config(tmp_path, f'[autopilot]\nbackend = "px4-dds"\npx4_version = "1.17"\n'
+                            f"domain_id = {domain_id}\n"
+                            f'[mocap]\nlisten = "127.0.0.1:{mocap}"\n')  # fmt: skip
+    fake = FakePx4("1.17", domain_id)
+    stop = threading.Event()
+
+    def px4() -> None:  # PX4 at 100 Hz, and a mocap sender beside it
+        enc = mavlink.MAVLink(None, 255, 197)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            t = 0
+            while not stop.is_set():
+                fake.step()
+                t += 10_000
+                msg = enc.att_pos_mocap_encode(t, (1, 0, 0, 0), 0.0, 0.0, -1.0)
+                s.sendto(msg.pack(enc), ("127.0.0.1", mocap))
+                time.sleep(0.01)
+
+    thread = threading.Thread(target=px4, daemon=True)
+    thread.start()
+    try:
+        status, lines = check_link(cfg, seconds=3.0)
+    finally:
+        stop.set()
+        thread.join(timeout=5.0)
+        fake.close()
+    assert status == 0, lines
+    assert "connected, disarmed" in lines[0] and "PX4 1.17" in lines[0]
+    assert fake.motors == [] and fake.keepalives == [] and fake.commands == []
+
+
+def test_a_port_in_use_is_one_line_naming_the_key(tmp_path):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        (link,) = free_udp_ports(1)
+        cfg = _config(tmp_path, f'[link]\nurl = "udpin:127.0.0.1:{link}"\n'
+                                f'[mocap]\nlisten = "127.0.0.1:{port}"\n')  # fmt: skip
+        status, lines = check_link(cfg, seconds=1.0)
+    assert status == 2 and len(lines) == 1
+    assert lines[0].startswith("companion: cannot check:") and "mocap.listen" in lines[0]
+
+
+@pytest.mark.parametrize("seconds", ["0.1", "1000"])
+def test_the_time_is_bounded(seconds, capsys):
+    assert main(["check-link", "--seconds", seconds]) == 2
+    assert "--seconds" in capsys.readouterr().err
