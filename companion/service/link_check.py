@@ -32,8 +32,8 @@ from companion.core.errors import ConfigError
 from companion.io.clock import RealtimeClock
 from companion.io.instance import StartError
 from companion.mavlink.signing import load_key
-from companion.service.config import ServiceConfig
-from companion.service.config_check import checked_config, error_line, load_toml
+from companion.service.config import ServiceConfig, service_config_from_mapping
+from companion.service.config_check import error_line, load_toml
 from companion.service.mocap_receiver import MocapReceiver
 from companion.service.ports import port_in_use_error
 
@@ -99,7 +99,8 @@ def findings(seen: Seen) -> tuple[int, list[str]]:
 def check_link(path: str | Path | None, seconds: float = DEFAULT_SECONDS) -> tuple[int, list[str]]:
     """(exit status, lines to print) for ``companion check-link [--config FILE] [--seconds S]``."""
     try:
-        cfg = checked_config(dict(load_toml(path)) if path is not None else {})
+        # the link's and the mocap's keys only: the estimate and the log directory are not used
+        cfg = service_config_from_mapping(dict(load_toml(path)) if path is not None else {})
         if not (0.5 <= seconds <= 600.0):
             raise ConfigError("--seconds", f"must be in [0.5, 600] s, got {seconds:g}")
     except ConfigError as exc:
