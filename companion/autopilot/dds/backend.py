@@ -42,6 +42,7 @@ placed by its distance from that pair. Until then (and after a link loss) no pos
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import re
@@ -82,18 +83,7 @@ OUTPUTS = (topics.ACTUATOR_MOTORS, topics.OFFBOARD_CONTROL_MODE, topics.VEHICLE_
 WAKE_ON = ("vehicle_attitude", "vehicle_status", "vehicle_command_ack")
 KEEPALIVE_PERIOD = 0.1  # s between OffboardControlMode samples (10 Hz; PX4 wants > 2 Hz)
 RATES_MAX_AGE = 0.05  # s between an attitude's arrival and that of the rates paired with it
-WRITER_CHECK_PERIOD = 1.0  # s between two looks for other writers of actuator_motors
-
-
-def _other_names(ours: str) -> re.Pattern[str] | None:
-    """The names of PX4's topic ``ours`` (``rt/[<ns>/]fmu/out/<name>[_v<N>]``) under any
-    namespace and any version suffix; None for a topic PX4 does not publish."""
-    m = re.fullmatch(r"rt/(?:.+/)?fmu/out/(.+?)(?:_v\d+)?", ours)
-    if m is None:
-        return None
-    return re.compile(rf"rt/(?:.+/)?fmu/out/{re.escape(m[1])}(?:_v\d+)?")
-
-
+WRITER_CHECK_PERIOD = 1.0  # s between two looks at discovery (other writers, topic names)
 STATUS_STALE_FACTOR = 4.0  # no vehicle_status for this many link_timeout: lost
 ATTITUDE_MAX_LAG_US = 100_000  # us: an attitude this far behind PX4's newest time is stale
 QUAT_NORM_TOLERANCE = 0.01  # | |q| - 1 | above this: not an attitude
@@ -108,6 +98,16 @@ VELOCITY_FRAME_UNKNOWN = 0  # VehicleOdometry.VELOCITY_FRAME_UNKNOWN: no velocit
 MOCAP_QUALITY = 100  # VehicleOdometry.quality of a mocap position (EKF2_EV_QMIN 0..100 pass)
 RATE_EPS = 1e-6  # s: sample times on the forwarding grid within this are on it
 _NAN = float("nan")
+
+
+@functools.lru_cache(maxsize=64)
+def _other_names(ours: str) -> re.Pattern[str] | None:
+    """The names of PX4's topic ``ours`` (``rt/[<ns>/]fmu/out/<name>[_v<N>]``) under any
+    namespace and any version suffix; None for a topic PX4 does not publish."""
+    m = re.fullmatch(r"rt/(?:.+/)?fmu/out/(.+?)(?:_v\d+)?", ours)
+    if m is None:
+        return None
+    return re.compile(rf"rt/(?:.+/)?fmu/out/{re.escape(m[1])}(?:_v\d+)?")
 
 
 #: why the DDS backend cannot read the autopilot's rotor geometry
@@ -420,13 +420,13 @@ class DdsAutopilot:
         that topic would ever arrive, so the link would look dead, or acks would never come;
         the event names both topics and the keys that choose the name here. (Other vehicles'
         namespaces on the same domain say nothing while this vehicle's own topic arrives.)"""
-        tr = self.transport
+        tr, names = self.transport, sorted(published)
         for key in list(tr.readers):  # the topics read (a dropped one is not)
             ours = tr.topic_names[key]
             pattern = _other_names(ours)
             if pattern is None:
                 continue
-            others = [n for n in sorted(published) if n != ours and pattern.fullmatch(n)]
+            others = [n for n in names if n != ours and pattern.fullmatch(n)]
             others = [n for n in others if n not in self._name_warnings]
             if not others or tr.matched(key):
                 continue
