@@ -83,13 +83,12 @@ class LowPass2:
     """A second-order Butterworth low-pass (bilinear transform) on a vector signal; the first
     sample fills its history, so it starts without a transient."""
 
-    def __init__(self, cutoff_hz: float, rate_hz: float, size: int) -> None:
+    def __init__(self, cutoff_hz: float, rate_hz: float) -> None:
         w = math.tan(math.pi * cutoff_hz / rate_hz)
         norm = 1.0 / (1.0 + math.sqrt(2.0) * w + w * w)
         self.b0 = w * w * norm
         self.a1 = 2.0 * (w * w - 1.0) * norm
         self.a2 = (1.0 - math.sqrt(2.0) * w + w * w) * norm
-        self.size = size
         self.reset()
 
     def reset(self) -> None:
@@ -130,8 +129,8 @@ class IndiBaseline(FixedModelBaseline):
         self._lag = 1.0 - math.exp(-self.dt / tau) if tau > 0 else 1.0
         k = np.array(self.gains.k)
         self._kp, self._kd = k * k, 2.0 * k
-        self._measured = LowPass2(self.gains.filter_hz, self.rate_hz, 3)
-        self._modelled = LowPass2(self.gains.filter_hz, self.rate_hz, 3)
+        self._measured = LowPass2(self.gains.filter_hz, self.rate_hz)
+        self._modelled = LowPass2(self.gains.filter_hz, self.rate_hz)
         self.reset()
 
     def reset(self, a_hat: np.ndarray | None = None) -> None:

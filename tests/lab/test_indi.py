@@ -26,13 +26,13 @@ def _tail(records, t0: float, key: str) -> np.ndarray:
 
 
 def test_the_low_pass_passes_a_constant_and_stops_high_frequencies() -> None:
-    lp = LowPass2(4.0, 50.0, 1)
+    lp = LowPass2(4.0, 50.0)
     assert lp(np.array([2.0]))[0] == 2.0  # the first sample fills the history: no transient
     assert all(lp(np.array([2.0]))[0] == pytest.approx(2.0) for _ in range(20))
-    lp = LowPass2(4.0, 50.0, 1)
+    lp = LowPass2(4.0, 50.0)
     out = [lp(np.array([math.sin(2 * math.pi * 20.0 * k / 50.0)]))[0] for k in range(200)]
     assert max(abs(x) for x in out[100:]) < 0.06  # 20 Hz through a 4 Hz second-order filter
-    lp = LowPass2(4.0, 50.0, 1)
+    lp = LowPass2(4.0, 50.0)
     lp(np.array([0.0]))
     step = [lp(np.array([1.0]))[0] for _ in range(50)]
     assert 0.5 < step[4] < 0.95 and step[-1] == pytest.approx(1.0, abs=1e-3)
