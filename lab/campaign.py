@@ -35,6 +35,7 @@ from companion.core.adaptive import check_bias_gain
 from companion.core.config import FlightConfig
 from companion.core.errors import ConfigError
 from companion.core.flight import FLYING, CycleOutput, FlightCore
+from lab.batch import BATCH_CONTROLLERS
 from lab.indi import IndiBaseline
 from lab.metrics import FlightMetrics, MetricWindow
 from lab.scenarios import CONTROLLERS, OUTER_LOOPS, ScenarioSpec, campaign_scenarios
@@ -44,8 +45,6 @@ from sitl.px4.cascade import PidBaseline
 from sitl.simulate import fly
 
 BATCH_MIN_FLIGHTS = 16  # below this, one-at-a-time is faster than numpy over few vehicles
-#: the inner laws the vectorized path flies (lab.batch.BATCH_CONTROLLERS); INDI flies one at a time
-BATCHED = ("adaptive", "nominal", "oracle", "pid")
 SERIES_EVERY = 5  # cycles between plotted samples (10 Hz at 50 Hz control)
 SUMMARY_KEYS = (
     "rms_z_m",
@@ -67,16 +66,12 @@ def make_core(controller: str, vehicle: VehicleParams, config: FlightConfig | No
         return FlightCore(cfg)
     if controller == "oracle":
         return FlightCore(cfg, a0=vehicle.true_matrix())
-    if controller == "pid":
-        a0 = vehicle.nominal_matrix()
+    baseline = {"pid": PidBaseline, "indi": IndiBaseline}.get(controller)
+    if baseline is not None:  # on the crude model, with the adaptive law's rate and limits
         r = cfg.control.robustness
-        pid = PidBaseline(a0, rate_hz=cfg.control.rate_hz, c_limits=(r.c_min, r.c_max))
-        return FlightCore(cfg, controller=pid)
-    if controller == "indi":
-        r = cfg.control.robustness
-        indi = IndiBaseline(vehicle.nominal_matrix(), rate_hz=cfg.control.rate_hz,
-                            c_limits=(r.c_min, r.c_max))  # fmt: skip
-        return FlightCore(cfg, controller=indi)
+        law = baseline(vehicle.nominal_matrix(), rate_hz=cfg.control.rate_hz,
+                       c_limits=(r.c_min, r.c_max))  # fmt: skip
+        return FlightCore(cfg, controller=law)
     raise ValueError(f"unknown controller {controller!r}; one of {CONTROLLERS}")
 
 
@@ -273,8 +268,9 @@ def plan_tasks(specs: Iterable[ScenarioSpec], workers: int) -> list[Task]:
     tasks = []
     for spec in specs:
         n = len(spec.flights)
+        batched = spec.batch and n >= BATCH_MIN_FLIGHTS  # INDI flies one at a time
         for ctl, outer in spec.variants:
-            if spec.batch and n >= BATCH_MIN_FLIGHTS and outer == "paper" and ctl in BATCHED:
+            if batched and outer == "paper" and ctl in BATCH_CONTROLLERS:
                 chunks = max(1, min(workers, n // (BATCH_MIN_FLIGHTS // 2)))
                 for c in range(chunks):
                     idx = tuple(range(c, n, chunks))

@@ -38,12 +38,12 @@ CONTROLLERS = ("adaptive", "nominal", "oracle", "pid", "indi")
 OUTER_LOOPS = ("paper", "tracking")
 #: the controllers of a hover scenario: every inner law behind the paper's lateral PD
 HOVER_VARIANTS = tuple((c, "paper") for c in CONTROLLERS)
+#: the inner laws flown behind the tracking loop too: every one but the unadapted law
+_TRACKED_LAWS = tuple(c for c in CONTROLLERS if c != "nominal")
 #: the controllers of a trajectory scenario: adaptive, oracle, PID and INDI behind both outer loops
-TRAJECTORY_VARIANTS = tuple(
-    (c, o) for c in ("adaptive", "oracle", "pid", "indi") for o in OUTER_LOOPS
-)
-#: the trajectory-grade loop behind every inner law but the unadapted one
-_TRACKED = tuple((c, "tracking") for c in ("adaptive", "oracle", "pid", "indi"))
+TRAJECTORY_VARIANTS = tuple((c, o) for c in _TRACKED_LAWS for o in OUTER_LOOPS)
+#: the trajectory-grade loop behind each of them (added to a hover scenario's variants)
+_TRACKED = tuple((c, "tracking") for c in _TRACKED_LAWS)
 TAKEOFF_AT = 0.5
 #: the campaign's wind: 3 m/s from the south-east (the air moves north-west), MIL-F-8785C
 #: low-altitude Dryden gusts for a 3 m/s wind at 20 ft (sigma_u = 0.59 m/s at 1 m), seeded
