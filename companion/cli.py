@@ -287,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
         "(exit 0 or 2)",
     )
     p.add_argument("--config", help="the service configuration (TOML); default: the defaults")
-    p.add_argument("--seconds", type=float, default=5.0, help="how long to watch (default 5)")
+    p.add_argument("--seconds", type=float, help="how long to watch (default 5)")
     p.set_defaults(func=_check_link)
     p = sub.add_parser(
         "identify",

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import errno
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from companion.autopilot.factory import MavlinkSigning, make_autopilot
@@ -96,8 +96,10 @@ def findings(seen: Seen) -> tuple[int, list[str]]:
     return 0, [*lines, "OK: autopilot connected, attitude and mocap arriving"]
 
 
-def check_link(path: str | Path | None, seconds: float = DEFAULT_SECONDS) -> tuple[int, list[str]]:
-    """(exit status, lines to print) for ``companion check-link [--config FILE] [--seconds S]``."""
+def check_link(path: str | Path | None, seconds: float | None = None) -> tuple[int, list[str]]:
+    """(exit status, lines to print) for ``companion check-link [--config FILE] [--seconds S]``
+    (``seconds`` None: :data:`DEFAULT_SECONDS`)."""
+    seconds = DEFAULT_SECONDS if seconds is None else seconds
     try:
         # the link's and the mocap's keys only: the estimate and the log directory are not used
         cfg = service_config_from_mapping(dict(load_toml(path)) if path is not None else {})
@@ -138,7 +140,7 @@ def _watch(cfg: ServiceConfig, seconds: float) -> Seen:
             link.housekeeping()
             seen.warnings += [e.detail for e in link.drain_events() if e.kind == "warning"]
             time.sleep(POLL_S)
-        seen.status = link.status
+        seen.status = replace(link.status)  # as it was, whatever closing the link does
         seen.mocap_rejected = mocap.counters.rejected()
         seen.link_rejected = link.counters.rejected()
     finally:
