@@ -43,6 +43,8 @@ from companion.core.errors import ConfigError
 from sitl.px4.cascade import (
     FixedModelBaseline,
     PidGains,
+    altitude_command,
+    altitude_integral,
     baseline_output,
     check_finite_errors,
     fixed_mix,
@@ -57,7 +59,7 @@ class IndiGains:
     the cut-off of the second-order Butterworth low-pass on the measured and the modelled angular
     acceleration; ``motor_tau`` (s): the actuator model's time constant; ``delay_steps``: cycles
     by which the actuator estimate is held back to meet the measurement; ``altitude``: the
-    thrust loop (the PID baseline's)."""
+    thrust loop (the PID baseline's, :func:`~sitl.px4.cascade.altitude_command`)."""
 
     k: Vec3 = AdaptiveGains().k[1:]
     filter_hz: float = 2.0
@@ -159,16 +161,15 @@ class IndiBaseline(FixedModelBaseline):
         modelled = self._effectiveness @ self._actuator_estimate()
         nu = acc_d - self._kp * ea - self._kd * rate_error
         alpha = self._modelled(modelled) + nu - self._measured(measured)
-        a_z, vz_err = self._altitude(e[0], e_dot[0], beta_dd_d[0])
         alt = self.gains.altitude
-        thrust = a_z / max(tilt_cos, alt.min_tilt_cos) if alt.tilt_compensation else a_z
+        a_z, thrust, vz_err = altitude_command(alt, e[0], e_dot[0], beta_dd_d[0], self._i_z,
+                                               tilt_cos)  # fmt: skip
         v = np.concatenate(([thrust], alpha))
         u, sat = fixed_mix(self._mixer[None], self._collective[None], v[None], self._u_min,
                            self._u_max)  # fmt: skip
         limited, saturated = u[0], bool(sat[0])
         if not saturated:
-            self._i_z = float(np.clip(self._i_z + alt.z_vel_i * vz_err * self.dt,
-                                      -alt.z_i_limit, alt.z_i_limit))  # fmt: skip
+            self._i_z = float(altitude_integral(alt, self._i_z, vz_err, self.dt))
         self._applied.append(limited)
         return baseline_output(limited, (a_z, *alpha), saturated, e, e_dot, self.report_k)
 
@@ -183,10 +184,3 @@ class IndiBaseline(FixedModelBaseline):
             command = self._applied.pop(0)
             self._u_actuator = self._u_actuator + self._lag * (command - self._u_actuator)
         return self._u_actuator
-
-    def _altitude(self, e_z: float, e_z_dot: float, acc_d: float) -> tuple[float, float]:
-        """The PID baseline's altitude loop: (vertical acceleration command, velocity error)."""
-        alt = self.gains.altitude
-        vz_d = min(max(-alt.z_p * e_z, -alt.z_vel_max[1]), alt.z_vel_max[0])
-        vz_err = vz_d - e_z_dot
-        return acc_d + alt.z_vel_p * vz_err + self._i_z + G, vz_err

@@ -155,11 +155,8 @@ class PidLaw:
         self.prev_rate = rate.copy()
         self.started[:] = True
         alpha = acc_ff[:, 1:] + self._rate_p * w_err + self.i_rate - self._rate_d * self.d_rate
-        # altitude: position P -> velocity PI
-        vz_d = np.clip(-g.z_p * e[:, 0], -g.z_vel_max[1], g.z_vel_max[0])
-        vz_err = vz_d - e_dot[:, 0]
-        a_z = acc_ff[:, 0] + g.z_vel_p * vz_err + self.i_z + G
-        thrust = a_z / np.maximum(tilt_cos, g.min_tilt_cos) if g.tilt_compensation else a_z
+        a_z, thrust, vz_err = altitude_command(g, e[:, 0], e_dot[:, 0], acc_ff[:, 0], self.i_z,
+                                               tilt_cos)  # fmt: skip
         v = np.column_stack([thrust, alpha])
         u, saturated = self._mix(v)
         # conditional integration + clamping (anti-windup)
@@ -169,13 +166,28 @@ class PidLaw:
             np.clip(self.i_rate + self._rate_i * w_err * dt, -self._rate_i_lim, self._rate_i_lim),
             self.i_rate,
         )
-        self.i_z = np.where(
-            grow, np.clip(self.i_z + g.z_vel_i * vz_err * dt, -g.z_i_limit, g.z_i_limit), self.i_z
-        )
+        self.i_z = np.where(grow, altitude_integral(g, self.i_z, vz_err, dt), self.i_z)
         return u, np.column_stack([a_z, alpha]), saturated
 
     def _mix(self, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return fixed_mix(self.mixer, self._collective, v, self.u_min, self.u_max)
+
+
+def altitude_command(g: PidGains, e_z, e_z_dot, acc_d, i_z, tilt_cos):
+    """The cascade's altitude loop (PX4's MPC_Z: position P -> velocity PI), on scalars or on
+    arrays of vehicles: (vertical acceleration command a_z, the thrust that carries it --
+    divided by the measured tilt with ``tilt_compensation`` --, the velocity error)."""
+    vz_d = np.clip(-g.z_p * e_z, -g.z_vel_max[1], g.z_vel_max[0])
+    vz_err = vz_d - e_z_dot
+    a_z = acc_d + g.z_vel_p * vz_err + i_z + G
+    thrust = a_z / np.maximum(tilt_cos, g.min_tilt_cos) if g.tilt_compensation else a_z
+    return a_z, thrust, vz_err
+
+
+def altitude_integral(g: PidGains, i_z, vz_err, dt: float):
+    """The altitude loop's integrator one period on, clamped to +-``z_i_limit`` (to be kept
+    only while the mixer does not saturate: conditional integration)."""
+    return np.clip(i_z + g.z_vel_i * vz_err * dt, -g.z_i_limit, g.z_i_limit)
 
 
 def fixed_mix(
