@@ -6,14 +6,10 @@ import argparse
 import json
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 from companion.autopilot.interface import PX4_VERSIONS
-from companion.core.commands import MAX_COMMAND_BYTES
 from companion.core.errors import ConfigError, run_command
-from companion.core.trajectory import trajectory_from_mapping
-from companion.io.files import read_trajectory_table
 
 #: ``companion run`` flags that override configuration keys: flag dest -> (table, key)
 RUN_OVERRIDES = {
@@ -58,7 +54,6 @@ def run_config(args: argparse.Namespace):
 
 
 def _run(args: argparse.Namespace) -> int:
-    from companion.core.errors import ConfigError
     from companion.logs.log_files import configure_logging
     from companion.service.config_check import error_line
     from companion.service.sdnotify import SdNotifier
@@ -118,35 +113,16 @@ def _identify(args: argparse.Namespace) -> int:
 
 
 def _command(args: argparse.Namespace) -> int:
-    import json
 
+    from companion.io.command_words import command_from_words
     from companion.service.command_socket import default_socket, send_command
 
-    words = args.words
-    name = words[0].replace("-", "_")
-    obj: dict = {"cmd": name}
-    if args.force:
-        obj["force"] = True
     try:
-        if args.force and name != "disarm":
-            raise ValueError("--force goes with disarm only")
-        if name == "adapt":
-            if len(words) != 2 or words[1] not in ("on", "off"):
-                raise ValueError("usage: companion command adapt on|off")
-            obj["on"] = words[1] == "on"
-        elif name == "setpoint":
-            if len(words) != 4:
-                raise ValueError("usage: companion command setpoint X Y Z")
-            obj.update(zip("xyz", (float(w) for w in words[1:]), strict=True))
-        elif name == "takeoff" and len(words) == 2:
-            obj["z"] = float(words[1])
-        elif name == "trajectory":
-            obj.update(trajectory_command(words[1:]))
-        elif len(words) != 1:
-            raise ValueError(f"'{words[0]}' takes no arguments")
-    except ValueError as exc:  # a ConfigError (a bad trajectory file) is a ValueError too
+        obj = command_from_words(args.words, args.force)
+    except ValueError as exc:  # a CommandError or ConfigError (a bad trajectory file) too
         print(f"companion command: {exc}", file=sys.stderr)
         return 2
+    name = obj["cmd"]
     path = args.socket or default_socket()
     try:
         reply = send_command(obj, path, args.timeout)
@@ -160,45 +136,6 @@ def _command(args: argparse.Namespace) -> int:
     if not args.json and name == "status":
         print(json.dumps({k: v for k, v in reply.items() if k not in ("ok", "message")}))
     return 0 if reply.get("ok") else 1
-
-
-def trajectory_command(words: Sequence[str]) -> dict:
-    """The ``trajectory`` command's fields from command-line words: ``stop``; a ``.toml`` or
-    ``.json`` file (read here, sent as its table); or a type and ``key=value`` pairs
-    (``figure8 duration=20 a=1.0``; values are JSON: numbers, strings, arrays).  The
-    trajectory is checked before it is sent; raises :class:`ConfigError` (a ValueError)."""
-    if not words:
-        raise ConfigError("trajectory", "usage: trajectory stop | FILE.toml|FILE.json | "
-                          "TYPE [key=value ...] (TYPE: figure8, circle, waypoints)")  # fmt: skip
-    if list(words) == ["stop"]:
-        return {"stop": True}
-    first = words[0]
-    if first.endswith((".toml", ".json")):
-        if len(words) != 1:
-            raise ConfigError("trajectory", "a trajectory file comes alone")
-        try:
-            text = Path(first).read_bytes()
-        except OSError as exc:
-            raise ConfigError("trajectory", f"cannot read {first}: {exc.strerror}") from None
-        table = read_trajectory_table(text, Path(first).suffix)
-    else:
-        table: dict[str, Any] = {"type": first}
-        for w in words[1:]:
-            key, sep, value = w.partition("=")
-            if not sep or not key:
-                raise ConfigError("trajectory", f"expected key=value, got {w!r}")
-            try:
-                table[key] = json.loads(value)
-            except json.JSONDecodeError:
-                table[key] = value
-    trajectory_from_mapping(table)
-    size = len(json.dumps({"cmd": "trajectory", **table}))
-    if size > MAX_COMMAND_BYTES:
-        raise ConfigError(
-            "trajectory", f"is {size} bytes as a command, more than {MAX_COMMAND_BYTES}: fewer "
-            "points, or fewer digits"
-        )  # fmt: skip
-    return table
 
 
 def _bool_flag(p: argparse.ArgumentParser, name: str, help: str) -> None:

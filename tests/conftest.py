@@ -10,6 +10,8 @@ import random
 
 import pytest
 
+import companion  # noqa: F401  (before numpy: one BLAS thread, as in the service)
+
 # Cyclone has one configuration per domain id in a process, and other test runs may share this
 # host: every test takes a fresh id, starting at a random point of its share of the valid range
 # (with pytest-xdist each worker has a share of its own, so parallel workers never meet).

@@ -9,7 +9,7 @@ Commands (JSON; any other key is refused)::
 
     {"cmd": "adapt", "on": true}            enable / disable the adaptive update (eq. 6)
     {"cmd": "reset_adaptation"}             A_hat back to A_hat_0
-    {"cmd": "setpoint", "x": 0, "y": 0, "z": 0.8}
+    {"cmd": "setpoint", "x": 0, "y": 0, "z": 0.8}   a new hover point, in hold only
     {"cmd": "takeoff"}                      (optional "z")
     {"cmd": "land"}
     {"cmd": "disarm"}                       motors stopped at once, on the ground only;
@@ -19,8 +19,12 @@ Commands (JSON; any other key is refused)::
     {"cmd": "trajectory", "stop": true}     stop it: hold where the reference is
 
 A trajectory is the table of :func:`companion.core.trajectory.trajectory_from_mapping` (figure8,
-circle or waypoints with their fields); the core accepts it only in hold and only if it keeps
-the mission's limits (:meth:`companion.core.flight.FlightCore.follow`).
+circle or waypoints with their fields); the core accepts it only in hold, while no other
+trajectory runs, and only if it keeps the mission's limits
+(:meth:`companion.core.flight.FlightCore.follow`).  A set-point is accepted only in hold while
+no trajectory runs: in take-off, landing or the blind descent it would quietly replace what the
+vehicle is doing (a landing would become a hover), and in idle the take-off starts from where
+the vehicle stands anyway.  ``trajectory stop`` is refused when no trajectory runs.
 
 Limits (the same as for the mission's own set-points,
 :class:`~companion.core.config.MissionConfig`): ``z`` of ``setpoint`` and ``takeoff`` in (0,
@@ -37,7 +41,7 @@ from typing import Any
 
 from companion.core.config import MissionConfig
 from companion.core.errors import ConfigError
-from companion.core.flight import FLYING, FlightCore
+from companion.core.flight import FLYING, FlightCore, Mode
 from companion.core.trajectory import trajectory_from_mapping
 
 COMMANDS = (
@@ -176,6 +180,15 @@ def disarm_refusal(core: FlightCore, t: float, cmd: Command) -> str | None:
     )
 
 
+def setpoint_refusal(core: FlightCore) -> str | None:
+    """Why a ``setpoint`` command is refused now (not in hold, or a trajectory runs), or None."""
+    if core.mode is not Mode.HOLD:
+        return f"set-point refused in mode {core.mode.value}: set-points are taken in hold only"
+    if core.following:
+        return "set-point refused: a trajectory is running; send 'trajectory stop' first"
+    return None
+
+
 def _trajectory_command(data: dict) -> Command:
     """``trajectory``: ``stop`` alone, or a trajectory table (checked here, built again when
     applied, so the command's arguments stay the table the sender wrote)."""
@@ -205,6 +218,9 @@ def apply_command(core: FlightCore, t: float, cmd: Command) -> tuple[bool, str]:
         core.reset_adaptation(t)
         return True, "A_hat reset to A_hat_0"
     if name == "setpoint":
+        why = setpoint_refusal(core)
+        if why is not None:
+            return False, why
         ok = core.set_target(t, a["x"], a["y"], a["z"])
         return ok, "set-point accepted" if ok else "set-point refused"
     if name == "takeoff":
@@ -227,6 +243,8 @@ def apply_command(core: FlightCore, t: float, cmd: Command) -> tuple[bool, str]:
         return True, "motors stopped"
     if name == "trajectory":
         if a.get("stop"):
+            if not core.following:
+                return False, f"no trajectory is running (mode {core.mode.value})"
             core.follow(t, None)
             return True, "trajectory stopped: holding"
         trajectory = trajectory_from_mapping(a)

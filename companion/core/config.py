@@ -16,6 +16,7 @@ from typing import Any, Literal
 from companion.core.adaptive import AdaptiveGains, Robustness, check_bias_gain
 from companion.core.airframes import expand_estimate, layout
 from companion.core.config_loader import from_mapping
+from companion.core.constants import G
 from companion.core.dynamic_matrix import RotorEstimate
 from companion.core.errors import ConfigError
 from companion.core.lateral import (
@@ -112,6 +113,9 @@ class MissionConfig:
     arena_y: tuple[float, float] = (-3.0, 3.0)
     min_altitude: float = 0.2  # m, lowest point of a trajectory
     max_speed: float = 2.5  # m/s, fastest a trajectory may ask for
+    #: m/s^2, the largest vertical acceleration (up or down) a trajectory may ask for; below g,
+    #: since downwards the motors can only let go
+    max_vertical_accel: float = 2.0
 
     def validate(self, prefix: str = "mission") -> None:
         for name in (
@@ -152,6 +156,11 @@ class MissionConfig:
             )
         if not (math.isfinite(self.max_speed) and self.max_speed > 0):
             raise ConfigError(f"{prefix}.max_speed", f"must be > 0, got {self.max_speed}")
+        if not (0.0 < self.max_vertical_accel < G):
+            raise ConfigError(
+                f"{prefix}.max_vertical_accel",
+                f"must be in (0, {G}) m/s^2, got {self.max_vertical_accel}",
+            )
 
 
 @dataclass(frozen=True)

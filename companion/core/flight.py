@@ -341,6 +341,8 @@ class FlightCore:
         """Why :meth:`follow` would refuse ``trajectory`` now, or None."""
         if self.mode is not Mode.HOLD:
             return f"mode {self.mode.value} (trajectories start in hold)"
+        if self._trajectory is not None:
+            return "a trajectory is running: stop it first (the vehicle then holds where it is)"
         m = self.config.mission
         anchor = getattr(trajectory, "anchor", None)
         origin = self.target if anchor is None else anchor
@@ -362,7 +364,13 @@ class FlightCore:
             z_range=(m.min_altitude, m.max_altitude),
             max_speed=m.max_speed,
             max_accel=max_accel,
+            max_accel_z=m.max_vertical_accel,
         )
+
+    @property
+    def following(self) -> bool:
+        """True while a trajectory is flown."""
+        return self._trajectory is not None
 
     def _end_trajectory(self, t: float, why: str) -> None:
         if self._trajectory is not None:

@@ -56,8 +56,21 @@ Jet = tuple[Vec3, Vec3, Vec3, Vec3, Vec3]
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 #: an absolute trajectory starts only if the held set-point is this close to its first point (m)
 ANCHOR_TOLERANCE = 0.1
-#: samples per second (at least 400 in all) taken to bound a trajectory that has no closed form
+#: samples per second taken to bound a trajectory that has no closed form (at least 400, at
+#: most :data:`MAX_BOUND_SAMPLES` in all, so a check never holds the control loop for long)
 BOUND_SAMPLES_PER_S = 20.0
+MAX_BOUND_SAMPLES = 1200
+#: s, the longest trajectory accepted (an hour: longer than any battery lasts)
+MAX_DURATION = 3600.0
+#: s, the shortest piece of a waypoint trajectory (five 50 Hz control periods)
+MIN_PIECE = 0.1
+#: m, the smallest size of a figure-8 or circle (below motion-capture noise it means nothing)
+MIN_SIZE = 0.01
+#: m, the largest waypoint coordinate (any arena is smaller; it keeps the arithmetic finite)
+MAX_COORDINATE = 1000.0
+#: pieces (waypoints after the first) in one trajectory at most: the solve grows with their
+#: cube, and it runs in the control loop
+MAX_PIECES = 50
 
 
 @dataclass
@@ -94,12 +107,14 @@ class ReferenceAxis:
 @dataclass(frozen=True)
 class Bounds:
     """What a trajectory needs: the box its position offsets stay in (m), its largest speed
-    (m/s, 3-D) and its largest horizontal acceleration (m/s^2)."""
+    (m/s, 3-D), its largest horizontal acceleration and its largest vertical acceleration,
+    up or down (m/s^2)."""
 
     lo: Vec3
     hi: Vec3
     max_speed: float
     max_accel: float
+    max_accel_z: float = 0.0
 
 
 class Trajectory(Protocol):
@@ -134,17 +149,23 @@ def trajectory_bounds(traj: Trajectory) -> Bounds:
 
 
 def _sampled_bounds(traj: Trajectory) -> Bounds:
-    n = max(400, int(traj.duration * BOUND_SAMPLES_PER_S))
+    n = min(MAX_BOUND_SAMPLES, max(400, int(traj.duration * BOUND_SAMPLES_PER_S)))
+    return _bounds_of(traj.sample(traj.duration * k / n) for k in range(n + 1))
+
+
+def _bounds_of(samples) -> Bounds:
+    """The :class:`Bounds` of (position, velocity, acceleration) samples (each leading three of
+    a jet)."""
     lo, hi = [math.inf] * 3, [-math.inf] * 3
-    vmax = amax = 0.0
-    for k in range(n + 1):
-        p, v, a = traj.sample(traj.duration * k / n)
+    vmax = amax = azmax = 0.0
+    for p, v, a, *_ in samples:
         for i in range(3):
-            lo[i] = min(lo[i], p[i])
-            hi[i] = max(hi[i], p[i])
-        vmax = max(vmax, math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2))
+            lo[i] = p[i] if p[i] < lo[i] else lo[i]
+            hi[i] = p[i] if p[i] > hi[i] else hi[i]
+        vmax = max(vmax, math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
         amax = max(amax, math.hypot(a[0], a[1]))
-    return Bounds((lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2]), vmax, amax)
+        azmax = max(azmax, abs(a[2]))
+    return Bounds((lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2]), vmax, amax, azmax)
 
 
 def check_limits(
@@ -156,15 +177,17 @@ def check_limits(
     z_range: tuple[float, float],
     max_speed: float,
     max_accel: float,
+    max_accel_z: float = math.inf,
 ) -> str | None:
     """Why ``traj`` flown from ``origin`` breaks a limit, or None if it keeps them all.
 
     Every position (origin + offset) must lie in ``arena_x`` x ``arena_y`` x ``z_range``; the
     speed at most ``max_speed``; the horizontal acceleration at most ``max_accel`` (what the
-    outer loop's tilt limit can give).
+    outer loop's tilt limit can give), the vertical one at most ``max_accel_z`` (m/s^2); the
+    duration at most :data:`MAX_DURATION`.
     """
-    if not (math.isfinite(traj.duration) and traj.duration > 0.0):
-        return f"duration must be a finite number > 0, got {traj.duration}"
+    if not (math.isfinite(traj.duration) and 0.0 < traj.duration <= MAX_DURATION):
+        return f"duration must be in (0, {MAX_DURATION:g}] s, got {traj.duration}"
     b = trajectory_bounds(traj)
     for i, (name, (lo, hi)) in enumerate((("x", arena_x), ("y", arena_y), ("z", z_range))):
         p_lo, p_hi = origin[i] + b.lo[i], origin[i] + b.hi[i]
@@ -176,6 +199,11 @@ def check_limits(
         return (
             f"horizontal acceleration up to {b.max_accel:.2f} m/s^2, above the "
             f"{max_accel:.2f} m/s^2 the tilt limit allows"
+        )
+    if b.max_accel_z > max_accel_z + 1e-9:
+        return (
+            f"vertical acceleration up to {b.max_accel_z:.2f} m/s^2, above "
+            f"mission.max_vertical_accel = {max_accel_z:g} m/s^2"
         )
     return None
 
@@ -234,7 +262,7 @@ _FLAT = (0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def _check_phase(prefix: str, duration: float, ramp: float, laps: int) -> None:
-    _positive(f"{prefix}.duration", duration)
+    _positive(f"{prefix}.duration", duration, MAX_DURATION)
     _positive(f"{prefix}.ramp", ramp)
     if ramp > 0.5 * duration:
         raise ConfigError(f"{prefix}.ramp", f"must be at most half the duration, got {ramp}")
@@ -260,8 +288,8 @@ class FigureEight:
 
     def validate(self, prefix: str = "trajectory") -> FigureEight:
         _check_phase(prefix, self.duration, self.ramp, self.laps)
-        _positive(f"{prefix}.a", self.a)
-        _positive(f"{prefix}.b", self.b)
+        _size(f"{prefix}.a", self.a)
+        _size(f"{prefix}.b", self.b)
         return self
 
     @property
@@ -301,7 +329,7 @@ class Circle:
 
     def validate(self, prefix: str = "trajectory") -> Circle:
         _check_phase(prefix, self.duration, self.ramp, self.laps)
-        _positive(f"{prefix}.radius", self.radius)
+        _size(f"{prefix}.radius", self.radius)
         if self.direction not in ("left", "right"):
             raise ConfigError(
                 f"{prefix}.direction", f"must be 'left' or 'right', got {self.direction!r}"
@@ -335,18 +363,24 @@ class Circle:
 
 
 def _sampled_jet_bounds(traj) -> Bounds:
-    """Bounds of a phase-based curve from its jet on a fine grid (a few ms, done once)."""
-    n = max(400, int(traj.duration * BOUND_SAMPLES_PER_S))
-    lo, hi = [math.inf] * 3, [-math.inf] * 3
-    vmax = amax = 0.0
-    for k in range(n + 1):
-        p, v, a, _, _ = traj.jet(traj.duration * k / n)
-        for i in range(3):
-            lo[i] = p[i] if p[i] < lo[i] else lo[i]
-            hi[i] = p[i] if p[i] > hi[i] else hi[i]
-        vmax = max(vmax, math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
-        amax = max(amax, math.hypot(a[0], a[1]))
-    return Bounds((lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2]), vmax, amax)
+    """Bounds of a phase-based curve from its jet on a fine grid, done once.
+
+    Between the ramps the motion repeats every lap ((duration - ramp) / laps seconds), so the
+    grid covers the start ramp and the lap after it, and the lap before the end ramp and that
+    ramp: every value the curve takes, on at most :data:`MAX_BOUND_SAMPLES` samples however
+    long it is flown.
+    """
+    d, r = traj.duration, traj.ramp
+    lap = (d - r) / traj.laps
+    start, end = (0.0, r + lap), (d - r - lap, d)
+    windows = [(0.0, d)] if start[1] >= end[0] else [start, end]
+    per_s = BOUND_SAMPLES_PER_S
+    cap = MAX_BOUND_SAMPLES // len(windows)
+    times = []
+    for t0, t1 in windows:
+        n = min(cap, max(400 // len(windows), int((t1 - t0) * per_s)))
+        times += [t0 + (t1 - t0) * k / n for k in range(n + 1)]
+    return _bounds_of(traj.jet(t) for t in times)
 
 
 # -- minimum snap through waypoints ---------------------------------------------------------------
@@ -469,6 +503,7 @@ class PolynomialTrajectory:
             tuple(float(x) for x in p.max(axis=0)),  # type: ignore[arg-type]
             float(np.sqrt((v * v).sum(axis=1)).max()),
             float(np.hypot(a[:, 0], a[:, 1]).max()),
+            float(np.abs(a[:, 2]).max()),
         )
 
 
@@ -481,28 +516,39 @@ def minimum_snap(
     max_accel: float | None = None,
     absolute: bool = False,
     prefix: str = "trajectory",
+    first_index: int = 0,
 ) -> PolynomialTrajectory:
     """The minimum-snap trajectory through ``points`` (world m), at rest at both ends.
 
     Piece durations are ``durations`` if given, otherwise each piece's length over ``speed``
-    (at least 1 s), doubled for the first and the last piece, which start or end at rest (the
-    mean speed then stays near ``speed`` and a corner is not overshot by much).  Then all
-    durations are stretched by one factor until the speed stays below ``max_speed`` and the
-    horizontal acceleration below ``max_accel`` (if given): a uniform time scaling keeps the
-    path and the normalized coefficients and divides speed by the factor and acceleration by
-    its square.  ``absolute``: the first point is a world position (the
-    trajectory's anchor); otherwise every point is an offset and the first must be the origin.
-    Raises :class:`ConfigError` naming the field.
+    (at least 1 s), doubled for the first and the last piece, which start or end at rest (a
+    path of one or two pieces therefore averages half of ``speed``; on longer ones the mean
+    speed stays near it and a corner is not overshot by much).  Then all durations are
+    stretched by one factor until the speed stays below ``max_speed`` and the horizontal and
+    the vertical acceleration each below ``max_accel`` (if given): a uniform time scaling keeps
+    the path and the normalized coefficients and divides speed by the factor and acceleration
+    by its square.  Every piece lasts at least :data:`MIN_PIECE`, the whole at most
+    :data:`MAX_DURATION`, and there are at most :data:`MAX_PIECES` pieces.  ``absolute``: the
+    first point is a world position (the trajectory's anchor); otherwise every point is an
+    offset and the first must be the origin.  ``first_index``: the index the first point has in
+    the list the user wrote (-1 when the relative frame's origin was put in front of it), for
+    the names in errors.  Raises :class:`ConfigError` naming the field.
     """
-    pts = _points(f"{prefix}.points", points)
+    pts = _points(f"{prefix}.points", points, first_index)
+    if len(pts) - 1 > MAX_PIECES:
+        raise ConfigError(
+            f"{prefix}.points", f"at most {MAX_PIECES} pieces ({MAX_PIECES + 1} points with the "
+            f"start), got {len(pts) - 1}"
+        )  # fmt: skip
     if not absolute and np.max(np.abs(pts[0])) > 1e-9:
         raise ConfigError(
             f"{prefix}.points[0]", "must be [0, 0, 0] in the relative frame (the start set-point)"
         )
     lengths = np.linalg.norm(np.diff(pts, axis=0), axis=1)
     if np.any(lengths < 1e-3):
-        i = int(np.argmax(lengths < 1e-3))
-        raise ConfigError(f"{prefix}.points[{i + 1}]", "repeats the point before it")
+        i = int(np.argmax(lengths < 1e-3)) + 1 + first_index
+        before = "the start set-point" if i == 0 else "the point before it"
+        raise ConfigError(f"{prefix}.points[{i}]", f"repeats {before}")
     if durations is not None:
         if isinstance(durations, str | bytes) or not isinstance(durations, Sequence):
             raise ConfigError(f"{prefix}.durations", "must be an array of seconds")
@@ -512,8 +558,12 @@ def minimum_snap(
                 f"needs one duration per piece ({len(pts) - 1}), got {len(durations)}",
             )
         for i, d in enumerate(durations):
-            _positive(f"{prefix}.durations[{i}]", d)
+            _positive(f"{prefix}.durations[{i}]", d, MAX_DURATION)
+            if d < MIN_PIECE:
+                raise ConfigError(f"{prefix}.durations[{i}]", f"must be at least {MIN_PIECE} s, "
+                                  f"got {d!r}")  # fmt: skip
         dur = np.array(durations, dtype=float)
+        given = "durations"
     else:
         if speed is None:
             raise ConfigError(f"{prefix}.speed", "give speed or durations")
@@ -521,17 +571,21 @@ def minimum_snap(
         dur = np.maximum(lengths / float(speed), 1.0)
         dur[0] *= 2.0  # the pieces that start or end at rest
         dur[-1] *= 2.0 if len(dur) > 1 else 1.0
+        given = "speed"
+    _check_total(f"{prefix}.{given}", float(dur.sum()))
     for name, v in (("max_speed", max_speed), ("max_accel", max_accel)):
         if v is not None:
             _positive(f"{prefix}.{name}", v)
     coef = _snap_coefficients(pts - pts[0], dur)
     traj = PolynomialTrajectory(coef.tolist(), tuple(float(d) for d in dur))
     b = traj.bounds
-    k = 1.0
-    if max_speed is not None:
-        k = max(k, b.max_speed / max_speed)
+    k, by = 1.0, given
+    if max_speed is not None and b.max_speed / max_speed > k:
+        k, by = b.max_speed / max_speed, "max_speed"
     if max_accel is not None:
-        k = max(k, math.sqrt(b.max_accel / max_accel))
+        ka = math.sqrt(max(b.max_accel, b.max_accel_z) / max_accel)
+        k, by = (ka, "max_accel") if ka > k else (k, by)
+    _check_total(f"{prefix}.{by}", float(dur.sum()) * k)
     anchor = tuple(float(x) for x in pts[0]) if absolute else None
     if k > 1.0 or anchor is not None:
         traj = PolynomialTrajectory(
@@ -542,7 +596,13 @@ def minimum_snap(
     return traj
 
 
-def _points(field_name: str, points: Any) -> np.ndarray:
+def _check_total(name: str, duration: float) -> None:
+    if not duration <= MAX_DURATION:  # also NaN
+        raise ConfigError(name, f"makes the trajectory last {duration:.3g} s, longer than the "
+                          f"{MAX_DURATION:g} s a trajectory may last")  # fmt: skip
+
+
+def _points(field_name: str, points: Any, first_index: int = 0) -> np.ndarray:
     if isinstance(points, np.ndarray):
         points = points.tolist()
     if isinstance(points, str | bytes) or not isinstance(points, Sequence) or len(points) < 2:
@@ -550,10 +610,11 @@ def _points(field_name: str, points: Any) -> np.ndarray:
     out = []
     for i, p in enumerate(points):
         ok = not isinstance(p, str | bytes) and isinstance(p, Sequence) and len(p) == 3
-        ok = ok and all(_is_number(v) and math.isfinite(v) for v in p)
+        ok = ok and all(_is_number(v) and abs(v) <= MAX_COORDINATE for v in p)  # NaN too
         if not ok:
             raise ConfigError(
-                f"{field_name}[{i}]", f"must be 3 finite numbers [x, y, z], got {p!r}"
+                f"{field_name}[{i + first_index}]",
+                f"must be 3 finite numbers [x, y, z] within +-{MAX_COORDINATE:g} m, got {p!r}",
             )
         out.append([float(v) for v in p])
     return np.array(out)
@@ -609,12 +670,15 @@ def trajectory_from_mapping(data: Mapping[str, Any], prefix: str = "trajectory")
         raise ConfigError(f"{prefix}.points", "is missing")
     points = args.pop("points")
     if frame == "relative":
-        if isinstance(points, list | tuple) and points and _is_origin(points[0]):
-            points = points[1:]
-        points = [[0.0, 0.0, 0.0], *points]
+        first = 0 if isinstance(points, list | tuple) and points and _is_origin(points[0]) else -1
+        points = [[0.0, 0.0, 0.0], *points[1 + first :]]
+    else:
+        first = 0
     if "durations" in args and "speed" in args:
         raise ConfigError(f"{prefix}.speed", "give speed or durations, not both")
-    return minimum_snap(points, absolute=frame == "absolute", prefix=prefix, **args)
+    return minimum_snap(
+        points, absolute=frame == "absolute", prefix=prefix, first_index=first, **args
+    )
 
 
 def _is_number(v: Any) -> bool:
@@ -625,9 +689,16 @@ def _is_origin(p: Any) -> bool:
     return isinstance(p, list | tuple) and len(p) == 3 and all(_is_number(v) and v == 0 for v in p)
 
 
-def _positive(name: str, v: Any) -> None:
-    if not (_is_number(v) and math.isfinite(v) and v > 0):
-        raise ConfigError(name, f"must be a finite number > 0, got {v!r}")
+def _positive(name: str, v: Any, most: float = math.inf) -> None:
+    if not (_is_number(v) and math.isfinite(v) and 0 < v <= most):
+        bound = "" if most == math.inf else f" and at most {most:g}"
+        raise ConfigError(name, f"must be a finite number > 0{bound}, got {v!r}")
+
+
+def _size(name: str, v: Any) -> None:
+    _positive(name, v, MAX_COORDINATE)
+    if v < MIN_SIZE:
+        raise ConfigError(name, f"must be at least {MIN_SIZE} m, got {v!r}")
 
 
 def max_tilt_accel(tilt_max: float) -> float:

@@ -212,10 +212,11 @@ def _mocap_relay(args: argparse.Namespace) -> int:
 
 
 def _command(args: argparse.Namespace) -> int:
-    from companion.ground.command import EXIT_NO_REPLY, command_object, send_command
+    from companion.ground.command import EXIT_NO_REPLY, send_command
+    from companion.io.command_words import command_from_words
 
     try:
-        obj = command_object(args.words)
+        obj = command_from_words(args.words)
     except ValueError as exc:
         print(f"ground command: {exc}", file=sys.stderr)
         return 2

@@ -1,8 +1,10 @@
 """``ground command``: one command to one vehicle through its Zenoh queryable, and the reply.
 
-Commands are the JSON objects of :mod:`companion.core.commands` (checked here with the same parser
-before sending).  An unauthorized station gets no reply at all: the vehicle's Zenoh access
-control drops the query (and never even declares the queryable to that station).
+Commands are the JSON objects of :mod:`companion.core.commands`, given as words or as one JSON
+object (:func:`companion.io.command_words.command_from_words`, which checks them with the
+vehicle's own parser before sending).  An unauthorized station gets no reply at all: the
+vehicle's Zenoh access control drops the query (and never even declares the queryable to that
+station).
 """
 
 from __future__ import annotations
@@ -11,7 +13,6 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from companion.core.commands import parse_command
 from companion.telemetry.messages import COMMAND_TOPIC, SchemaError, decode, key_expr
 
 EXIT_OK, EXIT_REFUSED, EXIT_NO_REPLY = 0, 1, 3
@@ -27,30 +28,6 @@ class CommandResult:
         if self.replies:
             return EXIT_OK if all(r.get("ok") for r in self.replies) else EXIT_REFUSED
         return EXIT_REFUSED if self.errors else EXIT_NO_REPLY
-
-
-def command_object(words: list[str]) -> dict:
-    """CLI words -> a command object: ``adapt on``, ``setpoint 0 0 0.8``, ``takeoff [z]``,
-    ``land``, ``disarm``, ``status``, ``reset-adaptation``, or one raw JSON object."""
-    if len(words) == 1 and words[0].lstrip().startswith("{"):
-        obj = json.loads(words[0])
-    else:
-        name, rest = words[0].replace("-", "_"), words[1:]
-        obj: dict[str, Any] = {"cmd": name}
-        if name == "adapt":
-            if rest not in (["on"], ["off"]):
-                raise ValueError("usage: adapt on|off")
-            obj["on"] = rest[0] == "on"
-        elif name == "setpoint":
-            if len(rest) != 3:
-                raise ValueError("usage: setpoint X Y Z")
-            obj.update(zip(("x", "y", "z"), map(float, rest), strict=True))
-        elif name == "takeoff" and rest:
-            obj["z"] = float(rest[0])
-        elif rest:
-            raise ValueError(f"{name} takes no arguments")
-    parse_command(obj)  # same checks as the vehicle: refuse locally what it would refuse
-    return obj
 
 
 def send_command(

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import grp
 import json
+import logging
 import os
 import pwd
 import re
@@ -37,10 +38,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from companion.core.commands import Command, CommandError, parse_command
+from companion.core.commands import MAX_COMMAND_BYTES, Command, CommandError, parse_command
 from companion.core.config_loader import check_path
 from companion.core.errors import ConfigError
 
+log = logging.getLogger("companion.service.command_socket")
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]{0,31}\$?")  # a user or group name
 
 
@@ -239,7 +241,9 @@ class CommandSocket:
         """Read what is waiting, within the budgets (see the module docstring)."""
         for i in range(HANDLE_BUDGET + DROP_BUDGET):
             try:
-                data, anc, _, addr = self.sock.recvmsg(MAX_DATAGRAM, socket.CMSG_SPACE(_UCRED.size))
+                data, anc, flags, addr = self.sock.recvmsg(
+                    MAX_DATAGRAM, socket.CMSG_SPACE(_UCRED.size)
+                )
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:
@@ -248,20 +252,32 @@ class CommandSocket:
             if i >= HANDLE_BUDGET:
                 self.dropped += 1
                 continue
-            self._handle(data, peer_of(anc), self._reply_to(addr))
+            truncated = bool(flags & socket.MSG_TRUNC)
+            self._handle(data, peer_of(anc), self._reply_to(addr), truncated)
 
-    def _handle(self, data: bytes, peer: Peer | None, reply: Reply) -> None:
+    def _handle(
+        self, data: bytes, peer: Peer | None, reply: Reply, truncated: bool = False
+    ) -> None:
         if peer is None or not self.auth.allows(peer):
             self.unauthorized += 1
             who = "unknown sender" if peer is None else f"uid {peer.uid} (pid {peer.pid})"
             reply({"ok": False, "message": f"not authorized: {who} is not root, the service's "
                    f"user or a member of {self.group}"})  # fmt: skip
             return
+        if truncated:  # the datagram was longer than the read: its length is not known
+            self.rejected += 1
+            reply({"ok": False, "message": f"command too long (more than {MAX_DATAGRAM} bytes > "
+                   f"{MAX_COMMAND_BYTES})"})  # fmt: skip
+            return
         try:
             self._pending.append((parse_command(data), reply))
         except CommandError as exc:
             self.rejected += 1
             reply({"ok": False, "message": str(exc)})
+        except Exception as exc:  # a malformed command must never take the loop down
+            self.rejected += 1
+            log.exception("command could not be parsed")
+            reply({"ok": False, "message": f"command could not be parsed: {exc!r}"})
 
     def take(self) -> list[tuple[Command, Reply]]:
         """The commands received since the last call, each with its reply callback."""

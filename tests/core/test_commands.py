@@ -127,3 +127,58 @@ def test_arena_must_hold_the_mission_hover_point():
         MissionConfig(x=3.5).validate()
     with pytest.raises(ConfigError, match="mission.arena_y"):
         MissionConfig(arena_y=(1.0, -1.0)).validate()
+
+
+def holding_core() -> FlightCore:
+    """A core in hold at 0.8 m over the origin (fed until the take-off has settled)."""
+    core = core_at(0.0)
+    assert core.takeoff(1.0)
+    t = 1.0
+    while core.mode is not Mode.HOLD:
+        t += 0.02
+        z = min(0.8, core.step(t).position_d[2])
+        core.on_attitude(AttitudeSample(t, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        core.on_position(PositionSample(t, 0.0, 0.0, z))
+        assert t < 20.0
+    return core
+
+
+SETPOINT = Command("setpoint", {"x": 0.3, "y": 0.0, "z": 1.0})
+
+
+def test_a_setpoint_is_taken_in_hold_only():
+    """In idle, take-off, landing and the blind descent a set-point would quietly replace what
+    the vehicle is doing (a landing would become a hover): refused, naming the mode."""
+    core = core_at(0.0)
+    for mode in (Mode.IDLE, Mode.TAKEOFF, Mode.LAND, Mode.BLIND_DESCENT, Mode.LANDED):
+        core.mode = mode
+        ok, message = apply_command(core, 1.0, SETPOINT)
+        assert not ok and f"mode {mode.value}" in message and "hold only" in message
+        assert core.mode is mode and core.target != [0.3, 0.0, 1.0]
+    core = holding_core()
+    ok, message = apply_command(core, core.attitude.t, SETPOINT)
+    assert ok and core.target == [0.3, 0.0, 1.0]
+
+
+def test_while_a_trajectory_runs_setpoints_and_new_trajectories_are_refused():
+    core = holding_core()
+    t = core.attitude.t
+    circle = {"type": "circle", "radius": 0.3, "duration": 10.0}
+    assert apply_command(core, t, parse_command({"cmd": "trajectory", **circle}))[0]
+    ok, message = apply_command(core, t + 0.1, SETPOINT)
+    assert not ok and "trajectory is running" in message and "'trajectory stop'" in message
+    ok, message = apply_command(core, t + 0.1, parse_command({"cmd": "trajectory", **circle}))
+    assert not ok and "a trajectory is running: stop it first" in message
+    assert core.following
+    assert apply_command(core, t + 0.2, parse_command({"cmd": "trajectory", "stop": True}))[0]
+    assert not core.following
+    ok, message = apply_command(core, t + 0.2, parse_command({"cmd": "trajectory", "stop": True}))
+    assert not ok and message == "no trajectory is running (mode hold)"
+
+
+def test_a_trajectory_beyond_the_vertical_acceleration_limit_is_refused():
+    core = holding_core()
+    drop = {"cmd": "trajectory", "type": "waypoints", "points": [[0, 0, -0.5]], "durations": [0.6]}
+    ok, message = apply_command(core, core.attitude.t, parse_command(drop))
+    assert not ok and "vertical acceleration" in message and "max_vertical_accel = 2" in message
+    assert not core.following and core.mode is Mode.HOLD

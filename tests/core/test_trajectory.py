@@ -8,10 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from companion.cli import trajectory_command
-from companion.core.commands import MAX_COMMAND_BYTES
+from companion.core.constants import G
 from companion.core.errors import ConfigError
 from companion.core.trajectory import (
+    MAX_BOUND_SAMPLES,
+    MAX_DURATION,
     Circle,
     FigureEight,
     check_limits,
@@ -204,8 +205,43 @@ def test_tables_build_each_type():
         ({"type": "circle", "duration": float("nan")}, "trajectory.duration"),
         ({"type": "waypoints"}, "trajectory.points"),
         ({"type": "waypoints", "points": [[0, 0, 0]]}, "trajectory.points"),
-        ({"type": "waypoints", "points": [[1, 2]]}, "trajectory.points[1]"),
-        ({"type": "waypoints", "points": [[1, 0, 0], [1, 0, 0]]}, "trajectory.points[2]"),
+        # indices are the user's, also where the relative frame puts the origin in front
+        ({"type": "waypoints", "points": [[1, 2]]}, "trajectory.points[0]"),
+        ({"type": "waypoints", "points": [[1, 0, 0], [1, 0, 0]]}, "trajectory.points[1]"),
+        (
+            {"type": "waypoints", "points": [[0, 0, 0], [1, 0, 0], [1, 0, 0]]},
+            "trajectory.points[2]",
+        ),
+        ({"type": "waypoints", "points": [[0, 0, 1e-4]]}, "trajectory.points[0]"),
+        (
+            {"type": "waypoints", "frame": "absolute", "points": [[0, 0, 1], [1, 2]]},
+            "trajectory.points[1]",
+        ),
+        # values that would overflow, divide by zero or stall the loop are refused by name
+        (
+            {"type": "waypoints", "points": [[0.5, 0, 0]], "durations": [1e-100]},
+            "trajectory.durations[0]",
+        ),
+        (
+            {"type": "waypoints", "points": [[0.5, 0, 0]], "durations": [1e100]},
+            "trajectory.durations[0]",
+        ),
+        ({"type": "waypoints", "points": [[0.5, 0, 0]], "speed": 1e-300}, "trajectory.speed"),
+        (
+            {"type": "waypoints", "points": [[0.5, 0, 0]], "max_speed": 1e-300},
+            "trajectory.max_speed",
+        ),
+        (
+            {"type": "waypoints", "points": [[0.5, 0, 0]], "max_accel": 1e-300},
+            "trajectory.max_accel",
+        ),
+        ({"type": "waypoints", "points": [[1e300, 0, 0]]}, "trajectory.points[0]"),
+        (
+            {"type": "waypoints", "points": [[0.01 * (i + 1), 0, 0] for i in range(51)]},
+            "trajectory.points",
+        ),
+        ({"type": "figure8", "duration": 1e5}, "trajectory.duration"),
+        ({"type": "circle", "radius": 1e-300}, "trajectory.radius"),
         ({"type": "waypoints", "points": [[1, 0, 0]], "durations": [1, 2]}, "trajectory.durations"),
         ({"type": "waypoints", "points": [[1, 0, 0]], "speed": 0}, "trajectory.speed"),
         ({"type": "waypoints", "points": [[1, 0, 0]], "frame": "body"}, "trajectory.frame"),
@@ -216,6 +252,43 @@ def test_bad_tables_name_the_field(table, field):
     with pytest.raises(ConfigError) as err:
         trajectory_from_mapping(table)
     assert err.value.field == field
+
+
+def test_a_repeated_start_is_named_as_such():
+    with pytest.raises(ConfigError, match="repeats the start set-point"):
+        trajectory_from_mapping({"type": "waypoints", "points": [[0, 0, 1e-4], [1, 0, 0]]})
+
+
+def test_long_curves_are_bounded_on_a_bounded_grid(monkeypatch):
+    """An hour of figure-8 is bounded on at most MAX_BOUND_SAMPLES jets, and gets the same
+    bounds as the short flight of the same laps (the motion repeats every lap)."""
+    calls = []
+    jet = FigureEight.jet
+    monkeypatch.setattr(FigureEight, "jet", lambda self, tau: calls.append(tau) or jet(self, tau))
+    long = FigureEight(duration=MAX_DURATION, laps=400, ramp=3.0)
+    b = long.bounds
+    assert len(calls) <= MAX_BOUND_SAMPLES + 2
+    assert 0.0 in calls and MAX_DURATION in calls  # both ends, the ramps with them
+    lap = (MAX_DURATION - 3.0) / 400
+    short = FigureEight(duration=3.0 + 3 * lap, laps=3, ramp=3.0).bounds
+    assert b.lo == pytest.approx(short.lo, abs=1e-4) and b.hi == pytest.approx(short.hi, abs=1e-4)
+    assert b.max_speed == pytest.approx(short.max_speed, rel=1e-3)
+    assert b.max_accel == pytest.approx(short.max_accel, rel=1e-3)
+
+
+def test_vertical_acceleration_is_bounded_and_stretched():
+    drop = trajectory_from_mapping({"type": "waypoints", "points": [[0, 0, -0.6]],
+                                    "durations": [0.55]})  # fmt: skip
+    assert drop.bounds.max_accel_z > G  # faster than free fall, down and then up
+    limits = {"arena_x": (-3, 3), "arena_y": (-3, 3), "z_range": (0.2, 2.0), "max_speed": 2.5,
+              "max_accel": 5.0}  # fmt: skip
+    why = check_limits(drop, (0, 0, 0.8), max_accel_z=2.0, **limits)
+    assert why is not None and "vertical acceleration" in why and "max_vertical_accel" in why
+    assert check_limits(drop, (0, 0, 0.8), **limits) is None  # without the vertical limit
+    slow = trajectory_from_mapping({"type": "waypoints", "points": [[0, 0, -0.6]],
+                                    "durations": [0.55], "max_accel": 1.0})  # fmt: skip
+    assert slow.bounds.max_accel_z <= 1.0 + 1e-6
+    assert check_limits(slow, (0, 0, 0.8), max_accel_z=2.0, **limits) is None
 
 
 def test_files_in_toml_and_json(tmp_path):
@@ -236,19 +309,3 @@ def test_files_in_toml_and_json(tmp_path):
             load_trajectory(tmp_path / name)
     with pytest.raises(ConfigError, match="cannot read"):
         load_trajectory(tmp_path / "missing.toml")
-
-
-def test_command_words(tmp_path):
-    assert trajectory_command(["stop"]) == {"stop": True}
-    assert trajectory_command(["circle", "radius=0.5", "direction=right"]) == {
-        "type": "circle", "radius": 0.5, "direction": "right"}  # fmt: skip
-    f = tmp_path / "t.json"
-    f.write_text(json.dumps({"type": "waypoints", "points": [[0.4, 0.0, 0.0]]}))
-    assert trajectory_command([str(f)])["points"] == [[0.4, 0.0, 0.0]]
-    with pytest.raises(ConfigError, match="key=value"):
-        trajectory_command(["circle", "radius"])
-    with pytest.raises(ConfigError, match="trajectory.radius"):
-        trajectory_command(["circle", "radius=-2"])
-    many = [[0.01 * i, 0.02 * (i % 7), 0.0] for i in range(1, 120)]
-    with pytest.raises(ConfigError, match=f"more than {MAX_COMMAND_BYTES}"):
-        trajectory_command(["waypoints", f"points={json.dumps(many)}"])

@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 
 from companion.core.frames import AxisMap, ctrl_to_ned
-from companion.ground.command import command_object
 from companion.ground.mocap_relay import (
     MocapRelay,
     motioncapture_frames,
@@ -230,21 +229,6 @@ def test_fleet_view_shows_each_vehicle_and_counts_garbage():
     assert "mode hold" in text and "0.123" in text and "adaptation: on" in text
     assert "z~ +1.000 cm" in text and "p99 21.50 ms" in text and "cpu 2.9 %" in text
     assert text.index("log drops 0") < text.index("uav2") < text.index("log drops 4")
-
-
-def test_command_words():
-    assert command_object(["adapt", "on"]) == {"cmd": "adapt", "on": True}
-    assert command_object(["setpoint", "0", "0.5", "0.8"]) == {
-        "cmd": "setpoint",
-        "x": 0.0,
-        "y": 0.5,
-        "z": 0.8,
-    }
-    assert command_object(["reset-adaptation"]) == {"cmd": "reset_adaptation"}
-    assert command_object(['{"cmd": "land"}']) == {"cmd": "land"}
-    for bad in (["adapt", "maybe"], ["setpoint", "1"], ["fly"], ["land", "now"]):
-        with pytest.raises(ValueError):
-            command_object(bad)
 
 
 # -- recordings -----------------------------------------------------------------------------------

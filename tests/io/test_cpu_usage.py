@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import time
 
 import pytest
@@ -34,3 +37,15 @@ def test_counts_this_process_busy_and_not_asleep():
     time.sleep(0.2)
     idle = usage.since_last()
     assert 0.0 < busy <= 100.0 * 1.05 and idle < busy / 4
+
+
+def test_the_package_limits_the_blas_to_one_thread_unless_told_otherwise():
+    """A threaded BLAS's workers spin after each large call, on the loop's cores."""
+    code = "import companion, numpy, os; print(os.environ['OPENBLAS_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=60, check=True)  # fmt: skip
+    assert out.stdout.strip() == "1"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "2"},
+                         capture_output=True, text=True, timeout=60, check=True)  # fmt: skip
+    assert out.stdout.strip() == "2"

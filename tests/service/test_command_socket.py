@@ -76,7 +76,8 @@ def receive_until(cs: CommandSocket, predicate, timeout: float = 1.0) -> list:
         (b'{"cmd": "setpoint", "x": 0, "y": 0, "z": NaN}', "'z' must be a finite number"),
         (b"\xff\xfe", "not UTF-8"),
         (b"[1, 2]", "JSON object"),
-        (b"x" * 5000, "too long"),
+        (b"x" * 5000, "too long (more than 4096 bytes"),  # truncated: its size is unknown
+        (b"x" * 2000, "too long (2000 bytes"),
     ],
 )
 def test_bad_commands_get_a_clear_error_reply(served, payload, words):
@@ -85,6 +86,45 @@ def test_bad_commands_get_a_clear_error_reply(served, payload, words):
     receive_until(cs, lambda got: cs.rejected == 1)
     reply = json.loads(client.recv(4096))
     assert reply["ok"] is False and words in reply["message"]
+
+
+def test_a_parser_failure_is_a_refusal_never_a_crash(served, monkeypatch):
+    """Whatever goes wrong while parsing one command, the socket answers and keeps serving."""
+    import companion.service.command_socket as module
+
+    def broken(data):
+        raise ZeroDivisionError("float division by zero")
+
+    cs, client = served
+    monkeypatch.setattr(module, "parse_command", broken)
+    send_raw(client, cs, b'{"cmd": "status"}')
+    receive_until(cs, lambda got: cs.rejected == 1)
+    reply = json.loads(client.recv(4096))
+    assert reply["ok"] is False and "could not be parsed" in reply["message"]
+    assert "ZeroDivisionError" in reply["message"]
+    monkeypatch.undo()
+    send_raw(client, cs, b'{"cmd": "status"}')
+    (cmd, _), *_ = receive_until(cs, bool)
+    assert cmd.name == "status"
+
+
+def test_a_trajectory_that_once_divided_by_zero_is_refused_by_name(served):
+    cs, client = served
+    send_raw(
+        client,
+        cs,
+        json.dumps(
+            {
+                "cmd": "trajectory",
+                "type": "waypoints",
+                "points": [[0.5, 0, 0]],
+                "durations": [1e-100],
+            }
+        ).encode(),
+    )
+    receive_until(cs, lambda got: cs.rejected == 1)
+    reply = json.loads(client.recv(4096))
+    assert reply["ok"] is False and "trajectory.durations[0]" in reply["message"]
 
 
 def test_valid_command_is_returned_with_a_reply_callback(served):
