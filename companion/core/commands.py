@@ -27,9 +27,10 @@ vehicle is doing (a landing would become a hover), and in idle the take-off star
 the vehicle stands anyway.  ``trajectory stop`` is refused when no trajectory runs.
 
 Limits (the same as for the mission's own set-points,
-:class:`~companion.core.config.MissionConfig`): ``z`` of ``setpoint`` and ``takeoff`` in (0,
-``mission.max_altitude``] m, ``x`` and ``y`` of ``setpoint`` within ``mission.arena_x`` /
-``mission.arena_y`` m.  A refusal names the field, its value and the limit.
+:class:`~companion.core.config.MissionConfig`): ``z`` of ``setpoint`` and ``takeoff`` in
+[``mission.min_altitude``, ``mission.max_altitude``] m, ``x`` and ``y`` of ``setpoint``
+within ``mission.arena_x`` / ``mission.arena_y`` m.  A refusal names the field, its value and
+the limit.
 """
 
 from __future__ import annotations
@@ -133,6 +134,10 @@ def parse_command(data: bytes | str | dict) -> Command:
 def _check_altitude(name: str, z: float, mission: MissionConfig) -> None:
     if z <= 0.0:
         raise CommandError(f"{name}: 'z' = {z:g} m must be above the ground (> 0 m)")
+    if z < mission.min_altitude:  # too close to the ground to count as airborne or hold
+        raise CommandError(
+            f"{name}: 'z' = {z:g} m is below mission.min_altitude = {mission.min_altitude:g} m"
+        )
     if z > mission.max_altitude:
         raise CommandError(
             f"{name}: 'z' = {z:g} m is above mission.max_altitude = {mission.max_altitude:g} m"
@@ -141,7 +146,8 @@ def _check_altitude(name: str, z: float, mission: MissionConfig) -> None:
 
 def check_limits(cmd: Command, mission: MissionConfig) -> None:
     """Refuse a command outside the vehicle's limits (:class:`CommandError` naming the field,
-    its value and the limit): ``takeoff`` / ``setpoint`` altitude in (0, max_altitude] m,
+    its value and the limit): ``takeoff`` / ``setpoint`` altitude in [min_altitude,
+    max_altitude] m,
     ``setpoint`` x / y within the arena (m)."""
     a = cmd.args
     if cmd.name == "takeoff" and "z" in a:

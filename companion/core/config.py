@@ -111,7 +111,7 @@ class MissionConfig:
     #: companion.core.flight.FlightCore.follow)
     arena_x: tuple[float, float] = (-3.0, 3.0)
     arena_y: tuple[float, float] = (-3.0, 3.0)
-    min_altitude: float = 0.2  # m, lowest point of a trajectory
+    min_altitude: float = 0.2  # m, lowest point of a trajectory, set-point or take-off
     max_speed: float = 2.5  # m/s, fastest a trajectory may ask for
     #: m/s^2, the largest vertical acceleration (up or down) a trajectory may ask for; below g,
     #: since downwards the motors can only let go
@@ -153,6 +153,12 @@ class MissionConfig:
             raise ConfigError(
                 f"{prefix}.min_altitude",
                 f"must be in (0, max_altitude={self.max_altitude}), got {self.min_altitude}",
+            )
+        if self.takeoff_altitude < self.min_altitude:
+            raise ConfigError(
+                f"{prefix}.takeoff_altitude",
+                f"must be at least min_altitude = {self.min_altitude} m, got "
+                f"{self.takeoff_altitude}",
             )
         if not (math.isfinite(self.max_speed) and self.max_speed > 0):
             raise ConfigError(f"{prefix}.max_speed", f"must be > 0, got {self.max_speed}")

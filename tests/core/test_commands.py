@@ -33,6 +33,8 @@ def core_at(z: float, t: float = 1.0) -> FlightCore:
         ({"cmd": "takeoff", "z": 3.5}, ["takeoff", "'z' = 3.5", "mission.max_altitude = 2"]),
         ({"cmd": "takeoff", "z": -1}, ["takeoff", "'z' = -1", "above the ground"]),
         ({"cmd": "takeoff", "z": 0}, ["'z' = 0", "above the ground"]),
+        ({"cmd": "takeoff", "z": 1e-9}, ["'z' = 1e-09", "below mission.min_altitude = 0.2"]),
+        ({"cmd": "setpoint", "x": 0, "y": 0, "z": 0.01}, ["'z' = 0.01", "mission.min_altitude"]),
         ({"cmd": "setpoint", "x": 0, "y": 0, "z": 9}, ["setpoint", "'z' = 9", "max_altitude"]),
         ({"cmd": "setpoint", "x": 0, "y": 0, "z": -0.1}, ["'z' = -0.1", "above the ground"]),
         ({"cmd": "setpoint", "x": 3, "y": 0, "z": 1}, ["'x' = 3", "mission.arena_x = [-1.5, 2.5]"]),
@@ -57,7 +59,7 @@ def test_commands_out_of_the_limits_are_refused_naming_field_and_limit(obj, word
     [
         {"cmd": "takeoff", "z": 2.0},
         {"cmd": "takeoff"},
-        {"cmd": "setpoint", "x": 2.5, "y": -1.0, "z": 0.01},
+        {"cmd": "setpoint", "x": 2.5, "y": -1.0, "z": 0.2},
         {"cmd": "setpoint", "x": -1.5, "y": 1.0, "z": 2.0},
     ],
 )

@@ -70,6 +70,8 @@ def test_lateral_gains_above_attitude_gains_are_refused():
         ({"control": {"robustness": {"leakage": "lots"}}}, "control.robustness.leakage"),
         ({"control": {"yaw_source": "compass"}}, "control.yaw_source"),
         ({"mission": {"takeoff_altitude": 5.0}}, "mission.takeoff_altitude"),
+        ({"mission": {"takeoff_altitude": 0.001}}, "mission.takeoff_altitude"),  # not airborne
+        ({"mission": {"max_vertical_accel": 10.0}}, "mission.max_vertical_accel"),  # above g
         ({"failsafe": {"mocap_timeout": -1.0}}, "failsafe.mocap_timeout"),
         ({"controll": {}}, "controll"),
     ],
