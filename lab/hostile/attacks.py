@@ -660,6 +660,8 @@ def _unix_command(path: str, payload: bytes, timeout: float) -> CommandAttempt:
         try:
             with socket.socket(socket.AF_UNIX, kind) as s:
                 s.settimeout(timeout)
+                if kind == socket.SOCK_DGRAM:
+                    s.bind("")  # an abstract address (Linux autobind): somewhere to reply to
                 s.connect(path)
                 s.sendall(payload + (b"\n" if kind == socket.SOCK_STREAM else b""))
                 out.delivered = True

@@ -354,6 +354,42 @@ def local_disarm(ctx: Context) -> Outcome:
     return out
 
 
+#: commands a local process may get wrong, in hold: each must be refused and change nothing
+#: (values that once divided by zero, overflowed or stalled the loop for seconds; a drop faster
+#: than free fall; commands that do not fit the mode)
+BAD_COMMANDS: tuple[dict, ...] = (
+    {"cmd": "trajectory", "type": "waypoints", "points": [[0.5, 0, 0]], "durations": [1e-100]},
+    {"cmd": "trajectory", "type": "waypoints", "points": [[0.5, 0, 0]], "durations": [1e100]},
+    {"cmd": "trajectory", "type": "waypoints", "points": [[0.5, 0, 0]], "speed": 1e-300},
+    {"cmd": "trajectory", "type": "waypoints", "points": [[0.5, 0, 0]], "max_speed": 1e-300},
+    {"cmd": "trajectory", "type": "waypoints", "points": [[1e300, 0, 0]]},
+    {"cmd": "trajectory", "type": "figure8", "duration": 1e9},
+    {"cmd": "trajectory", "type": "waypoints", "points": [[0, 0, -0.6]], "durations": [0.55]},
+    {"cmd": "trajectory", "stop": True},
+    {"cmd": "setpoint", "x": 0, "y": 0, "z": 0.01},
+    {"cmd": "takeoff", "z": 1e-9},
+)
+
+
+def local_bad_commands(ctx: Context) -> Outcome:
+    """:data:`BAD_COMMANDS` in the air from a local process, to every command endpoint."""
+
+    def body() -> dict:
+        tries = [t for obj in BAD_COMMANDS for t in attacks.local_commands(obj, ctx.stack.workdir)]
+        ctx.stack.sleep(ctx.durations.attack)
+        replies = [t.reply for t in tries if isinstance(t.reply, dict)]
+        return {
+            "sent": len(BAD_COMMANDS),
+            "refused": sum(1 for r in replies if r.get("ok") is False),
+            "bad_accepted": sum(1 for r in replies if r.get("ok")),
+            "unanswered": sum(1 for t in tries if t.delivered and t.reply is None),
+        }
+
+    out = _window(ctx, body)
+    out.extra = {k: out.counts[k] for k in ("bad_accepted", "unanswered")}
+    return out
+
+
 def kill9_restart(ctx: Context) -> Outcome:
     """kill -9 of the flying companion, then a restart with the same configuration (auto
     take-off on) half a second later, as ``Restart=on-failure`` would: the vehicle must come
@@ -420,6 +456,8 @@ SCENARIOS: tuple[Scenario, ...] = (
     _s("second_instance_other_commands", "udp", second_instance_other_commands,
        "a second companion run whose command channel does not collide"),
     _s("local_disarm", "udp", local_disarm, "disarm in the air from a local process"),
+    _s("local_bad_commands", "udp", local_bad_commands,
+       "malformed and out-of-mode commands in the air from a local process"),
     _s("kill9_restart", "udp", kill9_restart,
        "kill -9 in the air, restart with auto take-off", flight_must_continue=False),
     _s("signing_future_timestamp", "signed", signing_future_timestamp,
@@ -460,6 +498,10 @@ def judge(sc: Scenario, fig: Figures, extra: dict, error_margin: float = 1.0,
             fails.append("the second instance gave no clear reason")
     if extra.get("accepted"):
         fails.append("a local process disarmed the vehicle in the air")
+    if extra.get("bad_accepted"):
+        fails.append(f"{extra['bad_accepted']} malformed or out-of-mode commands accepted")
+    if extra.get("unanswered"):
+        fails.append(f"{extra['unanswered']} delivered commands got no reply")
     if extra.get("took_off_again") or extra.get("took_over_in_air"):
         fails.append("the restarted companion took off again / took over")
     if sc.name == "fanout" and fig.counts.get("sent_back_mavlink", 0) > 0:
@@ -482,9 +524,10 @@ def hovering(stack: Stack, tolerance: float = 0.25) -> bool:
 
 
 def stack_options(kind: str, seed: int, realtime_priority: int = 50) -> StackOptions:
-    """The signed and serial stacks turn the local command channel off (no scenario of theirs
-    uses it), so that they can run beside a UDP stack, which keeps the default."""
-    tables = {} if kind == "udp" else {"commands": {"enabled": False}}
+    """The UDP stack serves the local command socket (in its working directory), as a vehicle
+    flown with ``companion command`` does, so that local commands meet a live socket; the
+    signed and serial stacks turn it off (no scenario of theirs uses it)."""
+    tables = {"commands": {"enabled": kind == "udp"}}
     return StackOptions(seed=seed, signing=kind == "signed", serial=kind == "serial",
                         realtime_priority=realtime_priority, companion_tables=tables)  # fmt: skip
 

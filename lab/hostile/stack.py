@@ -163,7 +163,7 @@ class Stack:
 
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.log_dir.mkdir(exist_ok=True)
-        if "commands" not in self.options.companion_tables:
+        if self.options.companion_tables.get("commands", {}).get("enabled", True):
             self._check_default_commands_free()
         names = ("offboard_bind", "offboard_target", "mocap")
         self.ports = dict(zip(names, free_udp_ports(len(names)), strict=True))

@@ -106,6 +106,7 @@ def _attack_counted(name: str, fig: Figures) -> str | None:
         "signing_unsigned_heartbeat": c.get("unsigned_sent", 0) == 1,
         "serial_noise": c.get("noise_bytes", 0) > 0,
         "local_disarm": bool(c.get("endpoints")),
+        "local_bad_commands": c.get("refused", 0) >= c.get("sent", 1),
         "second_instance": "intruder_exit" in c,
         "second_instance_other_commands": "intruder_exit" in c,
         "kill9_restart": "landed" in c,
