@@ -6,6 +6,7 @@ import argparse
 import json
 import queue
 import signal
+import struct
 import sys
 import threading
 import time
@@ -53,23 +54,48 @@ def _drain(q: queue.SimpleQueue, timeout: float):
             return
 
 
+#: What a sink may raise on one malformed sample: counted, the loop goes on.  (OSError is
+#: not among them: a full disk or a closed file ends the recording with its error.)
+SAMPLE_ERRORS = (ValueError, TypeError, OverflowError, RecursionError, struct.error,
+                 KeyError, IndexError, AttributeError)  # fmt: skip
+
+
+class SampleGuard:
+    """Hands each sample to ``sink``; one that fails with :data:`SAMPLE_ERRORS` is counted
+    in ``failed`` (the first one said on stderr) instead of ending the loop."""
+
+    def __init__(self, tool: str, sink) -> None:
+        self.tool, self.sink, self.failed = tool, sink, 0
+
+    def __call__(self, key: str, payload: bytes, rx: float) -> None:
+        try:
+            self.sink(key, payload, rx)
+        except SAMPLE_ERRORS as exc:
+            self.failed += 1
+            if self.failed == 1:
+                print(f"ground {self.tool}: a sample on {key!r} could not be handled "
+                      f"({type(exc).__name__}: {exc}); counting such samples and going on",
+                      file=sys.stderr, flush=True)  # fmt: skip
+
+
 def _watch(args: argparse.Namespace) -> int:
     fleet = FleetView()
     stop = threading.Event()
     session = open_ground_session(args)
     sub, q = _subscribe_queue(session, f"{args.prefix}/*/**")
+    update = SampleGuard("watch", fleet.update)
     deadline = time.monotonic() + (args.duration if args.duration else float("inf"))
     period = 1.0 / args.rate
     next_draw = time.monotonic() + period
     try:
         with _stop_on_signals(stop):
             while not stop.is_set() and time.monotonic() < deadline:
-                for key, payload, rx in _drain(q, 0.05):
-                    fleet.update(key, payload, rx)
+                for sample in _drain(q, 0.05):
+                    update(*sample)
                 if args.once and any(v.state for v in fleet.vehicles.values()):
                     time.sleep(min(args.settle, max(deadline - time.monotonic(), 0.0)))
-                    for key, payload, rx in _drain(q, 0.0):
-                        fleet.update(key, payload, rx)
+                    for sample in _drain(q, 0.0):
+                        update(*sample)
                     break
                 if not args.once and time.monotonic() >= next_draw:
                     text = render(fleet, time.time())
@@ -109,7 +135,12 @@ def _record(args: argparse.Namespace) -> int:
     session = open_ground_session(args)
     key = f"{args.prefix}/**"
     kind = McapRecorder if str(args.file).endswith(".mcap") else Recorder
-    recorder = kind(args.file, key, flush_s=args.flush)
+    try:
+        recorder = kind(args.file, key, flush_s=args.flush, force=args.force)
+    except FileExistsError:
+        session.close()
+        raise ValueError(f"{args.file} exists; --force overwrites it") from None
+    write = SampleGuard("record", recorder.write)
     sub, q = _subscribe_queue(session, key)
     deadline = time.monotonic() + (args.duration if args.duration else float("inf"))
     print(f"ground record: {key} -> {args.file}", file=sys.stderr, flush=True)
@@ -117,16 +148,18 @@ def _record(args: argparse.Namespace) -> int:
         with _stop_on_signals(stop):
             while not stop.is_set() and time.monotonic() < deadline:
                 for sample in _drain(q, 0.05):
-                    recorder.write(*sample)
+                    write(*sample)
                 recorder.maybe_flush()
     finally:
         sub.undeclare()
         for sample in _drain(q, 0.0):
-            recorder.write(*sample)
+            write(*sample)
         recorder.close()
         session.close()
+    failed = f", {write.failed} not written" if write.failed else ""
     print(
-        f"ground record: {recorder.samples} samples ({recorder.bad} unreadable) in {args.file}",
+        f"ground record: {recorder.samples} samples ({recorder.bad} unreadable{failed}) "
+        f"in {args.file}",
         file=sys.stderr,
     )
     return 0
@@ -158,6 +191,7 @@ def _live(args: argparse.Namespace) -> int:
 
     stop = threading.Event()
     server, bridge = start_live_server(args.address)
+    publish = SampleGuard("live", bridge.publish)
     host = args.address.rpartition(":")[0]
     session = open_ground_session(args)
     sub, q = _subscribe_queue(session, f"{args.prefix}/**")
@@ -168,13 +202,15 @@ def _live(args: argparse.Namespace) -> int:
         with _stop_on_signals(stop):
             while not stop.is_set() and time.monotonic() < deadline:
                 for sample in _drain(q, 0.05):
-                    bridge.publish(*sample)
+                    publish(*sample)
     finally:
         sub.undeclare()
         session.close()
         bridge.close()
         server.stop()
-    print(f"ground live: {bridge.messages} messages ({bridge.bad} unreadable)", file=sys.stderr)
+    failed = f", {publish.failed} not published" if publish.failed else ""
+    print(f"ground live: {bridge.messages} messages ({bridge.bad} unreadable{failed})",
+          file=sys.stderr)  # fmt: skip
     return 0
 
 
@@ -260,7 +296,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_args(p)
     p.add_argument("file", help="FILE.mcap for MCAP (Foxglove, PlotJuggler), else JSON Lines")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds")
-    p.add_argument("--flush", type=float, default=0.2, help="flush at least this often (s)")
+    p.add_argument("--flush", type=float, default=0.2,
+                   help="write out what was received at least this often (s); MCAP closes "
+                   "its open chunk each time")  # fmt: skip
+    p.add_argument("--force", action="store_true", help="overwrite FILE if it exists")
     p.set_defaults(func=_record)
 
     p = sub.add_parser("report", help="table and Figs. 6-8 from a recording or a state log "

@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from companion.logs.mcap_log import (
-    NS,
     channel_topic,
     derived_messages,
+    ns_of,
     schema_for,
     schema_name,
 )
@@ -71,7 +71,7 @@ class LiveBridge:
             self.bad += 1
             return
         vid, topic = parts[1], parts[2]
-        log_ns = int(rx * NS)
+        log_ns = ns_of(rx)
         self._channel(channel_topic(vid, topic), schema_name(topic)).log(
             bytes(payload), log_time=log_ns
         )

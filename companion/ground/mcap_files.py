@@ -15,7 +15,6 @@ JSON formats.
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ from companion.logs.mcap_log import (
     NS,
     McapFile,
     event_message,
+    ns_of,
     read_mcap,
     record_messages,
     records_from_messages,
@@ -46,19 +46,27 @@ BAD_PREVIEW = 200
 
 
 def _ns(t: float) -> int:
-    return int(t * NS) if math.isfinite(t) and t > 0 else 0
+    """``t`` s as nanoseconds; 0 for a time that does not fit unsigned 64-bit ns."""
+    return ns_of(t)
 
 
 class McapRecorder:
     """``ground record FILE.mcap``: the :class:`companion.ground.recording.Recorder`
     interface (``write(key, payload, rx)``, ``maybe_flush``, ``close``, ``samples``, ``bad``)
-    over an MCAP file.  Flushes at least every ``flush_s``; a file cut off by a crash is
-    readable up to its last complete chunk (:func:`~companion.logs.mcap_log.read_mcap`)."""
+    over an MCAP file.
 
-    def __init__(self, path: str | Path, subscribed: str, flush_s: float = 0.2) -> None:
+    Every ``flush_s`` (when :meth:`maybe_flush` or :meth:`write` is called) the open chunk is
+    closed and written out, so a recorder killed hard loses at most the samples of the last
+    ``flush_s`` (plus the one being written): the file is read up to its last complete chunk
+    (:func:`~companion.logs.mcap_log.read_mcap`).  An existing ``path`` is refused
+    (FileExistsError) unless ``force``."""
+
+    def __init__(
+        self, path: str | Path, subscribed: str, flush_s: float = 0.2, force: bool = False
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: IO[bytes] = self.path.open("wb")
+        self._fh: IO[bytes] = self.path.open("wb" if force else "xb")
         header = {"schema": RECORDING_SCHEMA, "version": RECORDING_VERSION,
                   "started": time.time(), "subscribed": subscribed,
                   "prefix": subscribed.split("/", 1)[0]}  # fmt: skip
@@ -85,7 +93,9 @@ class McapRecorder:
         self.maybe_flush()
 
     def maybe_flush(self) -> None:
+        """Close the open chunk and write it out if ``flush_s`` has passed since the last time."""
         if time.monotonic() - self._last_flush >= self.flush_s:
+            self.file.flush()
             self._fh.flush()
             self._last_flush = time.monotonic()
 

@@ -42,12 +42,15 @@ BAD_PREVIEW = 200
 
 
 class Recorder:
-    """Appends received samples to a recording; flushes every ``flush_s`` and on close."""
+    """Appends received samples to a recording; flushes every ``flush_s`` and on close.  An
+    existing ``path`` is refused (FileExistsError) unless ``force``."""
 
-    def __init__(self, path: str | Path, subscribed: str, flush_s: float = 0.2) -> None:
+    def __init__(
+        self, path: str | Path, subscribed: str, flush_s: float = 0.2, force: bool = False
+    ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh: IO[str] = self.path.open("w", encoding="utf-8")
+        self._fh: IO[str] = self.path.open("w" if force else "x", encoding="utf-8")
         self.flush_s = flush_s
         self.samples = 0
         self.bad = 0
@@ -57,12 +60,14 @@ class Recorder:
         self._last_flush = time.monotonic()
 
     def write(self, key: str, payload: bytes, rx: float) -> None:
+        """One sample as one line: ``msg`` if it decodes (:func:`decode` checks that it can
+        be written back), else counted in ``bad`` and kept as ``bad``."""
         try:
-            line = {"rx": rx, "key": key, "msg": decode(payload)}
+            line = encode({"rx": rx, "key": key, "msg": decode(payload)})
         except SchemaError:
             self.bad += 1
-            line = {"rx": rx, "key": key, "bad": repr(bytes(payload[:BAD_PREVIEW]))}
-        self._fh.write(encode(line).decode() + "\n")
+            line = encode({"rx": rx, "key": key, "bad": repr(bytes(payload[:BAD_PREVIEW]))})
+        self._fh.write(line.decode() + "\n")
         self.samples += 1
         self.maybe_flush()
 

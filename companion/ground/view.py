@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 from companion.telemetry.messages import SchemaError, decode, split_key
 
@@ -77,10 +78,29 @@ TOPIC_FIELDS = {
 }
 
 
-def _num(x, fmt: str, scale: float = 1.0) -> str:
-    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+TEXT_MAX = 240  # characters of a vehicle's text shown
+
+
+def _num(x: Any, fmt: str, scale: float = 1.0) -> str:
+    """``x`` formatted, or ``-`` for anything but a finite number (or one too big to show)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
         return "-"
-    return format(scale * x, fmt)
+    try:
+        value = scale * float(x)
+    except OverflowError:
+        return "-"
+    return format(value, fmt) if math.isfinite(value) else "-"
+
+
+def _text(x: Any) -> str:
+    """``x`` as a line of text for the terminal: non-printable characters (escape codes,
+    newlines) as backslash escapes, cut to :data:`TEXT_MAX` characters."""
+    out = "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in str(x)[: 4 * TEXT_MAX])
+    return out if len(out) <= TEXT_MAX else out[: TEXT_MAX - 3] + "..."
+
+
+def _first(xs: Any) -> Any:
+    return xs[0] if isinstance(xs, list) and xs else None
 
 
 def delivery_ratio(view: VehicleView) -> float | None:
@@ -92,38 +112,58 @@ def delivery_ratio(view: VehicleView) -> float | None:
 
 
 def vehicle_lines(view: VehicleView, now: float) -> list[str]:
+    """The view's block of one vehicle.  A field of the wrong type shows ``-``; the vehicle's
+    texts are escaped (:func:`_text`), so no payload reaches the terminal raw."""
     st, md, hl, tm, ah = view.state, view.mode, view.health, view.timing, view.a_hat
-    e = st.get("e")
-    err = "-"
-    if isinstance(e, list) and len(e) == 4:
-        err = (
-            f"z~ {_num(e[0], '+.3f', 100)} cm  phi~ {_num(e[1], '+.2f', 57.29578)}  "
-            f"theta~ {_num(e[2], '+.2f', 57.29578)}  psi~ {_num(e[3], '+.2f', 57.29578)} deg"
-        )
-    mode = md.get("mode", st.get("mode", "?"))
+    mode = _text(md.get("mode", st.get("mode", "?")))
     adapt = "adapting" if md.get("adapting", st.get("adapting")) else "not adapting"
-    fs = hl.get("failsafe") or "none"
-    ratio = delivery_ratio(view)
-    ev = view.last_event
-    event = (
-        f"{_num(ev.get('t'), '.2f')} s {ev.get('kind', '')}: {ev.get('detail', '')}" if ev else "-"
-    )
     return [
-        f"== {view.vehicle}  t {_num(st.get('t'), '.2f')} s  mode {mode} ({adapt})  "
+        f"== {_text(view.vehicle)}  t {_num(st.get('t'), '.2f')} s  mode {mode} ({adapt})  "
         f"last rx {_num(now - view.last_rx, '.2f')} s ago",
-        f"   errors   {err}",
+        f"   errors   {_errors(st.get('e'))}",
         f"   V' {_num(st.get('v_prime'), '.3e')}   |A_hat-A_hat_0|/|A_hat_0| "
-        f"{_num(ah.get('rel_dev'), '.3f')}   z {_num((st.get('beta') or [None])[0], '.3f')} m",
-        f"   health   failsafe {fs}  mocap age {_num(hl.get('mocap_age'), '.3f')} s  "
-        f"rejected att/mocap {hl.get('rejected_attitude', '-')}/{hl.get('rejected_mocap', '-')}  "
-        f"link {hl.get('link') or '-'}  log drops {hl.get('state_log_dropped', '-')}",
+        f"{_num(ah.get('rel_dev'), '.3f')}   z {_num(_first(st.get('beta')), '.3f')} m",
+        _health_line(hl),
+        _loop_line(tm, delivery_ratio(view)),
+        f"   event    {_event(view.last_event)}",
+    ]
+
+
+def _errors(e: Any) -> str:
+    if not (isinstance(e, list) and len(e) == 4):
+        return "-"
+    return (
+        f"z~ {_num(e[0], '+.3f', 100)} cm  phi~ {_num(e[1], '+.2f', 57.29578)}  "
+        f"theta~ {_num(e[2], '+.2f', 57.29578)}  psi~ {_num(e[3], '+.2f', 57.29578)} deg"
+    )
+
+
+def _event(ev: dict) -> str:
+    if not ev:
+        return "-"
+    return (
+        f"{_num(ev.get('t'), '.2f')} s {_text(ev.get('kind', ''))}: {_text(ev.get('detail', ''))}"
+    )
+
+
+def _health_line(hl: dict) -> str:
+    return (
+        f"   health   failsafe {_text(hl.get('failsafe') or 'none')}  "
+        f"mocap age {_num(hl.get('mocap_age'), '.3f')} s  "
+        f"rejected att/mocap {_text(hl.get('rejected_attitude', '-'))}/"
+        f"{_text(hl.get('rejected_mocap', '-'))}  "
+        f"link {_text(hl.get('link') or '-')}  log drops {_text(hl.get('state_log_dropped', '-'))}"
+    )
+
+
+def _loop_line(tm: dict, ratio: float | None) -> str:
+    return (
         f"   loop     period p50 {_num(tm.get('period_p50_ms'), '.2f')} ms  "
         f"p99 {_num(tm.get('period_p99_ms'), '.2f')} ms  "
         f"compute p99 {_num(tm.get('compute_p99_ms'), '.2f')} ms  "
         f"cpu {_num(tm.get('cpu_percent'), '.1f')} %  "
-        f"drops {tm.get('queue_drops', '-')}  received {_num(ratio, '.1%')}",
-        f"   event    {event}",
-    ]
+        f"drops {_text(tm.get('queue_drops', '-'))}  received {_num(ratio, '.1%')}"
+    )
 
 
 def render(fleet: FleetView, now: float, title: str = "ground watch") -> str:

@@ -42,13 +42,15 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from companion.logs.state_log import SCHEMA, VERSION, StateLog, json_bytes
+from companion.logs.state_log import SCHEMA, VERSION, StateLog, is_time, json_bytes, load_json
 
 PROFILE = ""  # no ROS profile: plain JSON channels
 LIBRARY = "adaptive-flight"
 CHUNK_BYTES = 64 * 1024  # a SIGKILL loses at most this much (~2 s of a 50 Hz state log)
 HEADER_METADATA = "adaptive-flight"  # the metadata record that carries the file's header
 NS = 1_000_000_000
+UINT64 = 2**64
+UINT32 = 2**32
 A0_EVERY = 250  # cycles: A_hat_0 in the state log's a_hat message this often (5 s at 50 Hz)
 
 # -- schemas -------------------------------------------------------------------------------
@@ -253,9 +255,16 @@ def split_channel_topic(topic: str) -> tuple[str, str] | None:
 
 
 # -- Foxglove messages from telemetry messages (pure) ---------------------------------------
+def ns_of(t: Any, default: int = 0) -> int:
+    """``t`` seconds as integer nanoseconds, or ``default`` where ``t`` is not a time that
+    fits (:func:`~companion.logs.state_log.is_time`: finite, 0 <= t < 2**63 ns)."""
+    return int(t * NS) if is_time(t) else default
+
+
 def stamp(t: float) -> dict:
-    """Foxglove's ``{"sec", "nsec"}`` of ``t`` seconds (negative or non-finite: 0)."""
-    ns = int(t * NS) if math.isfinite(t) and t > 0 else 0
+    """Foxglove's ``{"sec", "nsec"}`` of ``t`` seconds (0 for a negative, non-finite or
+    too large ``t``: see :func:`ns_of`)."""
+    ns = ns_of(t)
     return {"sec": ns // NS, "nsec": ns % NS}
 
 
@@ -437,11 +446,22 @@ class McapFile:
         publish_ns: int | None = None,
         sequence: int = 0,
     ) -> None:
+        """One message; ValueError (nothing written) for a time outside unsigned 64-bit
+        nanoseconds, and orjson's TypeError for a message it cannot encode: every field is
+        checked before the writer sees the record, so the file never holds half of one."""
+        pub = log_ns if publish_ns is None else publish_ns
+        for name, ns in (("log time", log_ns), ("publish time", pub)):
+            if isinstance(ns, bool) or not isinstance(ns, int) or not 0 <= ns < UINT64:
+                raise ValueError(f"{topic}: {name} {ns!r} is not uint64 nanoseconds")
         data = msg if isinstance(msg, bytes) else json_bytes(msg)
         cid = self.channel(topic, schema)
-        pub = log_ns if publish_ns is None else publish_ns
-        self.writer.add_message(cid, log_ns, data, pub, sequence & 0xFFFFFFFF)
+        self.writer.add_message(cid, log_ns, data, pub, sequence % UINT32)
         self.messages += 1
+
+    def flush(self) -> None:
+        """Close the open chunk (if it holds a message) and write it out: everything written so
+        far is then readable after a crash (at the cost of smaller chunks, compressed less)."""
+        self.writer.flush()
 
     def finish(self) -> None:
         self.writer.finish()
@@ -455,8 +475,7 @@ def write_vehicle_message(
     ``payload`` is the message as received (written as is when given)."""
     seq = msg.get("seq")
     seq = seq if isinstance(seq, int) else 0
-    t = msg.get("t")
-    pub = int(t * NS) if isinstance(t, int | float) and math.isfinite(t) and t > 0 else log_ns
+    pub = ns_of(msg.get("t"), log_ns)  # publish time = the vehicle's t, if it fits
     f.write(channel_topic(vid, topic), schema_name(topic), payload or msg, log_ns, pub, seq)
     for dtopic, dmsg in derived_messages(vid, topic, msg):
         f.write(channel_topic(vid, dtopic), DERIVED_TOPICS[dtopic], dmsg, log_ns, pub, seq)
@@ -545,8 +564,8 @@ def read_mcap(path: str | Path) -> McapContents:
 def _add_message(contents: McapContents, channels: dict, rec: Message) -> None:
     ch = channels.get(rec.channel_id)
     try:
-        msg = json.loads(rec.data) if ch is not None else None
-    except (ValueError, UnicodeDecodeError):
+        msg = load_json(rec.data) if ch is not None else None
+    except ValueError:
         msg = None
     if not isinstance(msg, dict):
         contents.bad_messages += 1
@@ -638,7 +657,7 @@ class McapStateLog:
                 f.messages and self._fh.tell() > self.logs.policy.max_file_bytes  # type: ignore[union-attr]
             ):
                 f = self._open()
-            log_ns = int(t * NS) if math.isfinite(t) and t > 0 else 0
+            log_ns = ns_of(t)
             for topic, msg in messages:
                 write_vehicle_message(f, self.vid, topic, msg, log_ns)
             self._pending += 1

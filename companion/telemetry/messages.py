@@ -26,12 +26,12 @@ Every builder here is a pure function of plain data (a cycle's
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
+from typing import Any
 
 from companion.core.flight import CycleOutput, Event, Mode
-from companion.logs.state_log import cycle_record, json_bytes
+from companion.logs.state_log import cycle_record, field_problem, json_bytes, load_json
 
 SCHEMA_VERSION = 1
 TOPICS = ("state", "command_u", "a_hat", "mode", "health", "timing", "events")
@@ -61,15 +61,36 @@ def encode(msg: dict) -> bytes:
 
 
 def decode(payload: bytes | bytearray | memoryview | str) -> dict:
-    """A telemetry message from its payload; raises :class:`SchemaError` on anything else."""
+    """A telemetry message from its payload; raises :class:`SchemaError` on anything else.
+
+    What decodes is usable by every ground tool as it is (:func:`check_message`): JSON that
+    :func:`encode` writes back, the envelope of the schema version, times that fit unsigned
+    64-bit nanoseconds, and the known fields in their shape."""
     try:
-        obj = json.loads(bytes(payload) if not isinstance(payload, str) else payload)
-    except (ValueError, UnicodeDecodeError) as exc:
+        obj = load_json(bytes(payload) if not isinstance(payload, str) else payload)
+    except ValueError as exc:
         raise SchemaError(f"not JSON: {exc}") from None
+    return check_message(obj)
+
+
+def check_message(obj: Any) -> dict:
+    """``obj`` if it is a telemetry message of the known schema version whose fields have
+    their shape: ``seq`` a non-negative integer, ``vehicle`` a string, ``t`` a time in
+    [0, 2**63 ns) and every known field of the state log's shape
+    (:func:`~companion.logs.state_log.field_problem`); SchemaError naming what is wrong.
+    ``obj`` must already be plain JSON (:func:`~companion.logs.state_log.load_json`)."""
     if not isinstance(obj, dict):
         raise SchemaError("not a JSON object")
     if obj.get("v") != SCHEMA_VERSION:
-        raise SchemaError(f"unknown schema version {obj.get('v')!r}")
+        raise SchemaError(f"unknown schema version {str(obj.get('v'))[:40]!r}")
+    seq = obj.get("seq", 0)
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        raise SchemaError("seq is not a non-negative integer")
+    if not isinstance(obj.get("vehicle", ""), str):
+        raise SchemaError("vehicle is not a string")
+    problem = field_problem(obj)
+    if problem is not None:
+        raise SchemaError(problem)
     return obj
 
 

@@ -211,7 +211,14 @@ def test_fleet_view_shows_each_vehicle_and_counts_garbage():
     for vid in ("uav1", "uav2"):
         fleet.update(
             f"adaptive/{vid}/state",
-            msg(seq=1, t=3.0, mode="hold", e=[0.01, 0.002, -0.001, 0.0], v_prime=1e-3, beta=[0.8]),
+            msg(
+                seq=1,
+                t=3.0,
+                mode="hold",
+                e=[0.01, 0.002, -0.001, 0.0],
+                v_prime=1e-3,
+                beta=[0.8, 0.0, 0.0, 0.0],
+            ),
             now,
         )
         fleet.update(f"adaptive/{vid}/a_hat", msg(seq=1, rel_dev=0.123), now)
