@@ -132,14 +132,17 @@ def _record(args: argparse.Namespace) -> int:
     from companion.ground.recording import Recorder
 
     stop = threading.Event()
-    session = open_ground_session(args)
     key = f"{args.prefix}/**"
     kind = McapRecorder if str(args.file).endswith(".mcap") else Recorder
     try:
         recorder = kind(args.file, key, flush_s=args.flush, force=args.force)
     except FileExistsError:
-        session.close()
         raise ValueError(f"{args.file} exists; --force overwrites it") from None
+    try:
+        session = open_ground_session(args)
+    except BaseException:
+        recorder.close()
+        raise
     write = SampleGuard("record", recorder.write)
     sub, q = _subscribe_queue(session, key)
     deadline = time.monotonic() + (args.duration if args.duration else float("inf"))
@@ -169,6 +172,8 @@ def _report(args: argparse.Namespace) -> int:
     from companion.ground.report import build_report
 
     rep = build_report(args.file, args.out, vehicles=args.vehicle, window=args.window)
+    _say_what_was_skipped("report", args.file, rep.bad_lines + rep.dropped, rep.truncated,
+                          rep.header_lost)  # fmt: skip
     print(rep.table)
     for p in rep.figures:
         print(f"figure: {p}")
@@ -178,11 +183,29 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _say_what_was_skipped(
+    tool: str, path: str, bad: int, truncated: str, header_lost: bool = False
+) -> None:
+    """On stderr: how many lines (or messages) of ``path`` were skipped, whether its header
+    was unreadable, and whether the file ends early."""
+    if header_lost:
+        print(f"ground {tool}: {path}: header line unreadable; recognised by its records",
+              file=sys.stderr)  # fmt: skip
+    if bad:
+        print(f"ground {tool}: {path}: {bad} bad line(s) skipped (cut off, corrupt or of the "
+              "wrong shape)", file=sys.stderr)  # fmt: skip
+    if truncated:
+        print(f"ground {tool}: {path}: file truncated ({truncated}); read up to the cut",
+              file=sys.stderr)  # fmt: skip
+
+
 def _convert(args: argparse.Namespace) -> int:
     from companion.ground.convert import convert
 
-    what, n = convert(args.input, args.output)
-    print(f"ground convert: {what}: {n} written to {args.output}", file=sys.stderr)
+    done = convert(args.input, args.output, force=args.force)
+    _say_what_was_skipped("convert", args.input, done.bad_lines, done.truncated, done.header_lost)
+    print(f"ground convert: {done.what}: {done.written} written to {args.output}",
+          file=sys.stderr)  # fmt: skip
     return 0
 
 
@@ -314,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("convert", help="state log / recording / .tlog <-> MCAP (by OUT's suffix)")
     p.add_argument("input", help="a state log, a ground recording, a .tlog, or an MCAP file")
     p.add_argument("output", help="OUT.mcap, or OUT.jsonl for an MCAP input")
+    p.add_argument("--force", action="store_true", help="overwrite OUT if it exists")
     p.set_defaults(func=_convert)
 
     p = sub.add_parser("live", help="Foxglove WebSocket server of every vehicle's telemetry")

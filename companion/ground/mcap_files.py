@@ -118,21 +118,23 @@ def mcap_kind(path: str | Path) -> str:
     raise ValueError(f"{path}: an MCAP file, but neither a ground recording nor a state log")
 
 
-def load_mcap_flights(path: str | Path) -> dict[str, list[dict]]:
+def load_mcap_flights(path: str | Path) -> tuple[dict[str, list[dict]], int, str]:
     """Cycle records per vehicle from an MCAP recording or state log, the same records the
-    JSON Lines file of the same flight gives."""
+    JSON Lines file of the same flight gives; with the count of messages that did not decode
+    and why the file ends early (``""`` if it is whole)."""
     contents = read_mcap(path)
     schema = contents.header.get("schema")
     if schema == STATE_LOG_SCHEMA:
         log, contents = state_log_from_mcap(path)
         vids = sorted(vehicle_messages(contents)) or [Path(path).stem]
-        return {vids[0]: log.records}
+        return {vids[0]: log.records}, contents.bad_messages, contents.truncated
     if schema != RECORDING_SCHEMA:
         raise ValueError(f"{path}: an MCAP file, but neither a ground recording nor a state log")
-    return {
+    records = {
         vid: records_from_messages(pairs, RECORDING_DROP)
         for vid, pairs in vehicle_messages(contents).items()
     }
+    return records, contents.bad_messages, contents.truncated
 
 
 # -- conversion ----------------------------------------------------------------------------------
@@ -143,8 +145,7 @@ def state_log_to_mcap(log: StateLog, out: Path, vid: str) -> int:
     items += [(float(e.get("t") or 0.0), 0, e) for e in log.events]
     items.sort(key=lambda it: (it[0], it[1]))
     header = {k: v for k, v in log.header.items() if k != "part"}
-    a0 = header.get("a_hat_0")
-    a0_flat = [float(x) for row in a0 for x in row] if isinstance(a0, list) else []
+    a0_flat = _flat_matrix(header.get("a_hat_0"))
     with out.open("wb") as fh:
         f = McapFile(fh, header)
         seq = 0
@@ -161,22 +162,34 @@ def state_log_to_mcap(log: StateLog, out: Path, vid: str) -> int:
         return f.messages
 
 
+def _flat_matrix(rows: Any) -> list[float]:
+    """A matrix given as rows of numbers, row by row; [] for anything else."""
+    if not isinstance(rows, list) or not all(isinstance(row, list) for row in rows):
+        return []
+    flat = [x for row in rows for x in row]
+    ok = all(isinstance(x, int | float) and not isinstance(x, bool) for x in flat)
+    return [float(x) for x in flat] if ok else []
+
+
 MAV_SEVERITY_TO_LOG = {0: 5, 1: 5, 2: 5, 3: 4, 4: 3, 5: 2, 6: 2, 7: 1}  # -> foxglove.Log level
 
 
 def tlog_to_mcap(path: Path, out: Path) -> int:
     """Every MAVLink message of a tlog on ``/mavlink/<TYPE>`` (JSON of its fields, log time =
     the tlog's stamp); STATUSTEXT also on ``/mavlink/log`` as ``foxglove.Log``.  Frames that
-    do not parse are skipped by pymavlink (its bad-data messages are not written)."""
+    do not parse are skipped by pymavlink (its bad-data messages are not written).
+    ValueError if not one MAVLink frame parses (a file that is no tlog)."""
     from pymavlink import mavutil
 
     conn = mavutil.mavlink_connection(str(path), dialect="common")
+    bad = 0
     with out.open("wb") as fh:
         f = McapFile(fh, {"schema": "adaptive-flight/tlog", "version": 1, "source": path.name})
         try:
             while (msg := conn.recv_match(blocking=False)) is not None:
                 kind = msg.get_type()
                 if kind == "BAD_DATA":
+                    bad += 1
                     continue
                 ns = _ns(float(getattr(msg, "_timestamp", 0.0)))
                 fields = msg.to_dict()
@@ -189,16 +202,20 @@ def tlog_to_mcap(path: Path, out: Path) -> int:
                     f.write("/mavlink/log", "foxglove.Log", log, ns)
         finally:
             conn.close()
+        if not f.messages:
+            unparsed = f" ({bad} unparsable)" if bad else ""
+            raise ValueError(f"{path}: no MAVLink frames{unparsed}; not a MAVLink telemetry log")
         f.finish()
         return f.messages
 
 
-def mcap_to_jsonl(path: Path, out: Path) -> int:
-    """An MCAP state log or recording back to its JSON Lines format; the count of lines."""
+def mcap_to_jsonl(path: Path, out: Path) -> tuple[int, int, str]:
+    """An MCAP state log or recording back to its JSON Lines format: (lines written, messages
+    of the input that did not decode, why the input ends early or ``""``)."""
     kind = mcap_kind(path)
     lines: list[dict] = []
     if kind == "state-log":
-        log, _ = state_log_from_mcap(path)
+        log, contents = state_log_from_mcap(path)
         lines = [log.header, *log.records, *log.events]
     else:
         contents = read_mcap(path)
@@ -213,4 +230,4 @@ def mcap_to_jsonl(path: Path, out: Path) -> int:
     with out.open("wb") as fh:
         for obj in lines:
             fh.write(json_bytes(obj) + b"\n")
-    return len(lines)
+    return len(lines), contents.bad_messages, contents.truncated

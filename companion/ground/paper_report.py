@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.logs.state_log import field_problem, is_time
+
 WINDOW_S = 20.0
 METRIC_KEYS = ("z_abs_mean_m", "phi_rms_rad", "theta_rms_rad", "psi_rms_rad", "v_mean")
 
@@ -33,11 +35,16 @@ class FlightSeries:
     v_prime: np.ndarray
     adapting: np.ndarray
     t_on: float | None  # first cycle with adaptation active
+    dropped: int = 0  # records left out: fields of the wrong shape
 
     @classmethod
     def from_records(cls, records: Sequence[dict], label: str = "flight") -> FlightSeries:
+        """The flying cycles (streamed, not idle or landed) of ``records``; a record whose
+        fields have the wrong shape (:func:`~companion.logs.state_log.field_problem`, or no
+        time) is left out and counted in ``dropped``.  ValueError if no flying cycle is left."""
+        usable = [r for r in records if is_time(r.get("t")) and field_problem(r) is None]
         recs = [
-            r for r in records if r.get("stream", True) and r.get("mode") not in ("idle", "landed")
+            r for r in usable if r.get("stream", True) and r.get("mode") not in ("idle", "landed")
         ]
         if not recs:
             raise ValueError(f"{label}: no flying cycles in the records")
@@ -64,6 +71,7 @@ class FlightSeries:
             v_prime=col("v_prime"),
             adapting=adapting,
             t_on=float(t[on[0]]) if on.size else None,
+            dropped=len(records) - len(usable),
         )
 
 

@@ -33,8 +33,13 @@ from companion.ground.mcap_files import (
 )
 from companion.logs.mcap_log import is_mcap, records_from_messages
 from companion.logs.state_log import SCHEMA as STATE_LOG_SCHEMA
-from companion.logs.state_log import json_objects, parse_state_lines
-from companion.telemetry.messages import SchemaError, decode, encode, split_key
+from companion.logs.state_log import (
+    cut_off,
+    is_time,
+    json_objects,
+    read_state_log,
+)
+from companion.telemetry.messages import SchemaError, check_message, decode, encode, split_key
 
 SCHEMA = RECORDING_SCHEMA
 VERSION = RECORDING_VERSION
@@ -87,30 +92,49 @@ class Recorder:
 class Recording:
     header: dict
     samples: list[dict] = field(default_factory=list)
-    bad_lines: int = 0  # truncated / corrupt lines
+    bad_lines: int = 0  # truncated / corrupt lines, and samples of the wrong shape
     bad_payloads: int = 0  # samples that were not telemetry messages
+    truncated: str = ""  # why the file ends early ("" if its last line is whole)
+
+
+def sample_problem(obj: dict) -> str | None:
+    """What is wrong with a recording's sample line (``rx`` a time, ``key`` a string, ``msg``
+    a telemetry message: :func:`check_message`), or None."""
+    if not is_time(obj.get("rx")):
+        return "rx is not a time"
+    if not isinstance(obj.get("key"), str):
+        return "key is not a string"
+    try:
+        check_message(obj.get("msg"))
+    except SchemaError as exc:
+        return str(exc)
+    return None
 
 
 def parse_recording_lines(lines: Iterable[str]) -> Recording:
+    """The header (line 1) and samples of a recording's lines; a line that is neither (cut
+    off, corrupt, of the wrong shape: :func:`sample_problem`) is counted in ``bad_lines``."""
     rec = Recording(header={})
     for i, obj in json_objects(lines):
-        if obj is None:
-            rec.bad_lines += 1
-        elif i == 0 and obj.get("schema") == SCHEMA:
+        if obj is not None and i == 0 and obj.get("schema") == SCHEMA:
             rec.header = obj
-        elif "bad" in obj:
+        elif obj is not None and "bad" in obj and "rx" in obj:
             rec.bad_payloads += 1
-        elif isinstance(obj.get("msg"), dict) and isinstance(obj.get("key"), str):
+        elif obj is not None and sample_problem(obj) is None:
             rec.samples.append(obj)
         else:
             rec.bad_lines += 1
     return rec
 
 
-def read_recording(path: str | Path) -> Recording:
+def read_recording(path: str | Path, require_header: bool = True) -> Recording:
+    """Read a recording; cut-off or corrupt lines are skipped and counted in ``bad_lines``.
+    ValueError if line 1 is not the header, unless ``require_header`` is False (the caller
+    recognised the file by its samples: the header, lost, is counted as a bad line)."""
     with Path(path).open(encoding="utf-8", errors="replace") as fh:
         rec = parse_recording_lines(fh)
-    if rec.header.get("schema") != SCHEMA:
+    rec.truncated = cut_off(path)
+    if require_header and rec.header.get("schema") != SCHEMA:
         raise ValueError(f"{path}: not a recording (missing '{SCHEMA}' header)")
     return rec
 
@@ -126,34 +150,65 @@ def cycle_records(rec: Recording) -> dict[str, list[dict]]:
     return {vid: records_from_messages(pairs, RECORDING_DROP) for vid, pairs in by_vehicle.items()}
 
 
+KIND_PROBE_LINES = 50  # lines read to recognise a file whose header is damaged
+
+
 def file_kind(path: str | Path) -> str:
-    """``recording`` or ``state-log`` from the header line, ``mcap-recording`` or
-    ``mcap-state-log`` from an MCAP file's header metadata; ValueError otherwise."""
+    """``recording`` or ``state-log`` from the header line -- or, if line 1 is damaged, from
+    the shape of the first lines after it (samples ``rx``/``key``/``msg``; records ``t`` or
+    events ``event``) -- ``mcap-recording`` or ``mcap-state-log`` from an MCAP file's header
+    metadata.  ValueError for an empty file and for anything else."""
     if is_mcap(path):
         return "mcap-" + mcap_kind(path)
-    with Path(path).open(encoding="utf-8", errors="replace") as fh:
-        first = fh.readline()
-    try:
-        schema = json.loads(first).get("schema")
-    except (json.JSONDecodeError, AttributeError):
-        schema = None
+    objects = _first_objects(path)
+    if not objects:
+        raise ValueError(f"{path}: empty file")
+    schema = objects[0][1].get("schema") if objects[0][0] == 0 and objects[0][1] else None
     if schema == SCHEMA:
         return "recording"
     if schema == STATE_LOG_SCHEMA:
         return "state-log"
+    for _, obj in objects:
+        if obj and "rx" in obj and "key" in obj:
+            return "recording"
+        if obj and ("t" in obj or "event" in obj):
+            return "state-log"
     raise ValueError(f"{path}: neither a ground recording nor a companion state log")
 
 
-def load_flights(path: str | Path) -> dict[str, list[dict]]:
+def _first_objects(path: str | Path) -> list[tuple[int, dict | None]]:
+    with Path(path).open(encoding="utf-8", errors="replace") as fh:
+        lines = [line for _, line in zip(range(KIND_PROBE_LINES), fh, strict=False)]
+    return list(json_objects(lines))
+
+
+@dataclass
+class Flights:
+    """Cycle records per vehicle from one file, and what reading it left out."""
+
+    records: dict[str, list[dict]]
+    bad_lines: int = 0  # lines (MCAP: messages) skipped: cut off, corrupt, of the wrong shape
+    truncated: str = ""  # why the file ends early ("" if it is whole)
+    header_lost: bool = False  # the file was recognised by its records, its header unreadable
+
+
+def read_flights(path: str | Path) -> Flights:
     """Cycle records per vehicle from a recording or a state log, JSON Lines or MCAP (the
-    vehicle id of a state log from its header)."""
+    vehicle id of a state log from its header, else the file's name), with the count of what
+    was skipped.  A file whose header line is damaged is read by its records' shape."""
     kind = file_kind(path)
     if kind.startswith("mcap-"):
-        return load_mcap_flights(path)
+        return Flights(*load_mcap_flights(path))
     if kind == "recording":
-        return cycle_records(read_recording(path))
-    with Path(path).open(encoding="utf-8", errors="replace") as fh:
-        log = parse_state_lines(fh)
+        rec = read_recording(path, require_header=False)
+        lost = not rec.header
+        return Flights(cycle_records(rec), rec.bad_lines, rec.truncated, lost)
+    log = read_state_log(path, require_header=False)
     telemetry = (log.header.get("config") or {}).get("telemetry") or {}
     vid = str(telemetry.get("vehicle_id") or log.header.get("vehicle_id") or Path(path).stem)
-    return {vid: log.records}
+    return Flights({vid: log.records}, log.bad_lines, log.truncated, not log.header)
+
+
+def load_flights(path: str | Path) -> dict[str, list[dict]]:
+    """:func:`read_flights`' cycle records per vehicle."""
+    return read_flights(path).records

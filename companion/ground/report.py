@@ -16,15 +16,23 @@ from companion.ground.paper_report import (
     format_table,
     write_figures,
 )
-from companion.ground.recording import load_flights
+from companion.ground.recording import read_flights
 
 
 @dataclass
 class Report:
+    """The table, the before/after metrics and figures, and what reading the file left out:
+    ``bad_lines`` lines (MCAP: messages) skipped, ``dropped`` records of the wrong shape,
+    ``truncated`` why the file ends early, ``header_lost`` whether line 1 was unreadable."""
+
     table: str
     summaries: dict[str, dict]
     series: dict[str, FlightSeries]
     figures: list[Path]
+    bad_lines: int = 0
+    dropped: int = 0
+    truncated: str = ""
+    header_lost: bool = False
 
 
 def build_report(
@@ -36,7 +44,8 @@ def build_report(
     prefix: str = "",
 ) -> Report:
     """Table (always) and PNG figures (when ``out_dir`` is given) for every vehicle in ``path``."""
-    flights = load_flights(path)
+    read = read_flights(path)
+    flights = read.records
     if vehicles:
         missing = [v for v in vehicles if v not in flights]
         if missing:
@@ -48,4 +57,6 @@ def build_report(
     summaries = {vid: before_after(s, window) for vid, s in series.items()}
     table = format_table(list(summaries.items()))
     figures = write_figures(list(series.values()), out_dir, prefix) if out_dir is not None else []
-    return Report(table, summaries, series, figures)
+    dropped = sum(s.dropped for s in series.values())
+    return Report(table, summaries, series, figures, read.bad_lines, dropped, read.truncated,
+                  read.header_lost)  # fmt: skip

@@ -167,6 +167,7 @@ class StateLog:
     records: list[dict] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)
     bad_lines: int = 0
+    truncated: str = ""  # why the file ends early ("" if its last line is whole)
 
 
 def json_objects(lines: Iterable[str]) -> Iterator[tuple[int, dict | None]]:
@@ -183,6 +184,26 @@ def json_objects(lines: Iterable[str]) -> Iterator[tuple[int, dict | None]]:
             yield i, None
             continue
         yield i, obj if isinstance(obj, dict) else None
+
+
+TAIL_BYTES = 1 << 20
+
+
+def cut_off(path: str | Path) -> str:
+    """``"last line cut off"`` if the file ends in a line that is not complete JSON (an
+    interrupted write), else ``""``.  Reads at most the last :data:`TAIL_BYTES` bytes."""
+    with Path(path).open("rb") as fh:
+        size = fh.seek(0, 2)
+        fh.seek(max(size - TAIL_BYTES, 0))
+        tail = fh.read()
+    last = tail.rsplit(b"\n", 1)[-1].strip()
+    if not last:
+        return ""
+    try:
+        load_json(last)
+    except ValueError:
+        return "last line cut off"
+    return ""
 
 
 def parse_state_lines(lines: Iterable[str]) -> StateLog:
@@ -210,6 +231,7 @@ def read_state_log(path: str | Path, require_header: bool = True) -> StateLog:
     recognised the file by its records: the header, lost, is counted as a bad line)."""
     with Path(path).open(encoding="utf-8", errors="replace") as fh:
         log = parse_state_lines(fh)
+    log.truncated = cut_off(path)
     if require_header and log.header.get("schema") != SCHEMA:
         raise ValueError(f"{path}: not a state log (missing '{SCHEMA}' header)")
     return log
