@@ -174,6 +174,12 @@ def _report(args: argparse.Namespace) -> int:
     rep = build_report(args.file, args.out, vehicles=args.vehicle, window=args.window)
     _say_what_was_skipped("report", args.file, rep.bad_lines + rep.dropped, rep.truncated,
                           rep.header_lost)  # fmt: skip
+    for vid, why in rep.skipped.items():
+        print(f"ground report: {vid} not reported: {why}", file=sys.stderr)
+    restarted = sorted({v.split("#")[0] for v in (*rep.series, *rep.skipped) if "#" in v})
+    for vid in restarted:
+        print(f"ground report: {vid} restarted while recorded (seq or t went backwards): "
+              f"one row per run, {vid}#2 the second", file=sys.stderr)  # fmt: skip
     print(rep.table)
     for p in rep.figures:
         print(f"figure: {p}")

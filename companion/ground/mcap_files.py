@@ -28,7 +28,7 @@ from companion.logs.mcap_log import (
     ns_of,
     read_mcap,
     record_messages,
-    records_from_messages,
+    runs_from_messages,
     split_channel_topic,
     state_log_from_mcap,
     vehicle_messages,
@@ -130,11 +130,20 @@ def load_mcap_flights(path: str | Path) -> tuple[dict[str, list[dict]], int, str
         return {vids[0]: log.records}, contents.bad_messages, contents.truncated
     if schema != RECORDING_SCHEMA:
         raise ValueError(f"{path}: an MCAP file, but neither a ground recording nor a state log")
-    records = {
-        vid: records_from_messages(pairs, RECORDING_DROP)
-        for vid, pairs in vehicle_messages(contents).items()
-    }
+    records = records_per_run(vehicle_messages(contents))
     return records, contents.bad_messages, contents.truncated
+
+
+def records_per_run(messages: dict[str, list[tuple[str, dict]]]) -> dict[str, list[dict]]:
+    """A recording's cycle records per vehicle and run: a vehicle that restarted while it
+    was recorded (:func:`~companion.logs.mcap_log.runs_from_messages`) gives ``<vid>`` for
+    its first run, ``<vid>#2`` for the second and so on."""
+    out: dict[str, list[dict]] = {}
+    for vid, pairs in messages.items():
+        runs = runs_from_messages(pairs, RECORDING_DROP) or [[]]
+        for i, run in enumerate(runs, start=1):
+            out[vid if i == 1 else f"{vid}#{i}"] = run
+    return out
 
 
 # -- conversion ----------------------------------------------------------------------------------

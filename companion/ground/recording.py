@@ -25,13 +25,13 @@ from pathlib import Path
 from typing import IO
 
 from companion.ground.mcap_files import (
-    RECORDING_DROP,
     RECORDING_SCHEMA,
     RECORDING_VERSION,
     load_mcap_flights,
     mcap_kind,
+    records_per_run,
 )
-from companion.logs.mcap_log import is_mcap, records_from_messages
+from companion.logs.mcap_log import is_mcap
 from companion.logs.state_log import SCHEMA as STATE_LOG_SCHEMA
 from companion.logs.state_log import (
     cut_off,
@@ -141,13 +141,15 @@ def read_recording(path: str | Path, require_header: bool = True) -> Recording:
 
 def cycle_records(rec: Recording) -> dict[str, list[dict]]:
     """Per vehicle, the state log's cycle records rebuilt from ``state`` + ``command_u`` +
-    ``a_hat`` (joined by ``seq``), in seq order, duplicates dropped."""
+    ``a_hat`` (joined by ``seq``), in seq order, duplicates dropped; a vehicle that restarted
+    while recorded gives one entry per run (``<vid>``, ``<vid>#2``, ...:
+    :func:`~companion.ground.mcap_files.records_per_run`)."""
     by_vehicle: dict[str, list[tuple[str, dict]]] = {}
     for sample in rec.samples:
         parts = split_key(sample["key"])
         if parts is not None:
             by_vehicle.setdefault(parts[1], []).append((parts[2], sample["msg"]))
-    return {vid: records_from_messages(pairs, RECORDING_DROP) for vid, pairs in by_vehicle.items()}
+    return records_per_run(by_vehicle)
 
 
 KIND_PROBE_LINES = 50  # lines read to recognise a file whose header is damaged

@@ -6,7 +6,7 @@ and the analysis is :mod:`companion.ground.paper_report`'s, so the two paths giv
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.ground.paper_report import (
@@ -33,6 +33,7 @@ class Report:
     dropped: int = 0
     truncated: str = ""
     header_lost: bool = False
+    skipped: dict[str, str] = field(default_factory=dict)  # vehicle (run) -> why not reported
 
 
 def build_report(
@@ -43,7 +44,10 @@ def build_report(
     window: float = WINDOW_S,
     prefix: str = "",
 ) -> Report:
-    """Table (always) and PNG figures (when ``out_dir`` is given) for every vehicle in ``path``."""
+    """Table (always) and PNG figures (when ``out_dir`` is given) for every vehicle in ``path``
+    (for a vehicle that restarted while recorded, every run: ``<vid>``, ``<vid>#2``, ...).
+    A vehicle or run that cannot be reported (no flying cycles, adaptation never on) is left
+    out and named in ``skipped``; ValueError if none can be reported."""
     read = read_flights(path)
     flights = read.records
     if vehicles:
@@ -53,10 +57,21 @@ def build_report(
         flights = {v: flights[v] for v in vehicles}
     if not flights:
         raise ValueError(f"{path}: no cycle records")
-    series = {vid: FlightSeries.from_records(recs, label=vid) for vid, recs in flights.items()}
-    summaries = {vid: before_after(s, window) for vid, s in series.items()}
+    series: dict[str, FlightSeries] = {}
+    summaries: dict[str, dict] = {}
+    skipped: dict[str, str] = {}
+    for vid, recs in flights.items():
+        try:
+            s = FlightSeries.from_records(recs, label=vid)
+            summaries[vid] = before_after(s, window)
+        except ValueError as exc:
+            skipped[vid] = str(exc)
+            continue
+        series[vid] = s
+    if not series:
+        raise ValueError("; ".join(skipped.values()))
     table = format_table(list(summaries.items()))
     figures = write_figures(list(series.values()), out_dir, prefix) if out_dir is not None else []
     dropped = sum(s.dropped for s in series.values())
     return Report(table, summaries, series, figures, read.bad_lines, dropped, read.truncated,
-                  read.header_lost)  # fmt: skip
+                  read.header_lost, skipped)  # fmt: skip

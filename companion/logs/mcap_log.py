@@ -375,26 +375,59 @@ def records_from_messages(
     messages: list[tuple[str, dict]], drop: tuple[str, ...] = STATE_LOG_DROP
 ) -> list[dict]:
     """Cycle records (the state log's shape) from ``state`` + ``command_u`` + ``a_hat``
-    messages of one vehicle, joined by ``seq`` in seq order, duplicates dropped; the keys
-    ``drop`` are left out (default: the envelope :func:`record_messages` added)."""
-    states: dict[int, dict] = {}
-    extras: dict[int, dict] = {}
+    messages of one vehicle: the records of every run (:func:`runs_from_messages`) one run
+    after the other; the keys ``drop`` are left out (default: the envelope
+    :func:`record_messages` added)."""
+    return [r for run in runs_from_messages(messages, drop) for r in run]
+
+
+def runs_from_messages(
+    messages: list[tuple[str, dict]], drop: tuple[str, ...] = STATE_LOG_DROP
+) -> list[list[dict]]:
+    """Cycle records per run of the vehicle, in file order.  A run ends where a topic's
+    ``seq`` or ``t`` goes backwards (the vehicle restarted and counts from 1 again); within a
+    run ``state`` + ``command_u`` + ``a_hat`` are joined by ``seq``, in seq order, duplicates
+    dropped, so a second run never overwrites the first one's cycles."""
+    states: dict[tuple[int, int], dict] = {}
+    extras: dict[tuple[int, int], dict] = {}
+    run_of = _RunCounter()
     for topic, msg in messages:
         seq = msg.get("seq")
-        if not isinstance(seq, int):
+        if not isinstance(seq, int) or topic not in ("state", "command_u", "a_hat"):
             continue
+        key = (run_of(topic, seq, msg.get("t")), seq)
         if topic == "state" and isinstance(msg.get("t"), int | float):
-            states[seq] = msg
+            states[key] = msg
         elif topic == "command_u":
-            extras.setdefault(seq, {}).update({k: msg.get(k) for k in COMMAND_KEYS})
+            extras.setdefault(key, {}).update({k: msg.get(k) for k in COMMAND_KEYS})
         elif topic == "a_hat":
-            extras.setdefault(seq, {})["a_hat"] = msg.get("a_hat")
-    out = []
-    for seq in sorted(states):
-        r = {k: v for k, v in states[seq].items() if k not in drop}
-        r.update(extras.get(seq, {}))
-        out.append(r)
-    return out
+            extras.setdefault(key, {})["a_hat"] = msg.get("a_hat")
+    runs: list[list[dict]] = [[] for _ in range(run_of.runs)]
+    for key in sorted(states):
+        r = {k: v for k, v in states[key].items() if k not in drop}
+        r.update(extras.get(key, {}))
+        runs[key[0]].append(r)
+    return [run for run in runs if run]
+
+
+class _RunCounter:
+    """The run index of a message: per topic, +1 each time ``seq`` or ``t`` goes backwards."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, tuple[int, float | None, int]] = {}  # topic -> seq, t, run
+        self.runs = 1
+
+    def __call__(self, topic: str, seq: int, t: Any) -> int:
+        t = float(t) if is_time(t) else None
+        last = self._last.get(topic)
+        run = 0
+        if last is not None:
+            last_seq, last_t, run = last
+            if seq < last_seq or (t is not None and last_t is not None and t < last_t):
+                run += 1
+        self._last[topic] = (seq, t, run)
+        self.runs = max(self.runs, run + 1)
+        return run
 
 
 # -- writing ---------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ from companion.ground.convert import convert
 from companion.ground.recording import Recorder, file_kind, read_flights
 from companion.ground.report import build_report
 from companion.logs.flight_series import from_state_log
-from companion.logs.mcap_log import read_mcap, record_messages
+from companion.logs.mcap_log import read_mcap, record_messages, runs_from_messages
 from companion.logs.state_log import read_state_log
 from companion.telemetry.messages import encode
 from tests.ground.test_ground import fly_and_publish
@@ -240,3 +240,46 @@ def test_a_state_log_named_tlog_is_refused(flight_log, tmp_path, capsys):
     rc, _, err = cli(capsys, "convert", str(tlog), str(tmp_path / "o.mcap"))
     assert rc == 2 and "no MAVLink frames" in err, err
     assert not (tmp_path / "o.mcap").exists()
+
+
+# -- a vehicle that restarts while recorded ----------------------------------------------------
+def test_runs_split_where_seq_or_t_goes_backwards():
+    def msgs(seqs, t0=0.0):
+        out = []
+        for seq in seqs:
+            t = t0 + 0.02 * seq
+            out += [("state", {"seq": seq, "t": t, "mode": "hold"}),
+                    ("command_u", {"seq": seq, "t": t, "u": [seq]})]  # fmt: skip
+        return out
+
+    first, second = msgs([1, 2, 3, 3]), msgs([1, 2])  # a duplicate, then a restart
+    runs = runs_from_messages(first + second, drop=())
+    assert [[(r["seq"], r["u"]) for r in run] for run in runs] == [
+        [(1, [1]), (2, [2]), (3, [3])],
+        [(1, [1]), (2, [2])],
+    ]
+    # t going backwards with seq going on (the service restarted, its seq did not) splits too
+    runs = runs_from_messages(msgs([1, 2], t0=50.0) + msgs([3, 4], t0=0.0), drop=())
+    assert [[r["seq"] for r in run] for run in runs] == [[1, 2], [3, 4]]
+
+
+def test_a_restart_while_recording_keeps_the_first_flight(flight_log, tmp_path, capsys):
+    rec_path = as_recording(flight_log, tmp_path / "all.rec.jsonl")
+    rec = Recorder(tmp_path / "b.jsonl", "adaptive/**")  # run B: idle on the ground
+    for seq in range(1, 900):
+        idle = {"v": 1, "vehicle": "vehicle1", "seq": seq, "t": 0.02 * seq, "mode": "idle",
+                "stream": True}  # fmt: skip
+        rec.write("adaptive/vehicle1/state", encode(idle), 2e9)
+    rec.close()
+    with rec_path.open("a") as fh:
+        fh.writelines((tmp_path / "b.jsonl").read_text().splitlines(keepends=True)[1:])
+    mcap_path = tmp_path / "all.mcap"
+    convert(rec_path, mcap_path)
+    alone = build_report(flight_log)
+    for path in (rec_path, mcap_path):
+        rep = build_report(path)
+        assert rep.summaries == {"vehicle1": alone.summaries["vehicle1"]}
+        assert "no flying cycles" in rep.skipped["vehicle1#2"]
+        rc, out, err = cli(capsys, "report", str(path), "--out", str(tmp_path / "figs"))
+        assert rc == 0 and "vehicle1" in out
+        assert "vehicle1#2 not reported: " in err and "vehicle1 restarted while recorded" in err
