@@ -249,14 +249,15 @@ def _mocap_relay(args: argparse.Namespace) -> int:
         MocapRelay,
         motioncapture_frames,
         parse_options,
+        parse_target,
     )
 
-    host, _, port = args.to.rpartition(":")
+    target = parse_target(args.to)
     axes = AxisMap.parse(args.axes)
     options = parse_options(args.option or [])
     if args.hostname:
         options.setdefault("hostname", args.hostname)
-    relay = MocapRelay(args.body, (host, int(port)), axes, args.max_rate, args.max_repeats)
+    relay = MocapRelay(args.body, target, axes, args.max_rate, args.max_repeats)
     stop = threading.Event()
     if args.duration:
         timer = threading.Timer(args.duration, stop.set)
@@ -273,6 +274,9 @@ def _mocap_relay(args: argparse.Namespace) -> int:
             stats = relay.run(frames, stop, lambda line: print(line, flush=True), args.stats_every)
     finally:
         relay.close()
+    if stats.source_error:
+        print(f"ground mocap-relay: stopped: {stats.source_error}", file=sys.stderr)
+        return 2
     return 0 if stats.sent else 3
 
 

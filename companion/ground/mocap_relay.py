@@ -86,6 +86,16 @@ def parse_options(items: Sequence[str]) -> dict[str, str]:
     return out
 
 
+def parse_target(text: str, option: str = "--to") -> tuple[str, int]:
+    """``HOST:PORT`` of the companion's mocap input -> (host, port 1-65535); ValueError
+    naming ``option`` and what is wrong."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"{option} {text!r}: expected HOST:PORT with a port 1-65535, "
+                         "e.g. 127.0.0.1:14600")  # fmt: skip
+    return host, int(port)
+
+
 # -- the relay ------------------------------------------------------------------------------------
 @dataclass
 class RelayStats:
@@ -98,6 +108,7 @@ class RelayStats:
     send_errors: int = 0
     last_frame: float | None = None
     last_sent: float | None = None
+    source_error: str = ""  # why the mocap source stopped, if it failed
     _window: list = field(default_factory=lambda: [time.monotonic(), 0, 0])
 
     def line(self, now: float) -> str:
@@ -191,16 +202,21 @@ class MocapRelay:
         """Relay until ``stop`` is set or the source ends; a stats line every ``report_every``.
 
         The source is read on a helper thread so that a mocap system that stops sending (a
-        blocked ``waitForNextFrame``) still leaves the stats visible."""
+        blocked ``waitForNextFrame``) still leaves the stats visible.  If the source (or the
+        relaying of a frame) raises, the relay stops and ``stats.source_error`` says why."""
         lock = threading.Lock()
 
         def pump() -> None:
-            for t, bodies in frames:
-                if stop.is_set():
-                    break
-                with lock:
-                    self.handle(t, bodies)
-            stop.set()
+            try:
+                for t, bodies in frames:
+                    if stop.is_set():
+                        break
+                    with lock:
+                        self.handle(t, bodies)
+            except Exception as exc:  # the thread's end must reach the main loop
+                self.stats.source_error = f"{type(exc).__name__}: {exc}"
+            finally:
+                stop.set()
 
         reader = threading.Thread(target=pump, name="mocap-source", daemon=True)
         reader.start()
