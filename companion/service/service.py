@@ -179,6 +179,8 @@ class Service:
         self.recorder = RunRecorder(self.state_log, self.telemetry, log)
         self._next_t: float | None = None
         self._started = False
+        self._link_source: str | None = None  # who the link-up event named (None: link down)
+        self._link_detail = ""  # the health's link detail as last sent
         self._next_counter_log = 0.0
         self._last_rejected: dict[str, int] = {}
         self._stop_event = threading.Event()
@@ -337,6 +339,7 @@ class Service:
         t = self.clock.now()
         for ev in self.link.drain_events():
             self._on_link_event(t, ev)
+        self._refresh_link_detail()
         self._check_geometry(t)
         self._handle_commands(t)
         self.run_state.track(airborne(self.core, t))
@@ -349,9 +352,24 @@ class Service:
         if self.seq.flown and self.exit_code is None:
             self._maybe_exit_landed()
 
+    def _refresh_link_detail(self) -> None:
+        """Keep the health's link ``detail`` current while the link is up: who the link-up
+        event named (``autopilot heartbeat from HOST:PORT``) and the autopilot's state now
+        (armed or not, mode), sent when it changes -- never the state the link came up in."""
+        if self._link_source is None:
+            return
+        detail = f"{self._link_source}: {self.link.status.describe()}"
+        if detail != self._link_detail:
+            self._link_detail = detail
+            self.telemetry.set_link_status(detail=detail)
+
     def _on_link_event(self, t: float, ev: AutopilotEvent) -> None:
+        """Act on one autopilot event (the health's link status: :meth:`_refresh_link_detail`)."""
         if ev.kind in ("connected", "lost"):
-            self.telemetry.set_link_status(connected=ev.kind == "connected", detail=ev.detail)
+            up = ev.kind == "connected"
+            self._link_source = (ev.detail.rpartition(": ")[0] or ev.detail) if up else None
+            self._link_detail = ev.detail
+            self.telemetry.set_link_status(connected=up, detail=ev.detail)
         if ev.kind == "connected":
             log.info("autopilot link up: %s", ev.detail)
             self._event(t, "link", f"connected: {ev.detail}")

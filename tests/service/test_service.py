@@ -136,6 +136,12 @@ class Recorder:
         return []
 
 
+def armed_detail(hooks: Recorder) -> str:
+    """The link detail the service last reported (``""`` before any)."""
+    details = [f["detail"] for f in hooks.link_status if "detail" in f]
+    return details[-1] if details else "disarmed"
+
+
 def test_sequence_offboard_arm_takeoff_and_hooks(tmp_path):
     ports = free_udp_ports(2)
     hooks = Recorder()
@@ -148,6 +154,7 @@ def test_sequence_offboard_arm_takeoff_and_hooks(tmp_path):
             t_first = ap.actuators[0][0]
             reply = send_command({"cmd": "status"}, tmp_path / "commands.sock")
             assert reply["ok"] and reply["armed"] and reply["offboard"]
+            assert wait_for(lambda: "disarmed" not in armed_detail(hooks), 5.0)
         finally:
             assert run.stop() == 0
     assert hooks.calls[0] == "ready" and hooks.calls[-1] == "stopping"
@@ -155,6 +162,12 @@ def test_sequence_offboard_arm_takeoff_and_hooks(tmp_path):
     assert hooks.computed >= hooks.cycles  # every cycle published, with its compute time
     assert hooks.unwoken == 0  # every queued cycle was followed by a wake before the loop idled
     assert hooks.link_status and hooks.link_status[0]["connected"] is True
+    # the link detail follows the arming, not the state the link came up in (disarmed)
+    details = [f["detail"] for f in hooks.link_status if "detail" in f]
+    assert (
+        details[0].startswith("autopilot heartbeat from 127.0.0.1:") and ": disarmed" in details[0]
+    )
+    assert any(d.startswith(details[0].rpartition(": ")[0] + ": armed, ") for d in details)
     log = read_state_log(tmp_path / "latest.state.jsonl")
     # the fake stamps a setpoint with its own time on arrival, which may be one free-running
     # period after the ATTITUDE the cycle ran on
