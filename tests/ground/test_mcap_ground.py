@@ -330,3 +330,25 @@ def test_ground_live_while_the_sitl_stack_flies(tmp_path, procs):
     start = seqs[0] + 25  # past the subscription's first half-second
     window = set(range(start, start + 500))  # 10 s at 50 Hz (decimation 1)
     assert len(window & set(seqs)) >= 0.95 * len(window)
+
+
+def test_ground_live_accepts_the_sdk_subprotocol_and_refuses_the_older_one():
+    """What docs/logging.md says about clients: ``foxglove.sdk.v1`` is served, a client that
+    offers only ``foxglove.websocket.v1`` (older Lichtblick releases) gets HTTP 400."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from companion.ground.live import start_live_server
+
+    server, bridge = start_live_server("127.0.0.1:0")
+    url = f"ws://127.0.0.1:{server.port}"
+    try:
+        with pytest.raises(InvalidStatus) as refused:
+            connect(url, subprotocols=["foxglove.websocket.v1"], open_timeout=5)
+        assert refused.value.response.status_code == 400
+        both = ["foxglove.websocket.v1", "foxglove.sdk.v1"]
+        with connect(url, subprotocols=both, open_timeout=5) as ws:
+            assert ws.subprotocol == "foxglove.sdk.v1"
+    finally:
+        bridge.close()
+        server.stop()
