@@ -5,8 +5,9 @@ A recording is JSON Lines.  Line 1 is a header
 <key expr>}``; every other line is one received sample
 ``{"rx": <unix s at receipt>, "key": "<prefix>/<vehicle>/<topic>", "msg": {...}}`` -- or, for a
 payload that is not a telemetry message, ``{"rx", "key", "bad": "<first bytes, escaped>"}`` (so
-everything received is kept).  The writer flushes at least every ``flush_s``; a file cut off
-mid-line (SIGKILL, power loss) loses at most that line: the reader skips and counts it.
+everything received is kept).  The writer flushes at least every ``flush_s``: a recorder killed
+hard loses what it received since (still in its buffer) and a half-written last line, which the
+reader skips and counts.
 
 :func:`load_flights` reads a recording or the companion's own state log (told apart by the
 header) and returns per-vehicle cycle records in the state log's shape, which
