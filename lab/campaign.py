@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.core.adaptive import check_bias_gain
+from companion.core.adaptive import check_bias_gain, check_lam
 from companion.core.config import FlightConfig
 from companion.core.errors import ConfigError
 from companion.core.flight import FLYING, CycleOutput, FlightCore
@@ -317,6 +317,8 @@ def _specs(
             check_bias_gain(r, s.control.gains, "--robustness")
             out.append(replace(s, control=replace(s.control, robustness=r)))
         specs = out
+    for s in specs:
+        check_lam(s.control.robustness, s.control.gains, "--lam")
     if controllers:
         known = {variant({"controller": c, "outer": o}) for s in specs for c, o in s.variants}
         unknown = set(controllers) - known

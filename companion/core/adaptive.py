@@ -144,16 +144,17 @@ class AdaptiveGains:
     while |A_tilde u| falls 180-fold), and no proof is given for this form; it is measured in the
     campaign.
     Bound, in the same terms: lam below about 0.5 K^2 on z and 0.6 K^2 on the attitude axes, and
-    schedule_max x lam for the gain schedule's transients (Robustness), and lam + bias_gain for
-    the torque-bias estimate (:func:`check_bias_gain`).  Hover alone does not
-    find it (no limit cycle at 1.4 K^2 on z, 0.9 K^2 on roll and pitch, gain schedule off); the
-    transients do: the payload flight's recovery is what a faster z lam spoils first
-    (docs/vehicle-bring-up.md, Adaptation speed).  The defaults (3, 20, 20, 2) are 0.48 K^2 on
-    z and 0.31 and 0.13 K^2 on the attitude axes.  The paper's own Lambda (4, 20, 20, 2) on its
-    vehicle is :data:`companion.core.config.PAPER_LAM` with ``lam_scale = "nominal"``, which the
-    paper's experiment flies.  Yaw adapts slowest: it is the weakest axis per unit u, so its
-    row of A_hat moves most per unit of noise, and every rotor's command carries that noise
-    into thrust and roll/pitch through the (unlearned) yaw column of the crude model.
+    schedule_max x lam for the gain schedule's transients (Robustness), and lam + bias_gain for the
+    torque-bias estimate (:func:`check_bias_gain`).  Hover alone does not find it (no limit cycle at
+    1.4 K^2 on z, 0.9 K^2 on roll and pitch, gain schedule off); the transients do: the payload
+    flight's recovery is what a faster z lam spoils first (docs/vehicle-bring-up.md, Adaptation
+    speed).  The configuration refuses schedule_max x lam > K^2 on any axis (lam > K^2 with the
+    schedule off; :func:`check_lam`).  The defaults (3, 20, 20, 2) are 0.48 K^2 on z and 0.31 and
+    0.13 K^2 on the attitude axes.  The paper's own Lambda (4, 20, 20, 2) on its vehicle is
+    :data:`companion.core.config.PAPER_LAM` with ``lam_scale = "nominal"``, which the paper's
+    experiment flies.  Yaw adapts slowest: it is the weakest axis per unit u, so its row of A_hat
+    moves most per unit of noise, and every rotor's command carries that noise into thrust and
+    roll/pitch through the (unlearned) yaw column of the crude model.
     """
 
     k: tuple[float, float, float, float] = (2.5, 8.0, 8.0, 4.0)
@@ -277,6 +278,26 @@ class Robustness:
 #: the bound on eq. (6)'s lam plus the bias gain Gamma as a fraction of K^2, per axis
 #: [z, phi, theta, psi] (AdaptiveGains, the bound)
 BIAS_GAIN_BOUND = (0.5, 0.6, 0.6, 0.6)
+
+
+def check_lam(robust: Robustness, gains: AdaptiveGains, prefix: str = "control.gains") -> None:
+    """Refuse an adaptation gain past the hard bound: rho_max lam_i <= K_i^2 on every axis.
+
+    rho_max is ``schedule_max`` with the gain schedule on (a transient adapts at rho_max lam)
+    and 1 with it off.  At the bound s_dd + K s_dot + rho_max lam s = 0 has a damping ratio
+    of 0.5; the recommended tuning is well inside it, :data:`BIAS_GAIN_BOUND` (0.5 K^2 on z, 0.6
+    on the attitude axes; AdaptiveGains).  Raises ConfigError naming ``{prefix}.lam[i]``.
+    """
+    rho = robust.schedule_max if robust.gain_schedule else 1.0
+    axes = zip(gains.lam, gains.k, BIAS_GAIN_BOUND, strict=True)
+    for i, (lam, k, advised) in enumerate(axes):
+        if rho * lam > k * k * (1.0 + 1e-9):  # 1e-9: rounding of K^2 / rho
+            scheduled = f" x schedule_max {rho:g}" if robust.gain_schedule else ""
+            raise ConfigError(
+                f"{prefix}.lam[{i}]",
+                f"{lam:g}{scheduled} exceeds K^2 = {k * k:g} (K = {k:g}): keep lam <= "
+                f"{k * k / rho:.3g} (about {advised * k * k:.3g} recommended)",
+            )
 
 
 def check_bias_gain(

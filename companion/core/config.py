@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
-from companion.core.adaptive import AdaptiveGains, Robustness, check_bias_gain
+from companion.core.adaptive import AdaptiveGains, Robustness, check_bias_gain, check_lam
 from companion.core.airframes import expand_estimate, layout
 from companion.core.config_loader import from_mapping
 from companion.core.constants import G
@@ -79,6 +79,7 @@ class ControlConfig:
         self.shadow.validate(f"{prefix}.shadow")
         self.gains.validate(f"{prefix}.gains")
         self.robustness.validate(f"{prefix}.robustness")
+        check_lam(self.robustness, self.gains, f"{prefix}.gains")
         check_bias_gain(self.robustness, self.gains, f"{prefix}.robustness")
         self.lateral.validate(f"{prefix}.lateral")
         check_gain_separation(self.lateral, self.gains.k[1:], f"{prefix}.lateral")

@@ -287,6 +287,25 @@ def test_bad_gains_are_refused_by_their_configuration_with_the_full_key():
         ControlConfig(robustness=Robustness(c_min=0.9, c_max=0.5)).validate()
 
 
+def test_lam_past_k_squared_is_refused_naming_the_axis():
+    """rho_max lam <= K^2 per axis: 100 times the default z lam is refused, the defaults, the
+    paper's gains and the lab's measured ones (z 4.5, roll and pitch 40) are accepted."""
+    with pytest.raises(ConfigError, match=r"^control\.gains\.lam\[0\]: 300 x schedule_max 1\.25"):
+        ControlConfig(gains=AdaptiveGains(lam=(300.0, 20.0, 20.0, 2.0))).validate()
+    with pytest.raises(ConfigError, match=r"^control\.gains\.lam\[3\].*keep lam <= 12\.8"):
+        ControlConfig(gains=AdaptiveGains(lam=(3.0, 20.0, 20.0, 13.0))).validate()
+    edge = AdaptiveGains(lam=(5.0, 51.2, 51.2, 12.8))  # exactly K^2 / 1.25
+    ControlConfig(gains=edge).validate()
+    with pytest.raises(ConfigError, match=r"^control\.gains\.lam\[1\]"):
+        ControlConfig(gains=replace(edge, lam=(5.0, 51.3, 51.2, 12.8))).validate()
+    unscheduled = AdaptiveGains(lam=(6.25, 64.0, 64.0, 16.0))
+    ControlConfig(gains=unscheduled, robustness=EQ6).validate()
+    with pytest.raises(ConfigError, match=r"^control\.gains\.lam\[0\]: 6\.25 x schedule_max"):
+        ControlConfig(gains=unscheduled).validate()
+    for lam in ((3.0, 20.0, 20.0, 2.0), (4.5, 40.0, 40.0, 2.0), (1.56, 7.8, 7.8, 0.78)):
+        ControlConfig(gains=AdaptiveGains(lam=lam)).validate()
+
+
 def test_bad_matrices_are_refused():
     with pytest.raises(ConfigError, match="a0"):
         AdaptiveController(np.ones((4, 4)))

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from companion.core.config import FlightConfig
+from companion.core.errors import ConfigError
 from companion.core.flight import MOVING_HOLD, FlightCore
 from companion.core.measurements import AttitudeSample, PositionSample
 from lab.campaign import aggregate, check_targets, fly_flight, format_markdown, run_campaign
@@ -339,6 +340,12 @@ def test_a_lam_override_reaches_every_flight_and_a_bad_one_names_the_key(capsys)
     assert FlightConfig().control.gains.lam != lam  # the defaults are left alone
     assert sitl_main(["campaign", "--quick", "--lam", "4.3", "10", "-1", "1"]) == 2
     assert "--lam.lam[2]: must be a finite number > 0" in capsys.readouterr().err
+    assert sitl_main(["campaign", "--quick", "--lam", "300", "20", "20", "2"]) == 2
+    assert "--lam.lam[0]: 300 x schedule_max 1.25 exceeds K^2" in capsys.readouterr().err
+    off = {"gain_schedule": False}  # lam 6 <= K^2 = 6.25 with the schedule off
+    assert _specs(True, None, None, lam=(6.0, 20.0, 20.0, 2.0), robustness=off)
+    with pytest.raises(ConfigError, match=r"^--lam\.lam\[0\]"):
+        _specs(True, None, None, lam=(6.0, 20.0, 20.0, 2.0))
 
 
 def test_robustness_overrides_reach_every_flight_and_bad_ones_name_the_key(capsys):
