@@ -81,7 +81,7 @@ CASES = {
         "must be below the attitude gains",
     ),
     "lateral kd above attitude gains": (
-        "[control.gains]\nk = [2.5, 8.0, 8.0, 1.0]\n",
+        "[control.gains]\nk = [2.5, 8.0, 8.0, 1.0]\nlam = [3.0, 20.0, 20.0, 0.5]\n",
         "control.lateral.kp",
         "smallest 1.0",
     ),
