@@ -28,6 +28,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from companion.core.dynamic_matrix import ARM_RANGE, check_arms
 from companion.core.errors import ConfigError
 
 _D = math.sqrt(0.5)
@@ -177,6 +178,10 @@ def layout(name: str, arm: float) -> tuple[tuple[tuple[float, float], ...], tupl
         or not (math.isfinite(arm) and arm > 0)
     ):
         raise ConfigError("estimate.arm", f"must be a length > 0 in metres, got {arm!r}")
+    lo, hi = ARM_RANGE
+    if not (lo <= arm <= hi):
+        raise ConfigError("estimate.arm", f"{arm:g} m is outside [{lo:g}, {hi:g}] m: the arm is "
+                          "in metres, centre to hub")  # fmt: skip
     return from_px4_rotors(AIRFRAMES[name].rotors, scale=float(arm))
 
 
@@ -206,6 +211,7 @@ def estimate_table(table: Mapping[str, Any], prefix: str = "estimate") -> dict[s
         if isinstance(rows, str | bytes) or not isinstance(rows, Sequence):
             raise ConfigError(f"{prefix}.px4_rotors", "must be an array of [PX, PY, KM]")
         out["positions"], out["spins"] = from_px4_rotors(rows, f"{prefix}.px4_rotors")
+        check_arms(f"{prefix}.px4_rotors", rows)
     elif "arm" in out:
         raise ConfigError(f"{prefix}.arm", "only goes with airframe")
     return out

@@ -29,6 +29,19 @@ from companion.core.errors import ConfigError
 SPINS = ("cw", "ccw")
 MIN_ROTOR_SPACING_M = 1e-3
 
+# Plausibility of an estimate: generous enough for any real multirotor from 100 g to 25 kg
+# (a 65 mm whoop to a 2 m heavy-lift octocopter); outside them a unit is wrong (mm or cm for
+# m, g for kg), not the vehicle.
+#: the arm, the largest distance of a rotor from the centre, m
+ARM_RANGE = (0.02, 3.0)
+#: the estimated mass, kg
+MASS_RANGE = (0.05, 100.0)
+#: b / k, the yaw drag coefficient over the thrust coefficient, m (about 0.016 on the paper's
+#: 10-inch propellers; it grows about with the propeller's diameter)
+B_OVER_K_RANGE = (1e-3, 0.2)
+#: the largest gamma, the airframe's mass over one rotor unit's
+GAMMA_MAX = 100.0
+
 
 def spin_sign(spin: str) -> float:
     """``(-1)**c``: +1 for a clockwise rotor (c = 0), -1 for counter-clockwise (c = 1)."""
@@ -66,6 +79,44 @@ class RotorEstimate:
         check_positive(f"{prefix}.b", self.b)
         check_positive(f"{prefix}.omega_max", self.omega_max)
         check_layout(f"{prefix}.positions", f"{prefix}.spins", self.positions, self.spins)
+        check_plausible(self, prefix)
+
+
+def check_arms(field: str, positions: Sequence[Sequence[float]], scale: float = 1.0) -> None:
+    """Refuse rotor positions (m, from the centre, times ``scale``) that no real multirotor has:
+    a rotor farther than :data:`ARM_RANGE` [1] from the centre (ConfigError ``field[i]``, i
+    from 0 as the array is written), or every rotor nearer than :data:`ARM_RANGE` [0]
+    (``field``)."""
+    lo, hi = ARM_RANGE
+    arms = [math.hypot(float(p[0]), float(p[1])) * scale for p in positions]
+    for i, r in enumerate(arms):
+        if r > hi:
+            raise ConfigError(f"{field}[{i}]", f"motor {i + 1} is {r:.4g} m from the centre, more "
+                              f"than {hi:g} m: lengths are in metres")  # fmt: skip
+    if arms and max(arms) < lo:
+        raise ConfigError(field, f"the largest arm is {max(arms):.3g} m, less than {lo:g} m: "
+                          "lengths are in metres")  # fmt: skip
+
+
+def check_plausible(est: RotorEstimate, prefix: str = "estimate") -> None:
+    """Refuse an estimate no real multirotor has (a unit mistake), naming the key: the arms
+    (:func:`check_arms`), the mass in :data:`MASS_RANGE`, b / k in :data:`B_OVER_K_RANGE`,
+    gamma up to :data:`GAMMA_MAX`.  ``est``'s numbers are taken as finite and positive."""
+    check_arms(f"{prefix}.positions", est.positions)
+    lo, hi = MASS_RANGE
+    if not (lo <= est.mass <= hi):
+        raise ConfigError(f"{prefix}.mass", f"{est.mass:g} kg is outside [{lo:g}, {hi:g}] kg: "
+                          "the mass is in kilograms")  # fmt: skip
+    ratio = est.b / est.k
+    lo, hi = B_OVER_K_RANGE
+    if not (lo <= ratio <= hi):
+        raise ConfigError(f"{prefix}.b", f"b / k = {ratio:.3g} m is outside [{lo:g}, {hi:g}] m: "
+                          "b is the yaw drag coefficient, N m / (rad/s)^2, k the thrust "
+                          "coefficient, N / (rad/s)^2")  # fmt: skip
+    if est.gamma > GAMMA_MAX:
+        raise ConfigError(f"{prefix}.gamma", f"{est.gamma:g} is more than {GAMMA_MAX:g}: gamma "
+                          "is the airframe's mass over one rotor unit's (motor, propeller, "
+                          "ESC)")  # fmt: skip
 
 
 def check_layout(

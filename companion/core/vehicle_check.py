@@ -47,6 +47,9 @@ AXES = ("thrust", "roll", "pitch", "yaw")
 #: largest angle (deg) between a rotor's direction from the centre in the autopilot's layout
 #: and in the estimate's: the arm lengths may differ, the place around the frame may not
 DIRECTION_TOLERANCE_DEG = 20.0
+#: largest factor between a rotor's distance from the centre in the autopilot's layout and in
+#: the estimate's: a crude estimate is within it, a length in the wrong unit is not
+ARM_TOLERANCE_FACTOR = 2.0
 
 
 def thrust_to_weight(est: RotorEstimate) -> float:
@@ -135,10 +138,20 @@ def layout_lines(est: RotorEstimate) -> list[str]:
     return lines
 
 
+def _arm_ratio(x: float, y: float, ex: float, ey: float) -> float:
+    """The autopilot's distance of a rotor from the centre over the estimate's, >= 1 (either
+    way round); 1 when both are at the centre, inf when only one is."""
+    r, er = math.hypot(x, y), math.hypot(ex, ey)
+    if min(r, er) <= 0.0:
+        return 1.0 if r == er else math.inf
+    return max(r / er, er / r)
+
+
 def layout_mismatch(est: RotorEstimate, rows: list[list[float]]) -> list[str]:
     """One line per motor whose PX4 ``[PX, PY, KM]`` row (body FRD, metres; KM > 0 CCW)
     disagrees with the estimate: the count, the spin, the direction of its position (within
-    :data:`DIRECTION_TOLERANCE_DEG`); empty when they agree.  Motors are numbered from 1
+    :data:`DIRECTION_TOLERANCE_DEG`), its distance from the centre (within a factor
+    :data:`ARM_TOLERANCE_FACTOR`); empty when they agree.  Motors are numbered from 1
     (row 0 is PX4's motor 1)."""
     if len(rows) != est.n_rotors:
         return [f"the autopilot has CA_ROTOR_COUNT {len(rows)}, the estimate {est.n_rotors} rotors"]
@@ -150,7 +163,8 @@ def layout_mismatch(est: RotorEstimate, rows: list[list[float]]) -> list[str]:
         if s != es:
             out.append(f"motor {i + 1}: the autopilot says {s.upper()}, the estimate {es.upper()}")
         off = abs(math.remainder(math.atan2(y, x) - math.atan2(ey, ex), math.tau))
-        if off > math.radians(DIRECTION_TOLERANCE_DEG):
+        far = _arm_ratio(x, y, ex, ey) > ARM_TOLERANCE_FACTOR
+        if off > math.radians(DIRECTION_TOLERANCE_DEG) or far:
             out.append(f"motor {i + 1}: the autopilot has it at ({x:+.3f}, {y:+.3f}) m FLU, the "
                        f"estimate at ({ex:+.3f}, {ey:+.3f}) m")  # fmt: skip
     return out

@@ -6,7 +6,8 @@ a ground station's, :mod:`companion.logs.tlog_series`); the prior and the model 
 vehicle are the configured estimate (``--config``, else the defaults).  For a ULog with
 ``CA_ROTOR*`` parameters the rotor count must match the estimate's and the layout must agree
 (:func:`~companion.core.vehicle_check.layout_mismatch`: same spins, positions within 20 degrees
-of direction), else the identification is refused naming the motor.
+of direction and a factor of 2 of distance from the centre), else the identification is
+refused naming the motor.
 The result goes through :func:`~companion.core.identify.identify` and is written with
 :func:`~companion.service.model_store.save_model`, so ``companion run`` with ``[model]
 load_on_start = true`` and that ``path`` starts from it.  Exit status 0 when written, 2 when

@@ -181,3 +181,67 @@ def test_a_km_of_zero_from_the_autopilot_is_named():
     rows[1][2] = 0.0
     answer(check, rows)
     assert check.verdict.refuse and "CA_ROTOR1: KM is 0" in check.verdict.text
+
+
+def test_arms_in_another_unit_than_the_autopilots_refuse_naming_the_motor():
+    """Directions alike, but the estimate's arms 10 times the autopilot's (cm against dm):
+    a mismatch; a crude arm within a factor of 2 either way still matches."""
+    for arm, status in ((1.8, "mismatch"), (0.05, "mismatch"), (0.4, "match"), (0.11, "match")):
+        positions, spins = layout("quad_x", arm)
+        check = GeometryCheck(dataclasses.replace(DEFAULT_ESTIMATE, positions=positions))
+        answer(check, QUAD_X_ROWS)  # arms of 0.212 m
+        assert check.verdict.status == status, (arm, check.verdict.text)
+        if status == "mismatch":
+            assert check.verdict.refuse
+            assert "motor 1: the autopilot has it at (+0.150, -0.150) m FLU" in check.verdict.text
+
+
+# -- the plausibility of the estimate's numbers ----------------------------------------------
+QUAD = {"airframe": "quad_x", "arm": 0.18, **EST}
+
+
+@pytest.mark.parametrize(
+    ("change", "key", "words"),
+    [
+        ({"arm": 180}, "estimate.arm", "180 m is outside [0.02, 3] m"),  # mm
+        ({"arm": 18}, "estimate.arm", "in metres"),  # cm
+        ({"arm": 0.01}, "estimate.arm", "outside"),
+        ({"b": 1e-30}, "estimate.b", "b / k = 8e-26 m"),
+        ({"b": 1.0}, "estimate.b", "outside [0.001, 0.2] m"),
+        ({"b": EST["k"]}, "estimate.b", "b / k = 1 m"),
+        ({"gamma": 1e9}, "estimate.gamma", "more than 100"),
+        ({"mass": 1070.0, "k": 1.25e-2}, "estimate.mass", "kilograms"),  # g, thrust to match
+    ],
+)
+def test_numbers_no_multirotor_has_are_refused_naming_the_key(change, key, words):
+    with pytest.raises(ConfigError, match="^" + key.replace(".", r"\.") + ": ") as exc:
+        checked_config({"estimate": {**QUAD, **change}})
+    assert words in str(exc.value)
+
+
+def test_rotor_positions_in_millimetres_name_the_key_written():
+    mm = [[127.3, 127.3, 0.05], [-127.3, -127.3, 0.05], [127.3, -127.3, -0.05],
+          [-127.3, 127.3, -0.05]]  # fmt: skip
+    est = {k: v for k, v in QUAD.items() if k not in ("airframe", "arm")}
+    with pytest.raises(ConfigError, match=r"^estimate\.px4_rotors\[0\]: motor 1 is 180 m from"):
+        checked_config({"estimate": {**est, "px4_rotors": mm}})
+    positions = [row[:2] for row in mm]
+    spins = ["ccw", "ccw", "cw", "cw"]
+    with pytest.raises(ConfigError, match=r"^estimate\.positions\[0\]: motor 1"):
+        checked_config({"estimate": {**est, "positions": positions, "spins": spins}})
+
+
+@pytest.mark.parametrize(
+    ("airframe", "arm", "mass", "k", "b"),
+    [
+        ("quad_x", 0.033, 0.1, 2.0e-8, 1.0e-10),  # a 100 g whoop: 31 mm props, 40000 rpm
+        ("octo_x", 1.0, 25.0, 1.0e-3, 3.0e-5),  # 25 kg heavy-lift, 30-inch props
+        ("hexa_x", 0.25, 2.0, 2.0e-5, 4.0e-7),
+    ],
+)
+def test_real_multirotors_from_100_g_to_25_kg_are_accepted(airframe, arm, mass, k, b):
+    n = len(AIRFRAMES[airframe].rotors)
+    omega = (2.5 * mass * 9.81 / (n * k)) ** 0.5  # thrust-to-weight 2.5
+    table = {"airframe": airframe, "arm": arm, "mass": mass, "gamma": 4.0, "k": k, "b": b,
+             "omega_max": omega}  # fmt: skip
+    checked_config({"estimate": table})

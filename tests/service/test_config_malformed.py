@@ -60,12 +60,12 @@ CORPUS: dict[str, tuple[object, tuple[str, ...]]] = {
         example_with("baud", "9" * 4000, "link").encode(),
         ("link.baud", "out of range"),
     ),
-    "mass = 1e308": (example_with("mass", "1e308").encode(), ("estimate.mass", "thrust-to-weight")),
+    "mass = 1e308": (example_with("mass", "1e308").encode(), ("estimate.mass", "kilograms")),
     "mass = 1e-300": (example_with("mass", "1e-300").encode(), ("estimate.mass",)),
     "omega_max = 1e200": (example_with("omega_max", "1e200").encode(), ("estimate", "overflows")),
-    "b = 1e300": (example_with("b", "1e300").encode(), ("estimate", "not usable")),
-    "b = 1e-300": (example_with("b", "1e-300").encode(), ("estimate", "not usable")),
-    "gamma = 1e300": (example_with("gamma", "1e300").encode(), ("estimate",)),
+    "b = 1e300": (example_with("b", "1e300").encode(), ("estimate.b", "b / k")),
+    "b = 1e-300": (example_with("b", "1e-300").encode(), ("estimate.b", "b / k")),
+    "gamma = 1e300": (example_with("gamma", "1e300").encode(), ("estimate.gamma",)),
     "huge rotor arms": (
         example_with(
             "positions", "[[1e300, 1e300], [-1e300, 1e300], [1e300, -1e300], [-1e300, -1e300]]"
