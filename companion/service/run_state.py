@@ -11,7 +11,9 @@ air and ``running`` again on the ground, and ``clean-exit`` only when its loop e
 with the vehicle on the ground.  A crash, ``kill -9``, the watchdog's abort or an exit in the
 air leave ``running`` or ``airborne`` behind; the next start reads that, and holds on the ground
 (no automatic OFFBOARD, arming or take-off, whatever ``sequence.auto_*`` say) until a
-``takeoff`` command.  A missing file is a first start; an unreadable one holds too.
+``takeoff`` command.  A missing file is a first start; an unreadable one holds too.  A start
+refused before the loop runs (a busy port, an address this machine refuses, an interrupt)
+puts back what the previous run left (:meth:`RunStateFile.refused`).
 
 Every write is atomic (a temporary file, fsync, rename, fsync of the directory:
 :func:`~companion.service.model_store.atomic_write`).  The writes in flight go through a background
@@ -112,6 +114,7 @@ class RunStateFile:
         except ValueError as exc:
             self.previous = None
             self.hold = f"the run state left by the previous run is unreadable ({exc})"
+        self._unreadable = self.hold is not None and self.previous is None
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._pending: RunState | None = None
@@ -150,6 +153,21 @@ class RunStateFile:
         if pending is not None:
             return self._write(pending)
         return True
+
+    def refused(self, why: str) -> bool:
+        """The start was refused before the loop ran (``why``: one line): the file says again
+        what the previous run left, so that a refused start neither holds the next one nor
+        lifts a hold.  ``clean-exit`` (detail ``start refused: why``) after a first start or a
+        clean end; the previous run's own record after an unclean end; this run's ``running``
+        kept when the previous state was unreadable (the next start holds, as this one did).
+        False on a write error."""
+        self.finish(clean=False)
+        if self._unreadable:
+            return True
+        if self.previous is None or self.previous.state == "clean-exit":
+            return self.write("clean-exit", f"start refused: {why}")
+        self.current = self.previous.state
+        return self._write(self.previous)
 
     def track(self, airborne: str | None) -> None:
         """Each pass of the loop: ``airborne`` (why the vehicle may be in the air, or None on

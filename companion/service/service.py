@@ -54,6 +54,7 @@ disarm, at most ``sequence.shutdown_timeout`` s, then exit 0; a second signal st
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import gc
 import json
@@ -166,6 +167,14 @@ class Service:
             self.link, self.mocap, self.commands, self.core, self.clock, self.shadow
         )
         self.run_state = RunStateFile(state_path(cfg.sequence.run_state), self.paths.run_id)
+        try:
+            self._init_flight(cfg)
+        except BaseException as exc:
+            self._refused(exc)
+            raise
+
+    def _init_flight(self, cfg: ServiceConfig) -> None:
+        """The rest of the start, once the run state says ``running``."""
         self.sequence = self._start_sequence(self.run_state.hold)
         self.geometry = GeometryCheck(cfg.estimate, cfg.sequence.require_autopilot_geometry)
         self.sequence.wait_for_geometry()
@@ -254,6 +263,18 @@ class Service:
         self.recorder.close()
         self.instance.release()
 
+    def _refused(self, exc: BaseException) -> None:
+        """The start failed before the loop ran: the run state put back as the previous run
+        left it (:meth:`RunStateFile.refused`), then what is open released."""
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        self.run_state.refused(why)
+        for name in ("link", "mocap", "commands", "recorder"):
+            part = getattr(self, name, None)
+            if part is not None:
+                with contextlib.suppress(Exception):
+                    part.close()
+        self.instance.release()
+
     def install_signal_handlers(self) -> None:
         """SIGINT / SIGTERM request a landing and a clean exit (main thread only)."""
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -286,9 +307,13 @@ class Service:
         # collector's reach: a full collection over them took 8-16 ms, a missed cycle.
         gc.collect()
         gc.freeze()
-        self._start_realtime()
-        self.cpu.restart()  # the loop's CPU from here on, in the summary
-        self.link.open()
+        try:
+            self._start_realtime()
+            self.cpu.restart()  # the loop's CPU from here on, in the summary
+            self.link.open()
+        except BaseException as exc:
+            self._refused(exc)
+            raise
         clean = False
         try:
             while self.exit_code is None:

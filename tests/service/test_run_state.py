@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import time
 
 import pytest
@@ -174,3 +175,68 @@ def test_a_restart_under_an_autopilot_still_in_offboard_in_the_air_sends_nothing
             assert not ap.armed and not ap.offboard
         finally:
             run.stop()
+
+
+def _refused_start(tmp_path, cfg) -> int:
+    """``companion run``'s start with the link port held by another socket: exit status."""
+    from companion.service.service import run_service
+
+    host, port = cfg.link.url.split(":")[1:]
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind((host, int(port)))
+        return run_service(cfg)
+
+
+@pytest.mark.parametrize("previous", [None, "clean-exit"])
+def test_a_start_refused_for_a_busy_port_does_not_hold_the_next(tmp_path, previous):
+    path = tmp_path / "run-state.json"
+    if previous is not None:
+        path.write_text(json.dumps({"state": previous, "run_id": "old", "pid": 1, "time": 0.0}))
+    cfg = service_config(tmp_path, free_udp_ports(2))
+    assert _refused_start(tmp_path, cfg) == 1
+    data = written(path)
+    assert data["state"] == "clean-exit" and data["detail"].startswith("start refused: ")
+    assert "already in use" in data["detail"] or "Address" in data["detail"]
+    assert hold_reason(read_run_state(path)) is None
+
+
+def test_a_refused_start_keeps_the_hold_of_an_unclean_end(tmp_path):
+    path = tmp_path / "run-state.json"
+    dead = {"state": "airborne", "run_id": "dead", "pid": 1, "time": 0.0}
+    path.write_text(json.dumps(dead))
+    assert _refused_start(tmp_path, service_config(tmp_path, free_udp_ports(2))) == 1
+    assert {k: written(path)[k] for k in dead} == dead
+    hold = hold_reason(read_run_state(path))
+    assert hold is not None and "dead" in hold and "while airborne" in hold
+
+
+def test_a_refused_start_keeps_holding_after_an_unreadable_state(tmp_path):
+    path = tmp_path / "run-state.json"
+    path.write_text("not json")
+    assert _refused_start(tmp_path, service_config(tmp_path, free_udp_ports(2))) == 1
+    assert hold_reason(read_run_state(path)) is not None
+
+
+def test_an_error_raised_in_the_start_puts_the_run_state_back(tmp_path, monkeypatch):
+    """Whatever fails between the run state's ``running`` and the loop (a configuration error
+    the link raises on opening, an interrupt) leaves the next start free to fly."""
+    from companion.core.errors import ConfigError
+
+    path = tmp_path / "run-state.json"
+    cfg = service_config(tmp_path, free_udp_ports(2))
+    for exc in (ConfigError("link.url", "refused"), KeyboardInterrupt()):
+
+        def fail(*_args, exc=exc):
+            raise exc
+
+        svc = Service(cfg)
+        monkeypatch.setattr(svc.link, "open", fail)
+        with pytest.raises(type(exc)):
+            svc.run()
+        assert written(path)["state"] == "clean-exit"
+        assert hold_reason(read_run_state(path)) is None
+        monkeypatch.undo()
+    monkeypatch.setattr("companion.service.service.open_state_log", fail)
+    with pytest.raises(KeyboardInterrupt):
+        Service(cfg)
+    assert written(path)["state"] == "clean-exit"
