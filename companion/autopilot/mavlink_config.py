@@ -35,6 +35,54 @@ EXTRA_STREAMS = {
 }
 
 
+#: pymavlink's UDP connection schemes; ``udp`` and ``udpin`` listen, the others send first
+UDP_SCHEMES = ("udp", "udpin", "udpout", "udpbcast")
+TCP_SCHEMES = ("tcp", "tcpin")
+LISTENING_SCHEMES = ("udp", "udpin", "tcpin")
+URL_FORMS = (
+    "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial device such as /dev/serial0"
+)
+
+
+@dataclass(frozen=True)
+class LinkUrl:
+    """``link.url`` taken apart: a UDP or TCP ``scheme`` with ``host`` and ``port``, or
+    ``scheme`` "serial" with the device path in ``host`` (``port`` 0)."""
+
+    scheme: str
+    host: str
+    port: int
+
+    @property
+    def listening(self) -> bool:
+        """Bound to ``host:port`` here (else it sends to it, or is a serial device)."""
+        return self.scheme in LISTENING_SCHEMES
+
+
+def parse_link_url(url: str, key: str = "link.url") -> LinkUrl:
+    """The parts of a link URL; ConfigError naming ``key`` unless it is a UDP or TCP scheme
+    with a host and a port in 0..65535 (0, any free port, only where it listens), or a serial
+    device path (absolute, or ``COMn``)."""
+    if not isinstance(url, str) or not url.strip():
+        raise ConfigError(key, f"must be {URL_FORMS}, got {url!r}")
+    scheme, sep, rest = url.partition(":")
+    if scheme in UDP_SCHEMES or scheme in TCP_SCHEMES:
+        host, sep, port = rest.rpartition(":")
+        if not sep or not host or not port.isdigit():
+            raise ConfigError(key, f"expected {scheme}:HOST:PORT, got {url!r}")
+        parsed = LinkUrl(scheme, host, int(port))
+        low = 0 if parsed.listening else 1
+        if not (low <= parsed.port <= 65535):
+            raise ConfigError(key, f"port {parsed.port} is outside {low}..65535 in {url!r}")
+        return parsed
+    device = url.split(",", 1)[0]  # pymavlink's DEVICE,BAUD
+    if device.startswith("/") or (device.upper().startswith("COM") and device[3:].isdigit()):
+        if any(c.isspace() for c in device):
+            raise ConfigError(key, f"a serial device path has no spaces, got {url!r}")
+        return LinkUrl("serial", device, 0)
+    raise ConfigError(key, f"must be {URL_FORMS}, got {url!r}")
+
+
 @dataclass(frozen=True)
 class LinkConfig:
     """The MAVLink link to the autopilot.
@@ -61,8 +109,7 @@ class LinkConfig:
     unused_streams: tuple[str, ...] = ("ATTITUDE_QUATERNION", "HIGHRES_IMU", "LOCAL_POSITION_NED")
 
     def validate(self, prefix: str = "link") -> None:
-        if not self.url:
-            raise ConfigError(f"{prefix}.url", "must not be empty")
+        parse_link_url(self.url, f"{prefix}.url")
         if self.baud not in (
             57600,
             115200,

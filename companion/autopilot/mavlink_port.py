@@ -9,10 +9,10 @@ import struct
 import sys
 from typing import Any, Protocol
 
+from companion.autopilot.mavlink_config import UDP_SCHEMES, LinkUrl, parse_link_url
 from companion.core.errors import ConfigError
 from companion.io.instance import bind_udp
 
-UDP_SCHEMES = ("udp", "udpin", "udpout", "udpbcast")
 UDP_MAX = 65535
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux: the socket's drop count per datagram
 TIMESPEC = struct.Struct("@qq")
@@ -26,6 +26,37 @@ ANCILLARY_SIZE = (
 Address = tuple[str, int]
 
 
+def resolve_link_host(url: LinkUrl, key: str = "link.url") -> Address:
+    """(IPv4 address, port) of a UDP or TCP link URL's host; ConfigError naming ``key`` if
+    it does not resolve."""
+    try:
+        return socket.gethostbyname(url.host), url.port
+    except (OSError, UnicodeError) as exc:
+        raise ConfigError(key, f"cannot resolve {url.host!r}: {exc}") from None
+
+
+def bind_link(sock: socket.socket, address: Address, key: str = "link.url") -> None:
+    """Bind the link's socket: :class:`~companion.io.instance.PortInUse` if another process
+    holds the port, ConfigError naming ``key`` for an address this machine does not have."""
+    try:
+        bind_udp(sock, address, key)  # PortInUse is not an OSError: it passes through
+    except OSError as exc:
+        raise ConfigError(key, f"cannot listen on {address[0]}: {exc.strerror or exc}") from None
+
+
+def check_link_address(url: str, key: str = "link.url") -> None:
+    """What the link needs of this machine, without taking its port (a running companion may
+    hold it): the host resolves and, where the link listens, is an address here.  A serial
+    device is not checked (a USB adapter may appear later; the link retries it)."""
+    parsed = parse_link_url(url, key)
+    if parsed.scheme == "serial":
+        return
+    address = resolve_link_host(parsed, key)
+    if parsed.listening:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            bind_link(probe, (address[0], 0), key)
+
+
 class UdpPort:
     """The link's UDP socket, in place of pymavlink's ``mavudp``: bound without address reuse
     (:func:`companion.io.instance.bind_udp`), non-blocking, and sending only to :attr:`target`
@@ -34,22 +65,18 @@ class UdpPort:
     (encoder, parser, signing state), as a ``mavfile``'s."""
 
     def __init__(self, url: str, mav: Any) -> None:
-        scheme, _, rest = url.partition(":")
-        host, sep, port = rest.rpartition(":")
-        if scheme not in UDP_SCHEMES or not sep or not host or not port.isdigit():
-            raise ConfigError("link.url", f"expected {scheme}:HOST:PORT, got {url!r}")
-        try:
-            address = (socket.gethostbyname(host), int(port))
-        except (OSError, OverflowError) as exc:
-            raise ConfigError("link.url", f"cannot resolve {host!r}: {exc}") from None
+        parsed = parse_link_url(url)
+        if parsed.scheme not in UDP_SCHEMES:
+            raise ConfigError("link.url", f"expected a UDP scheme, got {url!r}")
+        address = resolve_link_host(parsed)
         self.mav = mav
-        self.listening = scheme in ("udp", "udpin")
+        self.listening = parsed.listening
         self.target: Address | None = None if self.listening else address
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            if scheme == "udpbcast":
+            if parsed.scheme == "udpbcast":
                 self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
-            bind_udp(self.sock, address if self.listening else ("0.0.0.0", 0), "link.url")
+            bind_link(self.sock, address if self.listening else ("0.0.0.0", 0))
             self.sock.setblocking(False)
             if sys.platform.startswith("linux"):
                 self.sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)

@@ -9,8 +9,9 @@ adaptive law accepting it) and of its layout
 in range, a level hover within reach), every file the configuration names (telemetry secrets
 and certificates readable, the signing key readable and well-formed: a systemd credential is
 there only inside the unit, where ``ExecStartPre=`` runs the check too), the command
-socket's group, the mocap addresses (the sources resolve, ``listen`` is an address of this
-machine) and the log directory (writable, or creatable).  Any problem is one
+socket's group, the link's address (its host resolves and, where the link listens, is an
+address of this machine), the mocap addresses (the sources resolve, ``listen`` is an address
+of this machine) and the log directory (writable, or creatable).  Any problem is one
 :class:`~companion.core.errors.ConfigError` naming the key or the file; :func:`error_line` makes
 it the single line both commands print.  Exit status 0 when valid, 2 when not.
 """
@@ -178,12 +179,17 @@ def check_directory(key: str, path: Path) -> None:
 
 def check_machine(cfg: ServiceConfig) -> None:
     """What the service's start needs of this machine, without taking anything a running
-    companion holds: the mocap addresses (:func:`~companion.service.mocap_receiver.check_addresses`:
+    companion holds: the link's address (MAVLink: the host resolves and, where it listens, is
+    an address here; :func:`~companion.autopilot.mavlink_port.check_link_address`), the mocap
+    addresses (:func:`~companion.service.mocap_receiver.check_addresses`:
     the sources resolve, ``listen`` is an address here; its port may be busy) and the log
     directory (there and writable, or creatable)."""
+    from companion.autopilot.mavlink_port import check_link_address
     from companion.io.files import state_path
     from companion.service.mocap_receiver import check_addresses
 
+    if cfg.autopilot.backend == "mavlink":
+        check_link_address(cfg.link.url)
     check_addresses(cfg.mocap)
     check_directory("logging.directory", state_path(cfg.logging.directory))
 

@@ -184,3 +184,47 @@ def test_check_config_command(tmp_path):
     assert "control.lateral.kd" in bad.stderr and "must be below" in bad.stderr
     missing = _cli("check-config", str(tmp_path / "none.toml"))
     assert missing.returncode == 2 and "file not found" in missing.stderr
+
+
+@pytest.mark.parametrize(
+    ("url", "words"),
+    [
+        ("udpin:127.0.0.1", "expected udpin:HOST:PORT"),
+        ("udpin:127.0.0.1:99999", "port 99999 is outside 0..65535"),
+        ("udpout:127.0.0.1:0", "port 0 is outside 1..65535"),
+        ("udpin:10.99.99.99:14540", "cannot listen on 10.99.99.99"),
+        ("hello world", "must be udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT or a serial"),
+        ("udpout:no-such-host.invalid:14540", "cannot resolve 'no-such-host.invalid'"),
+        ("", "must be udpin:HOST:PORT"),
+    ],
+)
+def test_a_link_url_run_cannot_use_is_refused_by_check_config(tmp_path, url, words):
+    path = tmp_path / "c.toml"
+    path.write_text(f"[link]\nurl = {url!r}\n")
+    status, lines = check_config(path)
+    assert status == 2 and len(lines) == 1
+    assert f"link.url: {words}" in lines[0], lines
+
+
+@pytest.mark.parametrize(
+    "url", ["udpin:127.0.0.1:14540", "udpin:0.0.0.0:14540", "udpout:127.0.0.1:14540",
+            "udp:localhost:14540", "tcp:127.0.0.1:5760", "/dev/serial0", "/dev/ttyACM0,57600"],
+)  # fmt: skip
+def test_the_link_urls_the_docs_give_pass(tmp_path, url):
+    path = tmp_path / "c.toml"
+    path.write_text(f"[link]\nurl = {url!r}\n")
+    status, lines = check_config(path)
+    assert status == 0, lines
+
+
+def test_an_address_this_machine_lacks_ends_the_start_instead_of_retrying():
+    """The link's first open: an address not on this machine is a ConfigError (exit 2 from
+    ``companion run``), not a warning repeated every reconnect interval."""
+    from companion.autopilot.mavlink_config import LinkConfig
+    from companion.autopilot.mavlink_link import AutopilotLink
+    from companion.io.clock import RealtimeClock
+
+    link = AutopilotLink(LinkConfig(url="udpin:10.99.99.99:14540"), RealtimeClock())
+    with pytest.raises(ConfigError, match=r"^link\.url: cannot listen on 10\.99\.99\.99"):
+        link.open()
+    link.close()
