@@ -11,7 +11,8 @@ and certificates readable, the signing key readable and well-formed: a systemd c
 there only inside the unit, where ``ExecStartPre=`` runs the check too), the command
 socket's group, the link's address (its host resolves and, where the link listens, is an
 address of this machine), the mocap addresses (the sources resolve, ``listen`` is an address
-of this machine) and the log directory (writable, or creatable).  Any problem is one
+of this machine), the log directory (writable, or creatable) and the run-state and model
+files (writable, or creatable, and not directories).  Any problem is one
 :class:`~companion.core.errors.ConfigError` naming the key or the file; :func:`error_line` makes
 it the single line both commands print.  Exit status 0 when valid, 2 when not.
 """
@@ -177,13 +178,30 @@ def check_directory(key: str, path: Path) -> None:
         raise ConfigError(key, f"cannot use {path}: {p} is not writable")
 
 
+def check_state_file(key: str, path: Path) -> None:
+    """``path`` (named by ``key``) can be written as the service writes its state files
+    (:func:`~companion.service.model_store.atomic_write`: a temporary file beside it, then a
+    rename): not a directory or other non-file, in a directory that is writable or creatable."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise ConfigError(key, f"cannot use {path}: {exc.strerror or exc}") from None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        what = "a directory" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise ConfigError(key, f"cannot write {path}: it is {what}")
+    check_directory(key, path.parent)
+
+
 def check_machine(cfg: ServiceConfig) -> None:
     """What the service's start needs of this machine, without taking anything a running
     companion holds: the link's address (MAVLink: the host resolves and, where it listens, is
     an address here; :func:`~companion.autopilot.mavlink_port.check_link_address`), the mocap
     addresses (:func:`~companion.service.mocap_receiver.check_addresses`:
-    the sources resolve, ``listen`` is an address here; its port may be busy) and the log
-    directory (there and writable, or creatable)."""
+    the sources resolve, ``listen`` is an address here; its port may be busy), the log
+    directory (there and writable, or creatable), the run state and, when it is saved, the
+    learned model (files that can be written: :func:`check_state_file`)."""
     from companion.autopilot.mavlink_port import check_link_address
     from companion.io.files import state_path
     from companion.service.mocap_receiver import check_addresses
@@ -192,6 +210,9 @@ def check_machine(cfg: ServiceConfig) -> None:
         check_link_address(cfg.link.url)
     check_addresses(cfg.mocap)
     check_directory("logging.directory", state_path(cfg.logging.directory))
+    check_state_file("sequence.run_state", state_path(cfg.sequence.run_state))
+    if cfg.model.save:
+        check_state_file("model.path", state_path(cfg.model.path))
 
 
 def check_layout_sanity(cfg: ServiceConfig) -> None:

@@ -228,3 +228,43 @@ def test_an_address_this_machine_lacks_ends_the_start_instead_of_retrying():
     with pytest.raises(ConfigError, match=r"^link\.url: cannot listen on 10\.99\.99\.99"):
         link.open()
     link.close()
+
+
+@pytest.mark.parametrize(("table", "key"), [("model", "path"), ("sequence", "run_state")])
+def test_a_state_file_the_service_cannot_write_is_refused_naming_the_key(tmp_path, table, key):
+    (tmp_path / "a-directory").mkdir()
+    (tmp_path / "a-file").write_text("")
+    cases = {
+        str(tmp_path / "a-directory"): "it is a directory",
+        str(tmp_path / "a-file" / "x.json"): "Not a directory",
+        "/dev/null": "not a regular file",
+    }
+    for value, words in cases.items():
+        path = tmp_path / "c.toml"
+        path.write_text(f"[{table}]\n{key} = {value!r}\n")
+        status, lines = check_config(path)
+        assert status == 2 and f"{table}.{key}: " in lines[0] and words in lines[0], lines
+    for fine in (tmp_path / "new" / "dir" / "state.json", tmp_path / "a-file"):
+        path.write_text(f"[{table}]\n{key} = {str(fine)!r}\n")
+        assert check_config(path)[0] == 0
+
+
+def test_an_unwritable_state_directory_is_refused(tmp_path, monkeypatch):
+    """As a user who may not write there (os.access says no; root may write anywhere)."""
+    import os
+
+    real = os.access
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    monkeypatch.setattr(os, "access", lambda p, m: False if str(p) == str(locked) else real(p, m))
+    path = tmp_path / "c.toml"
+    path.write_text(f"[sequence]\nrun_state = {str(locked / 'rs.json')!r}\n")
+    status, lines = check_config(path)
+    assert status == 2 and "sequence.run_state: " in lines[0] and "not writable" in lines[0]
+
+
+def test_a_model_that_is_not_saved_is_not_checked(tmp_path):
+    (tmp_path / "a-directory").mkdir()
+    path = tmp_path / "c.toml"
+    path.write_text(f"[model]\nsave = false\npath = {str(tmp_path / 'a-directory')!r}\n")
+    assert check_config(path)[0] == 0
