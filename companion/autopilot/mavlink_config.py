@@ -13,7 +13,7 @@ from companion.autopilot.interface import (
     AutopilotStatus,
     nav_state_of_custom_mode,
 )
-from companion.core.config_loader import check_positive
+from companion.core.config_loader import check_positive, check_upper_limits
 from companion.core.errors import ConfigError
 from companion.mavlink.codec import (
     ScanCounters,
@@ -35,6 +35,13 @@ EXTRA_STREAMS = {
 }
 
 
+#: the largest value of each [link] timing (unit, for the message): a lost autopilot noticed
+#: within seconds, ATTITUDE no faster than PX4 sends it
+LINK_LIMITS = {
+    "heartbeat_timeout": (10.0, "s"),
+    "attitude_rate_hz": (1000.0, "Hz"),
+    "reconnect_interval": (60.0, "s"),
+}
 #: pymavlink's UDP connection schemes; ``udp`` and ``udpin`` listen, the others send first
 UDP_SCHEMES = ("udp", "udpin", "udpout", "udpbcast")
 TCP_SCHEMES = ("tcp", "tcpin")
@@ -129,6 +136,7 @@ class LinkConfig:
                 raise ConfigError(f"{prefix}.{name}", f"must be in 0..255, got {v}")
         for name in ("heartbeat_timeout", "attitude_rate_hz", "reconnect_interval"):
             check_positive(f"{prefix}.{name}", getattr(self, name))
+        check_upper_limits(prefix, self, LINK_LIMITS)
         if not (1 <= self.read_budget_datagrams <= 65536):
             raise ConfigError(
                 f"{prefix}.read_budget_datagrams",
@@ -145,9 +153,10 @@ class LinkConfig:
                 f"must be > 1 s (the autopilot's HEARTBEAT period), got {self.heartbeat_timeout}",
             )
         for i, name in enumerate(self.unused_streams):
-            if not name.isidentifier() or not name.isupper():
+            if not hasattr(mavlink, f"MAVLINK_MSG_ID_{name}"):
                 raise ConfigError(
-                    f"{prefix}.unused_streams[{i}]", f"must be a MAVLink message name, got {name!r}"
+                    f"{prefix}.unused_streams[{i}]",
+                    f"must be the name of a MAVLink message of the common set, got {name!r}",
                 )
 
 

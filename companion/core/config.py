@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from companion.core.adaptive import AdaptiveGains, Robustness, check_bias_gain, check_lam
 from companion.core.airframes import expand_estimate, layout
-from companion.core.config_loader import from_mapping
+from companion.core.config_loader import check_upper_limits, from_mapping
 from companion.core.constants import G
 from companion.core.dynamic_matrix import RotorEstimate
 from companion.core.errors import ConfigError
@@ -90,6 +90,21 @@ class ControlConfig:
             )
 
 
+#: the largest value of each [mission] rate and limit (unit, for the message): far above
+#: any indoor or outdoor flight of the companion, below a typing mistake
+MISSION_LIMITS = {
+    "climb_rate": (5.0, "m/s"),
+    "descent_rate": (3.0, "m/s"),
+    "horizontal_speed": (10.0, "m/s"),
+    "max_speed": (20.0, "m/s"),
+    "reference_omega": (10.0, "rad/s"),
+    "reference_accel": (10.0, "m/s^2"),
+    "max_altitude": (120.0, "m"),
+}
+#: m, the farthest an arena bound may be from the origin
+ARENA_LIMIT_M = 1000.0
+
+
 @dataclass(frozen=True)
 class MissionConfig:
     """Where to fly and how fast the set-points move."""
@@ -140,6 +155,11 @@ class MissionConfig:
         if self.touchdown_altitude >= self.airborne_altitude:
             raise ConfigError(f"{prefix}.touchdown_altitude", "must be below airborne_altitude")
         self._validate_trajectory_limits(prefix)
+        check_upper_limits(prefix, self, MISSION_LIMITS)
+        for name in ("arena_x", "arena_y"):
+            if max(abs(v) for v in getattr(self, name)) > ARENA_LIMIT_M:
+                raise ConfigError(f"{prefix}.{name}", f"must lie within +-{ARENA_LIMIT_M:g} m, "
+                                  f"got {list(getattr(self, name))}")  # fmt: skip
 
     def _validate_trajectory_limits(self, prefix: str) -> None:
         for axis in ("x", "y"):
@@ -170,6 +190,17 @@ class MissionConfig:
             )
 
 
+#: the largest value of each [failsafe] key: beyond, the failsafe would come too late to help
+#: (a mocap or attitude loss held for seconds) or land too hard (unit, for the message)
+FAILSAFE_LIMITS = {
+    "mocap_timeout": (2.0, "s"),
+    "attitude_timeout": (1.0, "s"),
+    "blind_descent_rate": (2.0, "m/s"),
+    "blind_descent_accel": (5.0, "m/s^2"),
+    "blind_margin": (10.0, "s"),
+}
+
+
 @dataclass(frozen=True)
 class FailsafeConfig:
     """Stale-sensor behaviour of the core (the service adds link-level failsafes)."""
@@ -191,6 +222,7 @@ class FailsafeConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{prefix}.{name}", f"must be > 0, got {v}")
+        check_upper_limits(prefix, self, FAILSAFE_LIMITS)
 
 
 @dataclass(frozen=True)

@@ -133,6 +133,16 @@ def host_port(key: str, value: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def check_upper_limits(prefix: str, obj: Any, limits: Mapping[str, tuple[float, str]]) -> None:
+    """Each field of ``obj`` named in ``limits`` (name -> (largest value, unit)) at most that
+    value, else a ConfigError naming ``{prefix}.{name}`` with the limit.  The fields are taken
+    as already checked finite."""
+    for name, (hi, unit) in limits.items():
+        v = getattr(obj, name)
+        if v > hi:
+            raise ConfigError(f"{prefix}.{name}", f"must be at most {hi:g} {unit}, got {v:g}")
+
+
 def check_positive(key: str, value: float) -> None:
     """A finite number > 0, else a ConfigError naming ``key``."""
     if isinstance(value, bool) or not isinstance(value, int | float):

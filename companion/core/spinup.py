@@ -43,6 +43,10 @@ import numpy as np
 
 from companion.core.errors import ConfigError
 
+#: s, the longest ``liftoff_timeout``: a motor that has not lifted the vehicle by then is not
+#: going to
+LIFTOFF_TIMEOUT_MAX = 30.0
+
 AXES = ("roll", "pitch", "yaw")
 
 
@@ -92,6 +96,10 @@ class SpinUpConfig:
                 raise ConfigError(f"{prefix}.{name}", "must be in (0, pi/2) rad")
         if self.every < 1:
             raise ConfigError(f"{prefix}.every", "must be >= 1")
+        if self.liftoff_timeout > LIFTOFF_TIMEOUT_MAX:
+            raise ConfigError(f"{prefix}.liftoff_timeout", f"must be at most "
+                              f"{LIFTOFF_TIMEOUT_MAX:g} s (the check off: spinup.enabled = "
+                              f"false), got {self.liftoff_timeout:g}")  # fmt: skip
 
 
 @dataclass(frozen=True)

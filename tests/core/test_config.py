@@ -1,6 +1,7 @@
 """Bad configuration is refused at start, with an error naming the field."""
 
 import math
+import re
 
 import pytest
 
@@ -80,6 +81,33 @@ def test_bad_mapping_is_refused_naming_the_key(data, field):
     with pytest.raises(ConfigError) as info:
         flight_config_from_mapping(data)
     assert info.value.field == field
+
+
+@pytest.mark.parametrize(
+    ("table", "key", "value", "words"),
+    [
+        ("failsafe", "mocap_timeout", 1e6, "at most 2 s"),
+        ("failsafe", "attitude_timeout", 100.0, "at most 1 s"),
+        ("failsafe", "blind_descent_rate", 50.0, "at most 2 m/s"),
+        ("spinup", "liftoff_timeout", 1e9, "at most 30 s"),
+        ("mission", "climb_rate", 100.0, "at most 5 m/s"),
+        ("mission", "max_speed", 1e9, "at most 20 m/s"),
+        ("mission", "arena_x", [-3000.0, 3000.0], "within +-1000 m"),
+        ("mission", "max_altitude", 1000.0, "at most 120 m"),
+    ],
+)
+def test_safety_timeouts_and_limits_have_an_upper_bound_naming_the_key(table, key, value, words):
+    with pytest.raises(ConfigError, match=rf"^{table}\.{key}: .*{re.escape(words)}"):
+        flight_config_from_mapping({table: {key: value}})
+
+
+def test_every_default_is_within_the_upper_bounds():
+    from companion.core.config import FAILSAFE_LIMITS, MISSION_LIMITS
+
+    cfg = FlightConfig().validate()
+    for obj, limits in ((cfg.failsafe, FAILSAFE_LIMITS), (cfg.mission, MISSION_LIMITS)):
+        for name, (hi, _) in limits.items():
+            assert getattr(obj, name) <= hi / 2, name  # with room to spare
 
 
 def test_unknown_preset_is_refused():

@@ -268,3 +268,18 @@ def test_a_model_that_is_not_saved_is_not_checked(tmp_path):
     path = tmp_path / "c.toml"
     path.write_text(f"[model]\nsave = false\npath = {str(tmp_path / 'a-directory')!r}\n")
     assert check_config(path)[0] == 0
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("heartbeat_timeout = 1e9", "link.heartbeat_timeout: must be at most 10 s"),
+        ("attitude_rate_hz = 1e6", "link.attitude_rate_hz: must be at most 1000 Hz"),
+        ("unused_streams = ['NOT_A_MESSAGE']", "link.unused_streams[0]: must be the name of a"),
+    ],
+)
+def test_link_timings_and_stream_names_are_bounded(tmp_path, text, words):
+    path = tmp_path / "c.toml"
+    path.write_text(f"[link]\n{text}\n")
+    status, lines = check_config(path)
+    assert status == 2 and words in lines[0], lines
