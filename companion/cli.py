@@ -53,15 +53,33 @@ def run_config(args: argparse.Namespace):
     return checked_config(data)
 
 
+def flag_of(args: argparse.Namespace, exc: ConfigError) -> str | None:
+    """The ``run`` flag that gave the value ``exc`` refuses (``--adapt-after``), or None when
+    the value came from the file or a default."""
+    for dest, (table, key) in RUN_OVERRIDES.items():
+        if getattr(args, dest, None) is not None and exc.field == f"{table}.{key}":
+            return "--" + dest.replace("_", "-")
+    return None
+
+
+def run_error_line(args: argparse.Namespace, exc: ConfigError) -> str:
+    """The one line for a refused ``run``: a flag's value named by its flag, not the file."""
+    from companion.service.config_check import error_line
+
+    flag = flag_of(args, exc)
+    if flag is None:
+        return error_line(exc, args.config)
+    return f"companion: bad {flag}: {exc.field}: {' '.join(exc.reason.split())}"
+
+
 def _run(args: argparse.Namespace) -> int:
     from companion.logs.log_files import configure_logging
-    from companion.service.config_check import error_line
     from companion.service.sdnotify import SdNotifier
 
     try:
         cfg = run_config(args)
     except ConfigError as exc:
-        print(error_line(exc, args.config), file=sys.stderr)
+        print(run_error_line(args, exc), file=sys.stderr)
         return 2
     configure_logging(cfg.logging.level, sys.stdout)  # journald-aware: levels, no timestamps
     from companion.service.service import run_service
@@ -73,7 +91,7 @@ def _run(args: argparse.Namespace) -> int:
             cfg, run_id=args.run_id, watchdog=SdNotifier.from_environment(), telemetry=telemetry
         )
     except ConfigError as exc:  # what this machine refused at the start, as check-config says it
-        print(error_line(exc, args.config), file=sys.stderr)
+        print(run_error_line(args, exc), file=sys.stderr)
         return 2
     finally:
         if telemetry is not None:
@@ -99,7 +117,11 @@ def _check_vehicle(args: argparse.Namespace) -> int:
 def _check_link(args: argparse.Namespace) -> int:
     from companion.service.link_check import check_link
 
-    status, lines = check_link(args.config, args.seconds)
+    try:
+        status, lines = check_link(args.config, args.seconds)
+    except KeyboardInterrupt:
+        print("companion check-link: interrupted", file=sys.stderr)
+        return 130
     print("\n".join(lines), file=sys.stdout if status == 0 else sys.stderr)
     return status
 
@@ -171,13 +193,25 @@ def _add_run(sub) -> None:
     p.set_defaults(func=_run)
 
 
+def _reply_timeout(text: str) -> float:
+    """``--timeout``: seconds in (0, 60]; argparse names the flag on a refusal."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (0.0 < value <= 60.0):  # also NaN
+        raise argparse.ArgumentTypeError(f"must be in (0, 60] s, got {text}")
+    return value
+
+
 def _add_command(sub) -> None:
     p = sub.add_parser(
         "command",
         help="send a runtime command to a running service",
         description="land | disarm [--force] | adapt on|off | setpoint X Y Z | takeoff [Z] | "
-        "reset-adaptation | status.  Through the service's command socket (commands.enabled): "
-        "as root, as the service's user or as a member of commands.group.",
+        "trajectory NAME [KEY=VALUE ...] | reset-adaptation | status.  Through the service's "
+        "command socket (commands.enabled): as root, as the service's user or as a member of "
+        "commands.group.",
     )
     p.add_argument("words", nargs="+", help="the command and its arguments")
     p.add_argument("--socket", help="the service's command socket (default: "
@@ -185,7 +219,8 @@ def _add_command(sub) -> None:
                    "if it exists, else ./commands.sock)")  # fmt: skip
     p.add_argument("--force", action="store_true",
                    help="disarm even in the air: the vehicle falls (use land)")  # fmt: skip
-    p.add_argument("--timeout", type=float, default=2.0)
+    p.add_argument("--timeout", type=_reply_timeout, default=2.0,
+                   help="s to wait for the reply, in (0, 60] (default 2)")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print the whole reply as JSON")
     p.set_defaults(func=_command)
 

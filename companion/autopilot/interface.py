@@ -282,7 +282,9 @@ class AutopilotConfig:
 
             try:
                 check_domain_id(self.domain_id)
-            except (ValueError, ConfigError) as exc:
+            except ConfigError as exc:
+                raise ConfigError(f"{prefix}.domain_id", exc.reason) from None
+            except ValueError as exc:
                 raise ConfigError(f"{prefix}.domain_id", str(exc)) from None
             check_namespace(self.namespace)
         if not (0.2 <= self.link_timeout <= 60.0):

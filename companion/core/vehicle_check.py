@@ -57,6 +57,17 @@ def thrust_to_weight(est: RotorEstimate) -> float:
     return est.n_rotors * est.k * est.omega_max**2 / (est.mass * G)
 
 
+def thrust_to_weight_problem(est: RotorEstimate) -> str | None:
+    """The line saying the thrust-to-weight ratio is outside :data:`THRUST_TO_WEIGHT`, or
+    None when it is inside."""
+    ratio = thrust_to_weight(est)
+    lo, hi = THRUST_TO_WEIGHT
+    if lo <= ratio <= hi:
+        return None
+    return (f"thrust-to-weight N k omega_max^2 / (m g) = {ratio:.3g} is outside "
+            f"[{lo:g}, {hi:g}]: check mass, k and omega_max")  # fmt: skip
+
+
 def check_vehicle(est: RotorEstimate) -> list[str]:
     """One line per reason the estimate cannot fly (see the module docstring); empty if sane."""
     est.validate()
@@ -77,11 +88,9 @@ def check_vehicle(est: RotorEstimate) -> list[str]:
         problems.append(f"yaw is unbalanced: {n_cw} CW and {n_ccw} CCW rotors, a uniform "
                         f"command gives {100 * imbalance:.0f} % of the yaw authority as net "
                         "torque; check spins")  # fmt: skip
-    ratio = thrust_to_weight(est)
-    lo, hi = THRUST_TO_WEIGHT
-    if not (lo <= ratio <= hi):
-        problems.append(f"thrust-to-weight N k omega_max^2 / (m g) = {ratio:.2f} is outside "
-                        f"[{lo:g}, {hi:g}]: check mass, k and omega_max")  # fmt: skip
+    weak = thrust_to_weight_problem(est)
+    if weak is not None:
+        problems.append(weak)
     if not problems:
         u = right_inverse(a0) @ np.array([G, 0.0, 0.0, 0.0])
         bad = [i + 1 for i, x in enumerate(u) if not (0.0 < x < 1.0)]

@@ -308,7 +308,8 @@ def send_command(obj: dict, path: str | Path, timeout: float = 2.0) -> dict:
                 "member of commands.group"
             ) from None
         except ConnectionRefusedError:
-            raise CommandClientError(f"nothing serves {path} (a stale socket file)") from None
+            what = "a directory" if path.is_dir() else "a stale socket file"
+            raise CommandClientError(f"nothing serves {path} ({what})") from None
         sock.send(json.dumps(obj).encode())
         data = sock.recv(65536)
     return json.loads(data)

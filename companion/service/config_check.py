@@ -29,10 +29,14 @@ from typing import Any
 import numpy as np
 
 from companion.core.adaptive import AdaptiveController
-from companion.core.constants import G
 from companion.core.dynamic_matrix import nominal_matrix
 from companion.core.errors import ConfigError
-from companion.core.vehicle_check import check_vehicle, layout_lines, thrust_to_weight
+from companion.core.vehicle_check import (
+    check_vehicle,
+    layout_lines,
+    thrust_to_weight,
+    thrust_to_weight_problem,
+)
 from companion.io.files import load_toml
 from companion.service.config import ServiceConfig, service_config_from_mapping
 
@@ -98,14 +102,11 @@ def summary(cfg: ServiceConfig) -> list[str]:
     return lines
 
 
-#: the largest thrust-to-weight ratio an estimate may claim (a real multirotor has 2..15)
-MAX_THRUST_TO_WEIGHT = 1000.0
-
-
 def check_estimate(cfg: ServiceConfig) -> np.ndarray:
-    """A_hat_0 (eq. 4) of the configured estimate, refused unless it is finite, its rotors can
-    lift the estimated mass (thrust-to-weight N k Omega_max^2 / (m g) in (1, 1000]) and the
-    adaptive law accepts it (conditioning)."""
+    """A_hat_0 (eq. 4) of the configured estimate, refused unless it is finite, its
+    thrust-to-weight N k Omega_max^2 / (m g) is in
+    :data:`~companion.core.vehicle_check.THRUST_TO_WEIGHT` (the same line as check-vehicle's)
+    and the adaptive law accepts it (conditioning)."""
     est, ctl = cfg.estimate, cfg.control
     with np.errstate(over="raise", invalid="raise", divide="raise"):
         try:
@@ -113,13 +114,9 @@ def check_estimate(cfg: ServiceConfig) -> np.ndarray:
         except (FloatingPointError, OverflowError, ZeroDivisionError) as exc:
             raise ConfigError("estimate", f"A_hat_0 (eq. 4) overflows ({exc}): check "
                               "positions, mass, k, b and omega_max") from None  # fmt: skip
-    ratio = float(a0[0].sum()) / G  # row 0: k Omega_max^2 / m per rotor (m/s^2 at c = 1)
-    if not (math.isfinite(ratio) and 1.0 < ratio <= MAX_THRUST_TO_WEIGHT):
-        raise ConfigError(
-            "estimate.mass",
-            f"= {est.mass:g} kg gives a thrust-to-weight ratio N k omega_max^2 / (m g) = "
-            f"{ratio:.3g}, outside (1, {MAX_THRUST_TO_WEIGHT:g}]: check mass, k and omega_max",
-        )
+    weak = thrust_to_weight_problem(est)  # before the law divides by it
+    if weak is not None:
+        raise ConfigError("estimate", weak)
     try:
         with np.errstate(over="raise", invalid="raise", divide="raise"):
             AdaptiveController(a0, ctl.gains, ctl.robustness, ctl.rate_hz)

@@ -100,11 +100,11 @@ def check_link(path: str | Path | None, seconds: float | None = None) -> tuple[i
     """(exit status, lines to print) for ``companion check-link [--config FILE] [--seconds S]``
     (``seconds`` None: :data:`DEFAULT_SECONDS`)."""
     seconds = DEFAULT_SECONDS if seconds is None else seconds
+    if not (0.5 <= seconds <= 600.0):  # a flag's value: not the file's
+        return 2, [f"companion: bad --seconds: must be in [0.5, 600] s, got {seconds:g}"]
     try:
         # the link's and the mocap's keys only: the estimate and the log directory are not used
         cfg = service_config_from_mapping(dict(load_toml(path)) if path is not None else {})
-        if not (0.5 <= seconds <= 600.0):
-            raise ConfigError("--seconds", f"must be in [0.5, 600] s, got {seconds:g}")
     except ConfigError as exc:
         return 2, [error_line(exc, path)]
     try:

@@ -117,3 +117,32 @@ def test_a_port_in_use_is_one_line_naming_the_key(tmp_path):
 def test_the_time_is_bounded(seconds, capsys):
     assert main(["check-link", "--seconds", seconds]) == 2
     assert "--seconds" in capsys.readouterr().err
+
+
+def test_a_bad_seconds_flag_is_named_as_the_flag_not_as_the_file(tmp_path, capsys):
+    cfg = _config(tmp_path, "")
+    assert main(["check-link", "--config", str(cfg), "--seconds", "-1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "companion: bad --seconds: must be in [0.5, 600] s, got -1"
+
+
+def test_ctrl_c_ends_check_link_quietly_with_status_130(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    link, mocap = free_udp_ports(2)
+    cfg = _config(tmp_path, f'[link]\nurl = "udpin:127.0.0.1:{link}"\n'
+                            f'[mocap]\nlisten = "127.0.0.1:{mocap}"\n')  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "check-link", "--config",
+                             str(cfg), "--seconds", "20"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        time.sleep(3.0)  # past the interpreter's start-up, inside the watch
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=15)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.strip() == "companion check-link: interrupted"

@@ -283,3 +283,56 @@ def test_link_timings_and_stream_names_are_bounded(tmp_path, text, words):
     path.write_text(f"[link]\n{text}\n")
     status, lines = check_config(path)
     assert status == 2 and words in lines[0], lines
+
+
+def test_a_flags_value_is_named_by_its_flag_not_by_the_file(tmp_path, capsys):
+    from companion.cli import main
+
+    path = tmp_path / "c.toml"
+    path.write_text("")
+    assert main(["run", "--config", str(path), "--adapt-after", "nan"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("companion: bad --adapt-after: sequence.adapt_after: "), err
+    assert str(path) not in err
+
+
+def test_a_key_is_named_once(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('[autopilot]\nbackend = "px4-dds"\npx4_version = "1.16"\ndomain_id = 500\n')
+    status, lines = check_config(path)
+    assert status == 2 and lines[0].count("autopilot.domain_id") == 1, lines
+    assert "autopilot.domain_id: must be in 0..232, not 500" in lines[0]
+
+
+def test_the_command_client_names_its_timeout_flag_and_a_directory(tmp_path, capsys):
+    from companion.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(["command", "--timeout", "-1", "status"])
+    assert stop.value.code == 2 and "--timeout" in capsys.readouterr().err
+    d = tmp_path / "d"
+    d.mkdir()
+    assert main(["command", "--socket", str(d), "--timeout", "0.5", "status"]) == 1
+    err = capsys.readouterr().err
+    assert f"nothing serves {d} (a directory)" in err, err
+
+
+def test_the_command_help_lists_trajectory(capsys):
+    from companion.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["command", "--help"])
+    assert "trajectory NAME" in capsys.readouterr().out
+
+
+def test_one_thrust_to_weight_range_and_message_in_every_check(tmp_path):
+    from companion.service.config_check import check_vehicle_config
+
+    path = tmp_path / "c.toml"
+    path.write_text('[estimate]\nairframe = "quad_x"\narm = 0.2\nmass = 3.0\ngamma = 2.0\n'
+                    "k = 1.25e-5\nb = 2e-7\nomega_max = 820.0\n")  # fmt: skip
+    status, lines = check_config(path)
+    vstatus, vlines = check_vehicle_config(path)
+    assert status == vstatus == 2
+    assert lines[0].endswith(vlines[-1].removeprefix("FAIL: ")), (lines, vlines)
+    assert "outside [1.3, 15]" in lines[0]
