@@ -25,10 +25,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
-from companion.core.dynamic_matrix import ARM_RANGE, check_arms
+from companion.core.dynamic_matrix import ARM_RANGE, RotorEstimate, check_arms, check_layout
 from companion.core.errors import ConfigError
 
 _D = math.sqrt(0.5)
@@ -185,6 +185,29 @@ def layout(name: str, arm: float) -> tuple[tuple[tuple[float, float], ...], tupl
     return from_px4_rotors(AIRFRAMES[name].rotors, scale=float(arm))
 
 
+#: the keys that give the layout in place of ``positions`` and ``spins``
+LAYOUT_KEYS = ("airframe", "arm", "px4_rotors")
+
+
+def check_estimate_keys(table: Mapping[str, Any], prefix: str = "estimate") -> None:
+    """An ``[estimate]`` table has only known keys, and every one of the vehicle's numbers:
+    the table is required as a whole (no number of a vehicle has a default worth flying).
+    ConfigError naming the first unknown key with every allowed one, or the first missing key
+    with every missing one."""
+    numbers = [f.name for f in fields(RotorEstimate) if f.name not in ("positions", "spins")]
+    allowed = sorted({*numbers, "positions", "spins", *LAYOUT_KEYS})
+    for key in table:
+        if key not in allowed:
+            raise ConfigError(f"{prefix}.{key}", f"unknown key; allowed keys here: {allowed}")
+    missing = [k for k in numbers if k not in table]
+    if not any(k in table for k in ("positions", "airframe", "px4_rotors")):
+        missing.insert(0, "positions")
+    if missing:
+        raise ConfigError(f"{prefix}.{missing[0]}", f"is required: [{prefix}] is required as a "
+                          "whole (the layout, mass, gamma, k, b, omega_max); missing: "
+                          f"{', '.join(missing)}")  # fmt: skip
+
+
 def estimate_table(table: Mapping[str, Any], prefix: str = "estimate") -> dict[str, Any]:
     """An ``[estimate]`` table with ``airframe`` + ``arm`` or ``px4_rotors`` replaced by the
     ``positions`` and ``spins`` they mean; any other table is returned unchanged (a copy).
@@ -210,17 +233,21 @@ def estimate_table(table: Mapping[str, Any], prefix: str = "estimate") -> dict[s
         rows = out.pop("px4_rotors")
         if isinstance(rows, str | bytes) or not isinstance(rows, Sequence):
             raise ConfigError(f"{prefix}.px4_rotors", "must be an array of [PX, PY, KM]")
-        out["positions"], out["spins"] = from_px4_rotors(rows, f"{prefix}.px4_rotors")
-        check_arms(f"{prefix}.px4_rotors", rows)
+        key = f"{prefix}.px4_rotors"
+        out["positions"], out["spins"] = from_px4_rotors(rows, key)
+        check_layout(key, key, out["positions"], out["spins"], shown=rows)
+        check_arms(key, rows)
     elif "arm" in out:
         raise ConfigError(f"{prefix}.arm", "only goes with airframe")
     return out
 
 
 def expand_estimate(data: Mapping[str, Any]) -> dict[str, Any]:
-    """A whole configuration mapping with its ``[estimate]`` table through
-    :func:`estimate_table` (a copy; a mapping without that table is returned as it is)."""
+    """A whole configuration mapping with its ``[estimate]`` table checked whole
+    (:func:`check_estimate_keys`) and through :func:`estimate_table` (a copy; a mapping without
+    that table is returned as it is)."""
     out = dict(data)
     if isinstance(out.get("estimate"), Mapping):
         out["estimate"] = estimate_table(out["estimate"])
+        check_estimate_keys(out["estimate"])
     return out

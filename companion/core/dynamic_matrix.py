@@ -124,12 +124,14 @@ def check_layout(
     spins_field: str,
     positions: Sequence[Sequence[float]],
     spins: Sequence[str],
+    shown: Sequence[Sequence[float]] | None = None,
 ) -> None:
     """Refuse a rotor layout the control law cannot work with.
 
     At least four rotors, finite coordinates, no two rotors at the same place, not all on one
     line (roll and pitch would be uncontrollable), both spin directions present (yaw would be)
-    and one spin per rotor.
+    and one spin per rotor.  Motors are named as PX4 numbers them, from 1; ``shown`` are the
+    coordinates as the user wrote them (``px4_rotors``' FRD), default ``positions``.
     """
     n = len(positions)
     if n < 4:
@@ -151,8 +153,9 @@ def check_layout(
     for i in range(n):
         for j in range(i + 1, n):
             if np.hypot(*(xy[i] - xy[j])) < MIN_ROTOR_SPACING_M:
+                where = [float(v) for v in (shown[i] if shown is not None else xy[i])[:2]]
                 raise ConfigError(
-                    positions_field, f"rotors {i} and {j} are at the same position {xy[i].tolist()}"
+                    positions_field, f"motors {i + 1} and {j + 1} are at the same position {where}"
                 )
     centred = xy - xy.mean(axis=0)
     sv = np.linalg.svd(centred, compute_uv=False)

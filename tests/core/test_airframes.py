@@ -117,3 +117,45 @@ def test_a_bad_layout_in_the_configuration_names_the_key(table, key, why):
 def test_a_table_without_a_preset_is_unchanged():
     table = {"positions": [[1, 0]], "spins": ["cw"]}
     assert estimate_table(table) == table
+
+
+def test_a_partial_estimate_names_every_missing_key_at_once():
+    from companion.core.config import flight_config_from_mapping
+
+    with pytest.raises(ConfigError) as info:
+        flight_config_from_mapping({"estimate": {"airframe": "quad_x", "arm": 0.2}})
+    assert info.value.field == "estimate.mass"
+    assert "required as a whole" in info.value.reason
+    assert info.value.reason.endswith("missing: mass, gamma, k, b, omega_max")
+    with pytest.raises(ConfigError, match=r"^estimate\.positions: .*missing: positions, gamma"):
+        flight_config_from_mapping({"estimate": {"mass": 1.2}})
+
+
+def test_an_unknown_estimate_key_lists_the_layout_keys_too():
+    from companion.core.config import flight_config_from_mapping
+
+    with pytest.raises(ConfigError, match=r"^estimate\.mas: unknown key") as info:
+        flight_config_from_mapping({"estimate": {"mas": 3.0}})
+    for key in ("airframe", "arm", "px4_rotors", "positions", "mass"):
+        assert repr(key) in info.value.reason
+
+
+def test_layout_errors_number_motors_from_1_and_name_the_key_written():
+    from companion.core.config import flight_config_from_mapping
+
+    numbers = {"mass": 1.07, "gamma": 2.0, "k": 1.25e-5, "b": 2e-7, "omega_max": 820.0}
+    rows = [[0.1515, 0.245, 0.05], [0.1515, 0.245, 0.05], [0.1515, -0.245, -0.05],
+            [-0.1515, 0.1875, -0.05]]  # fmt: skip
+    with pytest.raises(ConfigError) as info:
+        flight_config_from_mapping({"estimate": {"px4_rotors": rows, **numbers}})
+    assert str(info.value) == (
+        "estimate.px4_rotors: motors 1 and 2 are at the same position [0.1515, 0.245]"
+    )
+    positions = [[0.1, -0.1], [-0.1, 0.1], [0.1, -0.1], [-0.1, -0.1]]
+    spins = ["cw", "cw", "ccw", "ccw"]
+    with pytest.raises(ConfigError) as info:
+        flight_config_from_mapping({"estimate": {"positions": positions, "spins": spins,
+                                                 **numbers}})  # fmt: skip
+    assert (
+        str(info.value) == "estimate.positions: motors 1 and 3 are at the same position [0.1, -0.1]"
+    )
