@@ -12,8 +12,9 @@ estimate (:meth:`~Sequence.wait_for_geometry`, :meth:`~Sequence.geometry_checked
 After an unclean end of the previous run (``hold``) none of it happens by itself: idle on the
 ground until a ``takeoff`` command.  It never requests OFFBOARD while the autopilot flies the
 vehicle (armed, mocap above the airborne altitude), and withholds the setpoint stream while the
-autopilot is armed in OFFBOARD with the vehicle possibly in the air and not flown by the core:
-the idle stream would stop the motors.
+autopilot is armed with the vehicle possibly in the air and not flown by the core, in OFFBOARD or
+in any other mode: the idle stream would stop the motors, and with it streaming the autopilot
+would take a switch (back) to OFFBOARD and apply it.
 
 :class:`Sequence` is driven by the shell: :meth:`~Sequence.step` once per control cycle with the
 service clock ``t`` and a monotonic wall time ``wall`` (both seconds), the autopilot's state as
@@ -240,7 +241,7 @@ class Sequence:
         if seq.stream_since is None:
             seq.stream_since = t
         flying = core.mode in FLYING
-        self._check_idle_stream(t, ap.armed and ap.offboard and not flying, core)
+        self._check_idle_stream(t, ap.armed and not flying, core)
         fresh = seq.takeoff_t is not None and ap.last_heartbeat_t > seq.takeoff_t
         if flying and fresh and not (ap.offboard and ap.armed):
             self._autopilot_took_over(t, ap, core)
@@ -274,26 +275,30 @@ class Sequence:
                 seq.disarm_wanted = seq.disarm_force = False
         return self._done()
 
-    def _check_idle_stream(self, t: float, idle_in_offboard: bool, core: FlightCore) -> None:
-        """Withhold the setpoint stream while the autopilot is armed in OFFBOARD, the core does
-        not fly and the vehicle is (or may be: no position yet) in the air -- a restart during
-        a flight: our idle commands would stop its motors; without a stream the autopilot's
+    def _check_idle_stream(self, t: float, armed_not_flown: bool, core: FlightCore) -> None:
+        """Withhold the setpoint stream while the autopilot is armed, the core does not fly and
+        the vehicle is (or may be: no position yet) in the air, whatever the autopilot's mode:
+        a restart during a flight, or the autopilot (its failsafe, or a pilot) flying the
+        vehicle after it left OFFBOARD.  Our idle commands would stop its motors, in OFFBOARD
+        at once, and in another mode as soon as it switched (back) to OFFBOARD, which a live
+        stream lets it do; without a stream it refuses OFFBOARD, and in OFFBOARD its
         offboard-loss failsafe takes over.  It also holds the sequence on the ground: after
         that landing only a ``takeoff`` command flies again."""
         seq = self.state
         why = None
-        if idle_in_offboard and not seq.disarm_force:  # forced: the motors are to stop
+        if armed_not_flown and not seq.disarm_force:  # forced: the motors are to stop
             why = "no mocap position yet" if core.positions.t is None else airborne(core, t)
         if (why is None) != (seq.withhold is None):
             if why is not None:
                 text = (
-                    f"autopilot armed in OFFBOARD, the vehicle may be in the air ({why}) and not "
-                    "flown by us: setpoint stream withheld, the autopilot's offboard-loss "
-                    "failsafe is in charge"
+                    f"autopilot armed, the vehicle may be in the air ({why}) and not flown by "
+                    "us: setpoint stream withheld, the autopilot is in charge (it cannot switch "
+                    "to OFFBOARD without the stream)"
                 )
                 self._event(core, t, "failsafe", text)
+                self._phase(f"the autopilot flies the vehicle ({why}): setpoint stream withheld")
                 seq.want_flight = seq.takeoff_pending = False
-                seq.hold = seq.hold or f"the autopilot was flying the vehicle in OFFBOARD ({why})"
+                seq.hold = seq.hold or f"the autopilot had the vehicle armed in the air ({why})"
             else:
                 self._event(core, t, "failsafe", "vehicle on the ground: setpoint stream resumed")
         seq.withhold = why
@@ -390,7 +395,9 @@ class Sequence:
         self._out.append(Log("warning", why))
         core.stop_motors(t, why)
         self.state.want_flight = self.state.takeoff_pending = False
-        self._phase("autopilot in charge: on the ground, streaming idle")
+        self._check_idle_stream(t, ap.armed, core)  # in this cycle: not one idle command out
+        if self.state.withhold is None:
+            self._phase("autopilot in charge: on the ground, streaming idle")
 
     # -- commands ------------------------------------------------------------------------
     def takeoff(

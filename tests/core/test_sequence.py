@@ -164,6 +164,31 @@ def test_the_autopilot_leaving_offboard_stops_the_core():
     assert core.mode is Mode.IDLE  # never a take-off by itself
 
 
+def test_the_autopilot_leaving_offboard_in_the_air_gets_no_idle_stream_to_switch_back_to():
+    """A pilot (or a failsafe) takes the vehicle out of OFFBOARD in the air: from that cycle on
+    no idle (motors stopped) command goes out, so the autopilot cannot switch back to OFFBOARD
+    onto it; the stream resumes once the vehicle is on the ground and disarmed."""
+    seq, core, ap = flying()
+    for k in range(50):  # the position filter follows the climb
+        fresh(core, 2.0 + 0.02 * k, z=0.6)
+    ap.offboard, ap.last_heartbeat_t = False, 3.0  # POSCTL, armed, 0.6 m up
+    out = seq.step(3.0, 0.0, ap, core)
+    assert "left offboard control" in out[0].text and core.mode is Mode.IDLE
+    assert seq.state.withhold == "z = 0.60 m"  # in the same cycle as the takeover
+    assert (
+        seq.state.phase == "the autopilot flies the vehicle (z = 0.60 m): setpoint stream withheld"
+    )
+    ap.offboard = True  # the pilot switches back: nothing of ours to apply
+    fresh(core, 3.3, z=0.6)
+    seq.step(3.3, 0.0, ap, core)
+    assert seq.state.withhold is not None and core.mode is Mode.IDLE
+    ap.armed, ap.offboard = False, False  # the autopilot landed and disarmed it
+    for k in range(100):
+        fresh(core, 4.0 + 0.02 * k, z=0.0)
+    seq.step(6.0, 0.0, ap, core)
+    assert seq.state.withhold is None and "stream resumed" in events(core, "failsafe")[-1]
+
+
 def test_a_stale_heartbeat_from_before_the_takeoff_is_not_a_takeover():
     seq, core, ap = flying(t=2.0)
     ap.offboard, ap.last_heartbeat_t = False, 1.0  # reported before the take-off
@@ -185,7 +210,7 @@ def test_the_idle_stream_is_withheld_while_the_autopilot_may_fly_in_offboard():
     seq, core, ap = Sequence(AUTO), FlightCore(), AP(armed=True, offboard=True)
     seq.step(0.0, 0.0, ap, core)
     assert seq.state.withhold == "no mocap position yet" and not seq.state.want_flight
-    assert "the autopilot was flying the vehicle" in seq.state.hold
+    assert "the autopilot had the vehicle armed in the air" in seq.state.hold
     assert "setpoint stream withheld" in events(core, "failsafe")[0]
     fresh(core, 1.0, z=1.0)
     seq.step(1.0, 0.0, ap, core)

@@ -140,6 +140,48 @@ def test_companion_killed_mid_flight_sitl_fails_safe(flight_factory):
     ), [(h.custom_mode, h.system_status) for h in hbs]
 
 
+def test_a_pilot_leaving_offboard_in_the_air_cannot_switch_back_onto_stopped_motors(
+    flight_factory,
+):
+    """A ground station switches the hovering vehicle to POSCTL and, 1.5 s later, back to
+    OFFBOARD. The companion stops flying at the first and withholds its stream from then on, so
+    the autopilot refuses OFFBOARD (no setpoints) and keeps flying POSCTL, instead of applying
+    an idle (motors stopped) stream in the air."""
+    gcs = free_udp_port()
+    f = flight_factory(gcs_port=gcs, lockstep=False)
+    f.wait_status(lambda s: s["mode"] == "hold", 40.0)
+    conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs}", source_system=255,
+                                      source_component=190)  # fmt: skip
+    try:
+        assert conn.recv_match(type="HEARTBEAT", blocking=True, timeout=5.0) is not None
+        seen: list = []
+
+        def watch(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                m = conn.recv_match(blocking=True, timeout=0.2)
+                if m is not None and m.get_srcSystem() == 1:
+                    seen.append(m)
+
+        def set_mode(main: int) -> None:
+            conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, main, 0, 0, 0,
+                                       0, 0)  # fmt: skip
+
+        set_mode(3)  # POSCTL
+        watch(1.5)
+        set_mode(6)  # OFFBOARD again
+        watch(4.0)
+    finally:
+        conn.close()
+    acks = [m.result for m in seen if m.get_type() == "COMMAND_ACK"]
+    texts = [m.text for m in seen if m.get_type() == "STATUSTEXT"]
+    heights = [-m.z for m in seen if m.get_type() == "LOCAL_POSITION_NED"]
+    assert acks[:1] == [mavlink.MAV_RESULT_ACCEPTED] and acks[-1] != mavlink.MAV_RESULT_ACCEPTED
+    assert not any("Crash" in t for t in texts), texts
+    assert heights and min(heights) > 0.4, min(heights or [0.0])
+    assert f.status()["phase"].endswith("setpoint stream withheld")
+
+
 def test_heartbeat_lost_stream_stops_then_resumes(flight_factory):
     f = flight_factory(link_relay=True)
     before = f.wait_status(lambda s: s["mode"] == "hold", 30.0)
