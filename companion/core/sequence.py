@@ -301,6 +301,8 @@ class Sequence:
                 seq.hold = seq.hold or f"the autopilot had the vehicle armed in the air ({why})"
             else:
                 self._event(core, t, "failsafe", "vehicle on the ground: setpoint stream resumed")
+                self._phase("on the ground, streaming idle: holding on the ground (take-off on "
+                            "command)")  # fmt: skip
         seq.withhold = why
 
     def _get_ready(self, t: float, ap: AutopilotView, core: FlightCore) -> None:

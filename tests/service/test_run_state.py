@@ -171,7 +171,7 @@ def test_a_restart_under_an_autopilot_still_in_offboard_in_the_air_sends_nothing
             ap.mocap_up, ap.armed, ap.offboard = 0.0, False, False  # landed by its failsafe
             assert wait_for(lambda: len(ap.actuators) > 20, 10.0)  # the idle stream is back
             assert all(c == (0.0,) * 8 for _, c in ap.actuators), "and it does not fly by itself"
-            assert "the autopilot was flying the vehicle" in svc.seq.hold
+            assert "the autopilot had the vehicle armed in the air" in svc.seq.hold
             assert not ap.armed and not ap.offboard
         finally:
             run.stop()
