@@ -4,7 +4,9 @@
 from __future__ import annotations
 
 import argparse
+import math
 from collections.abc import Sequence
+from pathlib import Path
 
 from companion.autopilot.interface import DDS_DEFAULT, DDS_RELEASES, MAVLINK_MAX_PX4, dds_release
 from companion.core.errors import ConfigError
@@ -17,10 +19,27 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_schedule(duration: float, t_on: float, out: str | None) -> None:
+    """Refuse, before anything flies, a flight that cannot give the paper's before/after
+    report: ``duration`` finite in (0, 3600] s, ``t_on`` (adaptation on) finite in [0,
+    ``duration``), ``out`` a directory or a path that can become one. ConfigError naming the
+    flag."""
+    if not (math.isfinite(duration) and 0.0 < duration <= 3600.0):
+        raise ConfigError("--duration", f"must be in (0, 3600] s, got {duration}")
+    if not (math.isfinite(t_on) and 0.0 <= t_on < duration):
+        raise ConfigError("--t-on", f"must be in [0, --duration = {duration:g}) s, got {t_on}")
+    if out is not None:
+        p = Path(out)
+        parent = next((q for q in (p, *p.parents) if q.exists()), Path("."))
+        if not parent.is_dir():
+            raise ConfigError("--out", f"{parent} is not a directory")
+
+
 def _experiment(args: argparse.Namespace) -> int:
     from companion.autopilot.dds.cyclone_config import check_domain_id
     from lab.experiment import Autopilot, run_paper_experiment
 
+    check_schedule(args.duration, args.t_on, args.out)
     if args.autopilot == "px4-dds":
         check_domain_id(args.dds_domain_id)
         version = dds_release(args.px4_version, "--px4-version")
@@ -79,6 +98,7 @@ def add_bench(sub) -> None:
 def _paper(args: argparse.Namespace) -> int:
     from lab.paper import run_experiment
 
+    check_schedule(args.duration, args.t_on, None if args.no_figures else args.out)
     flights = run_experiment(
         args.seeds,
         vehicle=args.vehicle,

@@ -89,3 +89,25 @@ def test_sitl_paper_command_writes_json_table_and_figures(tmp_path, capsys):
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     table = capsys.readouterr().out
     assert "before" in table and "after" in table and "seed 2" in table
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["--t-on", "-5"], "--t-on"),
+        (["--t-on", "100", "--duration", "10"], "--t-on"),
+        (["--duration", "nan"], "--duration"),
+        (["--duration", "-1"], "--duration"),
+        (["--out", "/etc/passwd"], "--out"),
+    ],
+)
+def test_the_experiments_refuse_a_schedule_they_cannot_report_before_flying(argv, flag, capsys):
+    """``companion experiment`` and ``sitl paper``: one line naming the flag, exit 2, and no
+    process started (the check comes before any flight)."""
+    from companion.cli import main as companion_main
+
+    for main, cmd in ((companion_main, "experiment"), (sitl_main, "paper")):
+        assert main([cmd, *argv, "--no-figures"] if flag != "--out" or cmd == "experiment"
+                    else [cmd, *argv]) == 2  # fmt: skip
+        err = capsys.readouterr().err
+        assert flag in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
