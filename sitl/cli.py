@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from collections.abc import Sequence
 
@@ -30,6 +31,7 @@ def _serve(args: argparse.Namespace) -> int:
     from sitl.px4.autopilot import AutopilotConfig, scaled_sensors
     from sitl.server import ServerConfig, parse_address, serve
 
+    _check_serve_numbers(args)
     try:
         noise = {"on": 1.0, "off": 0.0}.get(args.sensor_noise)
         noise = float(args.sensor_noise) if noise is None else noise
@@ -96,6 +98,35 @@ def _serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError("serve", str(exc)) from None
     return serve(config)
+
+
+def _check_serve_numbers(args: argparse.Namespace) -> None:
+    """The numeric flags of ``sitl serve`` in their ranges (ConfigError naming the flag)."""
+
+    def finite(flag: str, v: float | None, low: float, high: float, low_open: bool) -> None:
+        if v is None:
+            return
+        ok = math.isfinite(v) and (v > low if low_open else v >= low) and v <= high
+        if not ok:
+            bracket = "(" if low_open else "["
+            raise ConfigError(flag, f"must be a finite number in {bracket}{low:g}, {high:g}], "
+                              f"got {v}")  # fmt: skip
+
+    finite("--physics-hz", args.physics_hz, 0.0, 1e5, True)
+    finite("--control-period", args.control_period, 0.0, 1.0, True)
+    finite("--duration", args.duration, 0.0, 1e7, True)
+    finite("--lockstep-timeout", args.lockstep_timeout, 0.0, 3600.0, True)
+    finite("--lockstep-spin", args.lockstep_spin, 0.0, 1.0, False)
+    finite("--autopilot-flies-for", args.autopilot_flies_for, 0.0, 1e5, True)
+    steps = args.control_period * args.physics_hz
+    if abs(steps - round(steps)) > 1e-6:
+        raise ConfigError("--control-period", f"must be a whole number of physics steps (1 / "
+                          f"--physics-hz = {1.0 / args.physics_hz:g} s), got "
+                          f"{args.control_period}")  # fmt: skip
+    if not 0 <= args.seed < 2**32:
+        raise ConfigError("--seed", f"must be in 0..{2**32 - 1}, got {args.seed}")
+    if args.baud <= 0:
+        raise ConfigError("--baud", f"must be > 0, got {args.baud}")
 
 
 def _serve_dds(args: argparse.Namespace, autopilot) -> int:

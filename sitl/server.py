@@ -627,8 +627,17 @@ def _write_atomic(path: str, text: str) -> None:
 
 
 def serve(config: ServerConfig) -> int:
-    """Run ``sitl serve`` with ``config`` until stopped; returns the exit status."""
-    server = SitlServer(config)
+    """Run ``sitl serve`` with ``config`` until stopped; returns the exit status.  A link that
+    cannot be opened (an address this machine does not have, a port in use, a missing serial
+    device) is a ConfigError saying which flags name them."""
+    try:
+        server = SitlServer(config)
+    except OSError as exc:
+        raise ConfigError(
+            "serve",
+            f"cannot open its links ({exc.strerror or exc}): check --offboard-bind, "
+            "--gcs-bind, --mocap-target and --serial",
+        ) from None
     return server.run()
 
 

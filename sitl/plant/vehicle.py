@@ -34,6 +34,7 @@ from companion.core.dynamic_matrix import (
     right_inverse,
 )
 from companion.core.errors import ConfigError
+from companion.io.files import read_text_file
 
 VEHICLES_DIR = Path(__file__).with_name("vehicles")
 
@@ -208,12 +209,34 @@ def load_vehicle(name_or_path: str) -> VehicleParams:
                 "vehicle",
                 f"unknown preset {name_or_path!r}; presets: {', '.join(list_presets())}",
             )
-    with path.open("rb") as f:
-        try:
-            data = tomllib.load(f)
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError("vehicle", f"{path}: {e}") from e
-    return vehicle_from_dict(data, default_name=path.stem)
+    text = read_text_file(path)  # a ConfigError naming the file if it cannot be read as text
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("vehicle", f"{path}: {e}") from e
+    try:
+        return vehicle_from_dict(data, default_name=path.stem)
+    except ConfigError as e:  # the key as it was, the file in the message
+        raise ConfigError(e.field, f"{e.reason} (in {path})") from None
+
+
+#: the keys of a vehicle file: its top level, each ``[[rotor]]`` and its ``[estimate]``
+VEHICLE_KEYS = frozenset({
+    "name", "description", "mass", "inertia", "omega_max", "cm_offset", "motor_tau",
+    "linear_drag", "angular_drag", "rotor_drag", "rotor", "estimate",
+})  # fmt: skip
+ROTOR_KEYS = frozenset({"position", "arm", "angle_deg", "height", "spin", "k", "b"})
+ESTIMATE_KEYS = frozenset({
+    "positions", "arms", "angles_deg", "spins", "airframe", "arm", "px4_rotors", "mass",
+    "gamma", "k", "b", "omega_max",
+})  # fmt: skip
+
+
+def _check_keys(table: Mapping[str, Any], allowed: frozenset[str], prefix: str) -> None:
+    unknown = sorted(k for k in table if k not in allowed)
+    if unknown:
+        where = f"{prefix}.{unknown[0]}" if prefix else unknown[0]
+        raise ConfigError(where, f"unknown key; allowed here: {', '.join(sorted(allowed))}")
 
 
 def vehicle_from_dict(data: Mapping[str, Any], default_name: str = "vehicle") -> VehicleParams:
@@ -226,6 +249,7 @@ def vehicle_from_dict(data: Mapping[str, Any], default_name: str = "vehicle") ->
     (:func:`companion.core.airframes.estimate_table`), ``mass``, ``gamma``, ``k``, ``b`` and
     ``omega_max``.
     """
+    _check_keys(data, VEHICLE_KEYS, "")
     rotors = data.get("rotor")
     if not isinstance(rotors, list) or not rotors:
         raise ConfigError("rotor", "needs a [[rotor]] table per rotor")
@@ -236,6 +260,7 @@ def vehicle_from_dict(data: Mapping[str, Any], default_name: str = "vehicle") ->
     for i, r in enumerate(rotors):
         if not isinstance(r, Mapping):
             raise ConfigError(f"rotor[{i}]", "must be a table")
+        _check_keys(r, ROTOR_KEYS, f"rotor[{i}]")
         positions.append(_rotor_position(f"rotor[{i}]", r))
         spins.append(_get(r, "spin", f"rotor[{i}]"))
         ks.append(_get(r, "k", f"rotor[{i}]"))
@@ -243,6 +268,7 @@ def vehicle_from_dict(data: Mapping[str, Any], default_name: str = "vehicle") ->
     est = data.get("estimate")
     if not isinstance(est, Mapping):
         raise ConfigError("estimate", "needs an [estimate] table")
+    _check_keys(est, ESTIMATE_KEYS, "estimate")
     est = estimate_table(est)
     if "positions" in est:
         est_pos = tuple(tuple(p) for p in est["positions"])
