@@ -8,7 +8,7 @@ MAV_CMD_SET_MESSAGE_INTERVAL, as it always does).  Then one line per finding,
 and ``OK`` or one ``FAIL:`` line per problem (exit status 0 or 2):
 
 * the autopilot: connected, with its status (armed or not, ``nav_state``), or not within the
-  time;
+  time (naming ``link.target_system`` when only other systems' status came);
 * attitude samples and their rate: the control loop reads one per cycle, so below half the
   control rate (``[control] rate_hz``) is a failure;
 * mocap positions accepted and their rate, each refusal counted by its reason;
@@ -49,6 +49,7 @@ class Seen:
     mocap_listen: str
     seconds: float
     rate_hz: float
+    target_system: int = 1  # link.target_system: the autopilot's system id
     status: AutopilotStatus = field(default_factory=AutopilotStatus)
     attitude_t: list[float] = field(default_factory=list)
     mocap_t: list[float] = field(default_factory=list)
@@ -70,6 +71,11 @@ def findings(seen: Seen) -> tuple[int, list[str]]:
     st = seen.status
     if st.connected:
         lines.append(f"autopilot at {seen.endpoint}: connected, {st.describe()}")
+    elif seen.link_rejected.get("other_system"):
+        problems.append(f"no status of system {seen.target_system} (link.target_system) at "
+                        f"{seen.endpoint} within {seen.seconds:g} s, "
+                        f"{seen.link_rejected['other_system']} of other systems dropped "
+                        "(the warning names them)")  # fmt: skip
     else:
         problems.append(f"no autopilot status at {seen.endpoint} within {seen.seconds:g} s")
     att = _rate(seen.attitude_t)
@@ -130,7 +136,8 @@ def _watch(cfg: ServiceConfig, seconds: float) -> Seen:
         if exc.errno != errno.EADDRINUSE:
             raise
         raise port_in_use_error(cfg) from None
-    seen = Seen(link.endpoint, cfg.mocap.listen, seconds, cfg.control.rate_hz)
+    seen = Seen(link.endpoint, cfg.mocap.listen, seconds, cfg.control.rate_hz,
+                cfg.link.target_system)  # fmt: skip
     try:
         link.open()  # a link that does not open now is retried by its housekeeping
         end = time.monotonic() + seconds

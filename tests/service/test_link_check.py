@@ -50,6 +50,17 @@ def test_each_problem_is_a_fail_line():
     assert "FAIL: no attitude sample" in lines
 
 
+def test_only_other_systems_status_is_a_fail_line_naming_the_key():
+    seen = _seen(target_system=1, link_rejected={"other_system": 12},
+                 warnings=["vehicle_status of system 42 dropped: ..."])  # fmt: skip
+    status, lines = findings(seen)
+    assert status == 2
+    fail = ("FAIL: no status of system 1 (link.target_system) at udpin:127.0.0.1:14540 within "
+            "2 s, 12 of other systems dropped (the warning names them)")  # fmt: skip
+    assert lines.count(fail) == 1
+    assert "autopilot refused: other_system 12" in lines
+
+
 def _config(tmp_path, text: str) -> str:
     path = tmp_path / "companion.toml"
     path.write_text(f'[logging]\ndirectory = "{tmp_path / "logs"}"\n' + text)

@@ -128,7 +128,8 @@ class DdsCounters:
     out_of_order: int = 0  # attitude whose timestamp is not after the newest accepted one
     stale: int = 0  # attitude more than ATTITUDE_MAX_LAG_US behind PX4's newest timestamp
     no_rates: int = 0  # attitude without body rates that arrived with it
-    foreign_acks: int = 0  # acks of commands this backend did not send
+    foreign_acks: int = 0  # acks not addressed to this backend, or of no command it sent
+    other_system: int = 0  # vehicle_status of another system id than link.target_system
     write_errors: int = 0
     heartbeat_losses: int = 0
     reconnects: int = 0
@@ -144,6 +145,7 @@ class DdsCounters:
             "out_of_order": self.out_of_order,
             "stale": self.stale,
             "no_rates": self.no_rates,
+            "other_system": self.other_system,
             "write_errors": self.write_errors,
         }
 
@@ -153,8 +155,10 @@ class DdsAutopilot:
     interface; see the module docstring.
 
     ``cfg`` is the ``[autopilot]`` table; ``link`` the ``[link]`` table, of which the
-    companion's ``system_id`` / ``component_id`` (sources of its commands) and the autopilot's
-    ``target_system`` / ``target_component`` (until vehicle_status names them) apply.
+    companion's ``system_id`` / ``component_id`` (sources of its commands; an ack is this
+    backend's only when addressed to them) and the autopilot's ``target_system`` /
+    ``target_component`` (PX4's ``MAV_SYS_ID`` and its component: the target of every command;
+    a vehicle_status of another system id is counted in ``other_system`` and dropped) apply.
     ``wall`` is the clock of the liveness checks and (realtime) of the keep-alive period."""
 
     def __init__(
@@ -182,7 +186,7 @@ class DdsAutopilot:
         self._last_status_wall = -math.inf
         self._next_keepalive_wall = -math.inf
         self._keepalive_due = False  # send_motors found it due: housekeeping writes it
-        self._target = (link.target_system, link.target_component)
+        self._other_systems: set[int] = set()  # system ids of dropped statuses, said once
         self._last_attitude_us = -1  # PX4 time of the newest accepted attitude
         self._next_writer_check = -math.inf
         self._name_warnings: set[str] = set()  # other names of our topics, said once each
@@ -271,7 +275,8 @@ class DdsAutopilot:
             for r in got["vehicle_odometry"]:
                 self._set_rates(r, r.data.angular_velocity)
         for r in got["vehicle_status"]:
-            self._on_status(r)
+            if self._own_status(r):
+                self._on_status(r)
         for r in got["vehicle_command_ack"]:
             self._on_ack(r)
         for r in got["vehicle_attitude"]:
@@ -338,11 +343,26 @@ class DdsAutopilot:
             return now
         return now - round((r.taken_at - r.arrived_at) * 1e9)
 
+    def _own_status(self, r: Received) -> bool:
+        """Whether a vehicle_status is of the autopilot (``link.target_system``); another's is
+        counted in ``other_system``, dropped, and said once per system id (a "warning" event
+        naming it and the key, since PX4's ``MAV_SYS_ID`` may simply differ)."""
+        sysid = int(r.data.system_id)
+        if sysid == self.link.target_system:
+            return True
+        self.counters.other_system += 1
+        if sysid not in self._other_systems:
+            self._other_systems.add(sysid)
+            self._events.append(AutopilotEvent("warning", (
+                f"vehicle_status of system {sysid} dropped: the autopilot is system "
+                f"{self.link.target_system} (link.target_system); if this vehicle's PX4 has "
+                f"MAV_SYS_ID {sysid}, set link.target_system = {sysid}"
+            )))  # fmt: skip
+        return False
+
     def _on_status(self, r: Received) -> None:
         msg, st = r.data, self.status
         armed = msg.arming_state == ARMING_STATE_ARMED
-        if msg.system_id:
-            self._target = (msg.system_id, msg.component_id or self._target[1])
         if st.connected and (armed != st.armed or msg.nav_state != st.nav_state):
             self._events.append(
                 AutopilotEvent("mode", f"autopilot now {_describe(armed, msg.nav_state)}")
@@ -557,8 +577,8 @@ class DdsAutopilot:
             param1=param1,
             param2=param2,
             command=command,
-            target_system=self._target[0],
-            target_component=self._target[1],
+            target_system=self.link.target_system,
+            target_component=self.link.target_component,
             source_system=self.link.system_id,
             source_component=self.link.component_id,
             from_external=True,

@@ -6,7 +6,8 @@ It publishes ``vehicle_attitude``, ``vehicle_angular_velocity`` (or only
 ``offboard_control_mode`` and ``vehicle_command`` with PX4's reader QoS. Commands get PX4's
 answers: DO_SET_MODE to OFFBOARD only while the offboard keep-alive with ``direct_actuator``
 has arrived within the last second (else TEMPORARILY_REJECTED), arming only in OFFBOARD under
-the same condition.
+the same condition. Acks are addressed to the command's source system and component and
+stamped with PX4's time, as PX4's commander does (``Commander::answer_command``).
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ class FakePx4:
     publish_status: bool = True  # False: every topic but vehicle_status
     clock_us: int | None = None  # the timestamps' time (None: the monotonic clock)
     attitude_lag_us: int = 0  # vehicle_attitude stamped this much before the other topics
+    system_id: int = 1  # vehicle_status.system_id (PX4's MAV_SYS_ID)
+    ack_target: tuple[int, int] | None = None  # acks addressed here (None: the command's source)
+    ack_result: int | None = None  # every command answered so (None: as PX4 would)
     motors: list[list[float]] = field(default_factory=list)
     keepalives: list = field(default_factory=list)
     commands: list = field(default_factory=list)
@@ -102,7 +106,26 @@ class FakePx4:
     def _keepalive_fresh(self) -> bool:
         return time.monotonic() - self._last_keepalive < 1.0
 
+    def _now_us(self) -> int:
+        return int(time.monotonic() * 1e6) if self.clock_us is None else self.clock_us
+
     def _command(self, cmd) -> None:
+        result = self._result(cmd)
+        target = self.ack_target or (cmd.source_system, cmd.source_component)
+        tr = self.transport
+        ack = tr.new(
+            "vehicle_command_ack",
+            timestamp=self._now_us(),
+            command=cmd.command,
+            result=result,
+            target_system=target[0],
+            target_component=target[1],
+        )
+        tr.write("vehicle_command_ack", ack)
+
+    def _result(self, cmd) -> int:
+        if self.ack_result is not None:
+            return self.ack_result
         result = ACCEPTED
         if cmd.command == 176:  # DO_SET_MODE
             if int(cmd.param2) == 6 and self._keepalive_fresh():
@@ -116,19 +139,11 @@ class FakePx4:
                 result = TEMPORARILY_REJECTED
             else:
                 self.armed = cmd.param1 > 0.5
-        tr = self.transport
-        ack = tr.new(
-            "vehicle_command_ack",
-            command=cmd.command,
-            result=result,
-            target_system=cmd.source_system,
-            target_component=cmd.source_component,
-        )
-        tr.write("vehicle_command_ack", ack)
+        return result
 
     def _publish(self) -> None:
         tr = self.transport
-        now_us = int(time.monotonic() * 1e6) if self.clock_us is None else self.clock_us
+        now_us = self._now_us()
         q = self.quaternion if self.quaternion is not None else quat_from_euler(*self.euler)
         if self.rates_topic == "vehicle_angular_velocity":
             tr.write(
@@ -152,7 +167,7 @@ class FakePx4:
             timestamp=now_us,
             arming_state=ARMED if self.armed else DISARMED,
             nav_state=self.nav_state,
-            system_id=1,
+            system_id=self.system_id,
             component_id=1,
         )
         tr.write("vehicle_status", status)

@@ -525,3 +525,42 @@ def test_the_reaction_time_starts_as_on_the_mavlink_link(lockstep):
         assert start >= before and age_ms < 5.0
     else:
         assert 5.0 <= age_ms < 50.0
+
+
+# -- one autopilot: link.target_system ------------------------------------------------------------
+def test_a_status_of_another_system_is_counted_dropped_and_named_once(pair):
+    """Only link.target_system's vehicle_status is the autopilot's: another's never connects
+    the link, and the warning names the system id seen and the key to set."""
+    ap, fake = pair("1.16", system_id=42, armed=True, nav_state=NAV_OFFBOARD)
+    assert pump(ap, fake, lambda: ap.counters.other_system >= 5)
+    assert not ap.status.connected and not ap.status.armed
+    warnings = [e.detail for e in ap.drain_events() if e.kind == "warning"]
+    assert warnings == [
+        "vehicle_status of system 42 dropped: the autopilot is system 1 (link.target_system); "
+        "if this vehicle's PX4 has MAV_SYS_ID 42, set link.target_system = 42"
+    ]
+    assert ap.counters.rejected()["other_system"] >= 5
+
+
+def test_another_systems_status_changes_nothing_and_never_retargets_commands(pair, domain_id):
+    """A second vehicle on the domain (system 42, disarmed) beside ours (system 1, armed in
+    OFFBOARD): armed, nav_state and the target of every command stay ours."""
+    ap, fake = pair("1.16", armed=True, nav_state=NAV_OFFBOARD)
+    other = FakePx4("1.16", domain_id, system_id=42)
+    try:
+        assert pump(ap, fake, lambda: ap.status.connected)
+        ap.drain_events()
+        end = time.monotonic() + DEADLINE
+        while ap.counters.other_system < 10 and time.monotonic() < end:
+            other.step()
+            fake.step()
+            ap.poll()
+            assert ap.status.armed and ap.status.nav_state == NAV_OFFBOARD
+            time.sleep(0.01)
+        assert ap.counters.other_system >= 10
+        assert not [e for e in ap.drain_events() if e.kind == "mode"]
+        ap.request(ArmRequest(False))
+        assert pump(ap, fake, lambda: bool(fake.commands))
+        assert (fake.commands[-1].target_system, fake.commands[-1].target_component) == (1, 1)
+    finally:
+        other.close()
