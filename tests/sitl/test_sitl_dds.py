@@ -179,9 +179,10 @@ def test_face_refuses_foreign_and_unknown_commands_and_maps_nan_to_a_stopped_mot
 
     def command(number: int, p1: float, p2: float = 0.0) -> int:
         cmd = face.new("vehicle_command", command=number, param1=p1, param2=p2,
-                       target_system=1, source_system=1, source_component=191)  # fmt: skip
+                       target_system=1, source_system=5, source_component=191)  # fmt: skip
         ((_, ack),) = face.handle("vehicle_command", cmd)
-        assert (ack.command, ack.target_component) == (number, 191)
+        # addressed to the command's source, as PX4's commander answers
+        assert (ack.command, ack.target_system, ack.target_component) == (number, 5, 191)
         return ack.result
 
     assert command(176, 0.0, 6.0) == 2  # DENIED: no custom-mode flag

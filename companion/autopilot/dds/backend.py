@@ -378,7 +378,15 @@ class DdsAutopilot:
             self._events.append(AutopilotEvent("connected", f"vehicle_status: {st.describe()}"))
 
     def _on_ack(self, r: Received) -> None:
+        """An ack is the answer to this backend's command only when PX4 addressed it here: PX4
+        acks every command, a ground station's too, to the command's source system and
+        component (``Commander::answer_command``). Any other, or one of a command not
+        outstanding, is counted in ``foreign_acks`` and changes nothing."""
         msg = r.data
+        ours = (self.link.system_id, self.link.component_id)
+        if (int(msg.target_system), int(msg.target_component)) != ours:
+            self.counters.foreign_acks += 1
+            return
         params = self._requested.pop(msg.command, None)
         if params is None:
             self.counters.foreign_acks += 1

@@ -564,3 +564,21 @@ def test_another_systems_status_changes_nothing_and_never_retargets_commands(pai
         assert (fake.commands[-1].target_system, fake.commands[-1].target_component) == (1, 1)
     finally:
         other.close()
+
+
+def test_an_ack_addressed_to_another_system_is_foreign_and_changes_nothing(pair):
+    """PX4 acks a ground station's commands too: an ACCEPTED arm addressed to system 99 while
+    this backend's own arm is outstanding is not its answer."""
+    ap, fake = pair("1.16", ack_target=(99, 190), ack_result=0)
+    assert pump(ap, fake, lambda: ap.status.connected)
+    ap.request(ArmRequest(True))
+    assert pump(ap, fake, lambda: ap.counters.foreign_acks >= 1)
+    assert ap.last_ack(400) is None and not ap.status.armed
+    fake.ack_target = (1, 192)  # this system, another component
+    ap.request(ArmRequest(True))
+    assert pump(ap, fake, lambda: ap.counters.foreign_acks >= 2)
+    assert ap.last_ack(400) is None and not ap.status.armed
+    fake.ack_target = None  # to the command's source, as PX4 answers
+    ap.request(ArmRequest(True))
+    assert pump(ap, fake, lambda: ap.last_ack(400) is not None)
+    assert ap.last_ack(400).accepted and ap.counters.foreign_acks == 2
