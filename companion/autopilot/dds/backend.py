@@ -29,7 +29,16 @@ An attitude sample is handed to the core only with body rates that arrived withi
 quaternion is counted in ``bad_attitude``; one whose ``timestamp`` (PX4's, shifted into the
 agent's time like every topic's) is more than :data:`ATTITUDE_MAX_LAG_US` behind the newest
 ``timestamp`` of any topic read in ``stale``, else one not after the newest accepted attitude in
-``out_of_order`` (both dropped; a link loss forgets PX4's time, since PX4 may reboot meanwhile).
+``out_of_order`` (both dropped).  Before that, every sample of every topic is judged against
+PX4's clock (:class:`~companion.autopilot.dds.px4_time.Px4Time`): one more than
+:data:`CLOCK_AHEAD_US` past it is counted in ``clock_ahead``, one :data:`CLOCK_BEHIND_TIMEOUTS`
+link timeouts behind it in ``stale``, and dropped, so no stamp can become the reference the
+others are judged by; PX4's clock restarting (a reboot, a time-sync step) is followed, counted
+in ``clock_restarts`` and said once, and a link loss forgets the clock, since PX4 may reboot
+meanwhile.  In lockstep an attitude moves the service clock by at most
+:data:`LOCKSTEP_MAX_JUMP` plus the wall time since the last one that moved it (else
+``clock_ahead``).  Only ``link.target_system``'s vehicle_status is read (another's:
+``other_system``), and only acks addressed to the backend's own ids (others: ``foreign_acks``).
 The link is alive from the first vehicle_status; no sample of PX4 for
 ``autopilot.link_timeout`` s, or no vehicle_status for :data:`STATUS_STALE_FACTOR` times that,
 is a loss.  Every timestamp written is 0: PX4 replaces
@@ -52,6 +61,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from companion.autopilot.dds import topics
+from companion.autopilot.dds.px4_time import FITS, Px4Time
 from companion.autopilot.dds.transport import DdsTransport, Received
 from companion.autopilot.interface import (
     NAV_STATE_OFFBOARD,
@@ -86,6 +96,15 @@ RATES_MAX_AGE = 0.05  # s between an attitude's arrival and that of the rates pa
 WRITER_CHECK_PERIOD = 1.0  # s between two looks at discovery (other writers, topic names)
 STATUS_STALE_FACTOR = 4.0  # no vehicle_status for this many link_timeout: lost
 ATTITUDE_MAX_LAG_US = 100_000  # us: an attitude this far behind PX4's newest time is stale
+#: a sample more than ATTITUDE_MAX_LAG_US past PX4's newest time (advanced by the time since
+#: it arrived) is not of PX4's clock: one accepted X us ahead would make PX4's real attitudes
+#: stale for X - ATTITUDE_MAX_LAG_US (companion.autopilot.dds.px4_time)
+CLOCK_AHEAD_US = ATTITUDE_MAX_LAG_US
+#: ... nor one this many link_timeouts behind it (an older clock: a replay, a zero stamp)
+CLOCK_BEHIND_TIMEOUTS = 2.0
+#: lockstep: the service clock moves from one attitude by at most this (s) plus the wall time
+#: since the attitude that last moved it (the SITL free-runs on the wall clock while unstepped)
+LOCKSTEP_MAX_JUMP = 0.5
 QUAT_NORM_TOLERANCE = 0.01  # | |q| - 1 | above this: not an attitude
 ARMING_STATE_ARMED = 2  # VehicleStatus.ARMING_STATE_ARMED
 CMD_DO_SET_MODE = 176  # VehicleCommand.VEHICLE_CMD_DO_SET_MODE
@@ -126,7 +145,11 @@ class DdsCounters:
     undecodable: int = 0  # samples the transport could not decode (dropped)
     bad_attitude: int = 0  # non-finite or non-unit quaternion, non-finite rates
     out_of_order: int = 0  # attitude whose timestamp is not after the newest accepted one
-    stale: int = 0  # attitude more than ATTITUDE_MAX_LAG_US behind PX4's newest timestamp
+    stale: int = 0  # attitude more than ATTITUDE_MAX_LAG_US behind PX4's newest timestamp, or
+    #               # a sample of any topic far behind it (px4_time: another, older clock)
+    clock_ahead: int = 0  # a sample of any topic far past PX4's newest timestamp (px4_time);
+    #                     # lockstep: an attitude that would jump the clock (LOCKSTEP_MAX_JUMP)
+    clock_restarts: int = 0  # PX4's clock restarted or stepped, and was followed
     no_rates: int = 0  # attitude without body rates that arrived with it
     foreign_acks: int = 0  # acks not addressed to this backend, or of no command it sent
     other_system: int = 0  # vehicle_status of another system id than link.target_system
@@ -144,6 +167,7 @@ class DdsCounters:
             "bad_attitude": self.bad_attitude,
             "out_of_order": self.out_of_order,
             "stale": self.stale,
+            "clock_ahead": self.clock_ahead,
             "no_rates": self.no_rates,
             "other_system": self.other_system,
             "write_errors": self.write_errors,
@@ -190,7 +214,9 @@ class DdsAutopilot:
         self._last_attitude_us = -1  # PX4 time of the newest accepted attitude
         self._next_writer_check = -math.inf
         self._name_warnings: set[str] = set()  # other names of our topics, said once each
-        self._newest_px4_us = -1  # the newest PX4 timestamp of any topic read
+        behind_us = round(CLOCK_BEHIND_TIMEOUTS * cfg.link_timeout * 1e6)
+        self._px4_time = Px4Time(ahead_us=CLOCK_AHEAD_US, behind_us=behind_us)  # PX4's clock
+        self._clock_moved_at: float | None = None  # lockstep: arrival of the clock's attitude
         #: (service time, PX4 us) of the newest accepted attitude: PX4's clock for positions
         self._px4_clock: tuple[float, int] | None = None
         self._next_position_t = -math.inf  # sample time from which the next position is sent
@@ -262,9 +288,7 @@ class DdsAutopilot:
         self.counters.received += n
         newest = max(r.arrived_at for v in got.values() for r in v)
         self._last_sample_wall = max(self._last_sample_wall, newest)
-        for v in got.values():
-            for r in v:
-                self._newest_px4_us = max(self._newest_px4_us, int(r.data.timestamp))
+        got = self._on_px4_clock(got)
         for r in got["vehicle_angular_velocity"]:
             self._set_rates(r, r.data.xyz)
         if got["vehicle_angular_velocity"] and not self._angular_velocity_seen:
@@ -275,8 +299,7 @@ class DdsAutopilot:
             for r in got["vehicle_odometry"]:
                 self._set_rates(r, r.data.angular_velocity)
         for r in got["vehicle_status"]:
-            if self._own_status(r):
-                self._on_status(r)
+            self._on_status(r)
         for r in got["vehicle_command_ack"]:
             self._on_ack(r)
         for r in got["vehicle_attitude"]:
@@ -287,6 +310,39 @@ class DdsAutopilot:
                 pwm = tuple(float(x) for x in r.data.output[:n])
                 self._outputs.append(MotorOutputs(self._service_time(r), pwm))
         return out
+
+    def _on_px4_clock(self, got: dict[str, list[Received]]) -> dict[str, list[Received]]:
+        """The samples of ``got`` on PX4's clock, judged in arrival order (a vehicle_status
+        of another system first leaves: its clock is not this autopilot's): one too far ahead
+        is counted in ``clock_ahead``, one too far behind in ``stale``, and both dropped.  A
+        restart of PX4's clock (a reboot, a time-sync step) that :class:`Px4Time` follows
+        forgets the attitude's references and is said once (a "warning" event)."""
+        clock = self._px4_time
+        restarts = clock.restarts
+        kept: dict[str, list[Received]] = {key: [] for key in got}
+        arrivals = sorted(((r, key) for key, v in got.items() for r in v),
+                          key=lambda pair: pair[0].arrived_at)  # fmt: skip
+        for r, key in arrivals:
+            if key == "vehicle_status" and not self._own_status(r):
+                continue
+            reason = clock.place(int(r.data.timestamp), r.arrived_at)
+            if reason == FITS:
+                kept[key].append(r)
+            else:
+                setattr(self.counters, reason, getattr(self.counters, reason) + 1)
+        if clock.restarts != restarts:
+            self._px4_clock_restarted()
+        return kept
+
+    def _px4_clock_restarted(self) -> None:
+        self.counters.clock_restarts += 1
+        self._last_attitude_us = -1
+        self._rates = None
+        self._px4_clock = None
+        self._events.append(AutopilotEvent("warning", (
+            f"PX4's clock restarted or stepped (a reboot or a time-sync step; "
+            f"{self.counters.clock_restarts} so far): following the new one"
+        )))  # fmt: skip
 
     def _service_time(self, r: Received) -> float:
         """The service time at which ``r`` arrived."""
@@ -303,7 +359,7 @@ class DdsAutopilot:
             self.counters.bad_attitude += 1
             return
         t_us = int(r.data.timestamp)
-        if t_us < self._newest_px4_us - ATTITUDE_MAX_LAG_US:
+        if t_us < self._px4_time.newest_us - ATTITUDE_MAX_LAG_US:
             self.counters.stale += 1
             return
         if t_us <= self._last_attitude_us:
@@ -317,19 +373,35 @@ class DdsAutopilot:
         if not math.isfinite(p + q_rate + r_rate):
             self.counters.bad_attitude += 1
             return
-        self._last_attitude_us = t_us
-        roll, pitch, yaw = ned_quat_to_euler(q)
         if self.clock.lockstep:
             sample_us = r.data.timestamp_sample or t_us
             t_msg = sample_us * 1e-6
+            if not self._lockstep_step(t_msg, r.arrived_at):
+                self.counters.clock_ahead += 1
+                return
+            self._last_attitude_us = t_us
             self.clock.observe(t_msg)
             t = self.clock.stamp(t_msg)
             self._px4_clock = (t, sample_us)
         else:
+            self._last_attitude_us = t_us
             t = self._service_time(r)
             self._px4_clock = (t, t_us)
         self.last_attitude_ns = self._attitude_in_ns(r)
+        roll, pitch, yaw = ned_quat_to_euler(q)
         out.append(AttitudeSample(t, *ned_attitude_to_ctrl(roll, pitch, yaw, p, q_rate, r_rate)))
+
+    def _lockstep_step(self, t_msg: float, arrived_at: float) -> bool:
+        """Lockstep: whether an attitude of PX4 time ``t_msg`` (s) may move the service clock,
+        by at most :data:`LOCKSTEP_MAX_JUMP` plus the wall time since the attitude that last
+        moved it (any step before the first)."""
+        moved = self._clock_moved_at
+        jump = t_msg - self.clock.now()
+        if moved is not None and jump > LOCKSTEP_MAX_JUMP + max(0.0, arrived_at - moved):
+            return False
+        if moved is None or t_msg > self.clock.now():
+            self._clock_moved_at = arrived_at
+        return True
 
     def _attitude_in_ns(self, r: Received) -> int:
         """``perf_counter_ns()`` of ``r``'s attitude coming in, the start of the reaction time
@@ -473,7 +545,8 @@ class DdsAutopilot:
         self._requested.clear()
         self._rates = None
         self._next_keepalive_wall = -math.inf
-        self._last_attitude_us = self._newest_px4_us = -1  # PX4 may have rebooted meanwhile
+        self._last_attitude_us = -1  # PX4 may have rebooted meanwhile
+        self._px4_time.reset()
         self._px4_clock = None
         self._events.append(AutopilotEvent("lost", why))
 

@@ -53,7 +53,8 @@ class FakePx4:
     nav_state: int = NAV_POSCTL
     silent: bool = False  # publish nothing (a dead link)
     publish_status: bool = True  # False: every topic but vehicle_status
-    clock_us: int | None = None  # the timestamps' time (None: the monotonic clock)
+    clock_us: int | None = None  # the timestamps' time (None: the monotonic clock ...)
+    clock_offset_us: int = 0  # ... plus this (a PX4 that booted earlier, or later: a reboot)
     attitude_lag_us: int = 0  # vehicle_attitude stamped this much before the other topics
     system_id: int = 1  # vehicle_status.system_id (PX4's MAV_SYS_ID)
     ack_target: tuple[int, int] | None = None  # acks addressed here (None: the command's source)
@@ -107,7 +108,46 @@ class FakePx4:
         return time.monotonic() - self._last_keepalive < 1.0
 
     def _now_us(self) -> int:
-        return int(time.monotonic() * 1e6) if self.clock_us is None else self.clock_us
+        if self.clock_us is not None:
+            return self.clock_us
+        return int(time.monotonic() * 1e6) + self.clock_offset_us
+
+    def reboot(self) -> None:
+        """PX4 starts again: its clock from 0.1 s."""
+        self.clock_us = None
+        self.clock_offset_us = 100_000 - int(time.monotonic() * 1e6)
+
+    def write_attitude(self, timestamp: int) -> None:
+        """One body-rates sample and one attitude (level) stamped ``timestamp``, out of turn."""
+        tr = self.transport
+        tr.write(
+            "vehicle_angular_velocity",
+            tr.new("vehicle_angular_velocity", timestamp=timestamp, xyz=[0.0] * 3),
+        )
+        tr.write(
+            "vehicle_attitude",
+            tr.new(
+                "vehicle_attitude",
+                timestamp=timestamp,
+                timestamp_sample=timestamp,
+                q=[1.0, 0.0, 0.0, 0.0],
+            ),
+        )
+
+    def write_status(self, timestamp: int, armed: bool, nav_state: int) -> None:
+        """One vehicle_status of this system stamped ``timestamp``, out of turn."""
+        tr = self.transport
+        tr.write(
+            "vehicle_status",
+            tr.new(
+                "vehicle_status",
+                timestamp=timestamp,
+                arming_state=ARMED if armed else DISARMED,
+                nav_state=nav_state,
+                system_id=self.system_id,
+                component_id=1,
+            ),
+        )
 
     def _command(self, cmd) -> None:
         result = self._result(cmd)

@@ -302,14 +302,15 @@ def test_out_of_order_and_stale_attitude_is_counted_and_dropped(pair):
     fake.clock_us = 9_995_000  # 5 ms back: every topic, so not stale, but out of order
     assert pump(ap, fake, lambda: ap.counters.out_of_order >= 3, samples)
     assert len(samples) == n and ap.counters.stale == 0
-    fake.clock_us, fake.attitude_lag_us = 20_000_000, 500_000  # attitude 0.5 s behind the rates
+    fake.clock_us, fake.attitude_lag_us = 10_050_000, 500_000  # attitude 0.5 s behind the rates
     assert pump(ap, fake, lambda: ap.counters.stale >= 3, samples)
     assert len(samples) == n
     rejected = ap.counters.rejected()
     assert rejected["out_of_order"] >= 3 and rejected["stale"] >= 3
     fake.attitude_lag_us = 0  # in order and fresh again: accepted
-    fake.clock_us = 20_010_000
+    fake.clock_us = 10_060_000
     assert pump(ap, fake, lambda: len(samples) > n, samples)
+    assert ap.counters.clock_ahead == 0 and ap.counters.clock_restarts == 0
 
 
 def test_link_loss_forgets_px4_time(pair):
@@ -582,3 +583,69 @@ def test_an_ack_addressed_to_another_system_is_foreign_and_changes_nothing(pair)
     ap.request(ArmRequest(True))
     assert pump(ap, fake, lambda: ap.last_ack(400) is not None)
     assert ap.last_ack(400).accepted and ap.counters.foreign_acks == 2
+
+
+# -- PX4's clock: future stamps, restarts, lockstep jumps ----------------------------------------
+def _flowing(ap, fake, samples: list, more: int = 20) -> bool:
+    """Pump until ``more`` further attitude samples have been accepted."""
+    n = len(samples)
+    return pump(ap, fake, lambda: len(samples) >= n + more, samples)
+
+
+def test_a_future_stamp_on_any_topic_is_dropped_and_blocks_nothing(pair):
+    """A vehicle_status stamped 2**63 (this system, armed in OFFBOARD) and an attitude 20 s
+    ahead of PX4: both counted in clock_ahead and dropped; PX4's attitudes keep coming."""
+    ap, fake = pair("1.16")
+    samples: list = []
+    assert pump(ap, fake, lambda: ap.status.connected and bool(samples), samples)
+    fake.write_status(2**63, armed=True, nav_state=NAV_OFFBOARD)
+    fake.write_attitude(fake._now_us() + 20_000_000)
+    assert pump(ap, fake, lambda: ap.counters.clock_ahead >= 3, samples)
+    assert _flowing(ap, fake, samples)
+    assert not ap.status.armed and ap.status.nav_state == 2
+    assert ap.counters.stale == 0 and ap.counters.clock_restarts == 0
+    assert all(abs(s.phi - 0.1) < 1e-4 for s in samples)  # never the forged level attitude
+    assert ap.counters.rejected()["clock_ahead"] == ap.counters.clock_ahead
+
+
+def test_a_px4_rebooting_within_the_link_timeout_is_followed(pair):
+    """PX4's clock starts again from zero with no gap long enough to lose the link: the
+    restart is counted, said once, and PX4's new attitudes are accepted."""
+    ap, fake = pair("1.16", clock_offset_us=600_000_000)  # up for 10 minutes
+    samples: list = []
+    assert pump(ap, fake, lambda: ap.status.connected and bool(samples), samples)
+    ap.drain_events()
+    fake.reboot()
+    assert pump(ap, fake, lambda: ap.counters.clock_restarts == 1, samples)
+    assert _flowing(ap, fake, samples)
+    warnings = [e.detail for e in ap.drain_events() if e.kind == "warning"]
+    assert warnings == ["PX4's clock restarted or stepped (a reboot or a time-sync step; "
+                        "1 so far): following the new one"]  # fmt: skip
+    assert ap.counters.heartbeat_losses == 0 and ap.counters.clock_restarts == 1
+
+
+def test_lockstep_one_attitude_cannot_jump_the_service_clock(domain_id):
+    """Lockstep: an attitude stamped 2**64 - 1 never becomes the service's time, while
+    connected nor as the first sample after a link loss."""
+    cfg = AutopilotConfig(backend="px4-dds", px4_version="1.16", domain_id=domain_id,
+                          link_timeout=0.3)  # fmt: skip
+    ap = DdsAutopilot(cfg, LinkConfig(), LockstepClock())
+    fake = FakePx4("1.16", domain_id)
+    try:
+        assert ap.open()
+        samples: list = []
+        assert pump(ap, fake, lambda: ap.status.connected and bool(samples), samples)
+        fake.write_attitude(2**64 - 1)
+        assert pump(ap, fake, lambda: ap.counters.clock_ahead >= 2, samples)
+        assert _flowing(ap, fake, samples)
+        assert ap.clock.now() < 1e7  # PX4's (monotonic) seconds, not 1.8e13
+        fake.silent = True
+        assert pump(ap, fake, lambda: not ap.status.connected, samples)
+        fake.write_attitude(2**64 - 1)  # the first sample after the loss
+        fake.silent = False
+        assert _flowing(ap, fake, samples)
+        assert ap.clock.now() < 1e7 and max(s.t for s in samples) < 1e7
+        assert ap.counters.clock_ahead >= 3
+    finally:
+        ap.close()
+        fake.close()
