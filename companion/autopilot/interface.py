@@ -32,6 +32,7 @@ for PX4 v1.15 and later (docs/px4-dds.md).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any, Literal, Protocol
@@ -102,8 +103,10 @@ class AutopilotStatus:
 
 @dataclass(frozen=True, slots=True)
 class AutopilotEvent:
-    """Something the service may act on or log: ``kind`` is "connected", "lost", "ack",
-    "mode" (armed or mode changed), "statustext" (the autopilot's text), "warning" (a state
+    """Something the service may act on or log: ``kind`` is "connected", "lost", "ack"
+    (``value`` the command), "refused" (the autopilot refused arming, disarming or OFFBOARD:
+    ``detail`` says which and why in words, :func:`refusal`; ``value`` the command), "mode"
+    (armed or mode changed), "statustext" (the autopilot's text), "warning" (a state
     of the link the operator must see), "param" (a parameter's value: ``detail`` its name,
     ``value`` the number, integers decoded) or "params_unavailable" (the backend cannot read
     parameters); ``detail`` a line of text."""
@@ -173,6 +176,27 @@ class CommandAck:
     @property
     def accepted(self) -> bool:
         return self.result == 0
+
+
+#: MAV_RESULT / VEHICLE_CMD_RESULT (the same values) in words
+RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
+                4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}  # fmt: skip
+RESULT_IN_PROGRESS = 5
+#: the commands whose refusal the service shows: what each asks for, in words
+REQUEST_NAMES = {400: "arming or disarming", 176: "the OFFBOARD mode request"}
+
+
+def refusal(command: int, result: int, params: Sequence[float] | None = None) -> str | None:
+    """The refusal of an arm / disarm or mode ``command`` (``params``: its param1, param2 as
+    sent) by the autopilot's ``result`` in words, e.g. "arming refused by the autopilot:
+    TEMPORARILY_REJECTED (result 1)"; None if accepted, in progress, or another command."""
+    if command not in REQUEST_NAMES or result in (0, RESULT_IN_PROGRESS):
+        return None
+    what = REQUEST_NAMES[command]
+    if command == 400 and params is not None:
+        what = "arming" if params[0] > 0.5 else "disarming"
+    name = RESULT_NAMES.get(result, "unknown result")
+    return f"{what} refused by the autopilot: {name} (result {result})"
 
 
 class Counters(Protocol):

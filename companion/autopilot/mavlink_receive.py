@@ -16,6 +16,7 @@ from companion.autopilot.interface import (
     AutopilotEvent,
     CommandAck,
     MotorOutputs,
+    refusal,
 )
 from companion.autopilot.mavlink_config import (
     AUTOPILOT_TYPES,
@@ -327,7 +328,12 @@ class LinkReceiver:
                 self.status.armed = params[0] > 0.5
             elif msg.command == mavlink.MAV_CMD_DO_SET_MODE:
                 self.status.set_mode(int(params[1]) << 16)
-        self.events.append(AutopilotEvent("ack", f"command {msg.command}: result {msg.result}"))
+        self.events.append(
+            AutopilotEvent("ack", f"command {msg.command}: result {msg.result}", msg.command)
+        )
+        why = None if params is None else refusal(msg.command, msg.result, params)
+        if why is not None:  # of a command this link sent
+            self.events.append(AutopilotEvent("refused", why, msg.command))
 
     def _on_actuator_outputs(self, msg: Any, out: list[AttitudeSample]) -> None:
         """ACTUATOR_OUTPUT_STATUS: kept (PWM us of the first ``active`` outputs) while watched."""

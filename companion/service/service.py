@@ -192,6 +192,8 @@ class Service:
         self._link_detail = ""  # the health's link detail as last sent
         self._next_counter_log = 0.0
         self._last_rejected: dict[str, int] = {}
+        #: command -> (the autopilot's refusal in words, how many times in a row)
+        self._refusals: dict[int, tuple[str, int]] = {}
         self._stop_event = threading.Event()
 
     @property
@@ -421,12 +423,34 @@ class Service:
         elif ev.kind == "mode":
             log.info("%s", ev.detail)
             self._event(t, "autopilot", ev.detail)
+        elif ev.kind == "refused":
+            self._on_refusal(t, int(ev.value), ev.detail)
+        elif ev.kind == "ack":
+            ack = self.link.last_ack(int(ev.value)) if math.isfinite(ev.value) else None
+            if ack is not None and ack.accepted:
+                self._refusals.pop(ack.command, None)
+            log.debug("%s: %s", ev.kind, ev.detail)
         elif ev.kind == "param":
             self.geometry.on_value(ev.detail, ev.value)
         elif ev.kind == "params_unavailable":
             self.geometry.not_available(ev.detail)
         else:
             log.debug("%s: %s", ev.kind, ev.detail)
+
+    def _on_refusal(self, t: float, command: int, why: str) -> None:
+        """The autopilot refused arming, disarming or OFFBOARD: a warning (and a state-log
+        event) when the refusal is new or its reason changed, counted while it repeats (the
+        sequence retries); shown in ``status`` until the autopilot accepts that command."""
+        last, n = self._refusals.get(command, ("", 0))
+        self._refusals[command] = (why, n + 1 if why == last else 1)
+        if why != last:
+            log.warning("%s", why)
+            self._event(t, "autopilot", why)
+
+    def autopilot_refusals(self) -> list[str]:
+        """The standing refusals of the autopilot, in words, with how often each came."""
+        return [why if n == 1 else f"{why}, {n} times"
+                for why, n in self._refusals.values()]  # fmt: skip
 
     def _check_geometry(self, t: float) -> None:
         """After the first HEARTBEAT: (re)request the autopilot's layout parameters, and hand
@@ -534,6 +558,7 @@ class Service:
             "phase": self.seq.phase,
             "hold": self.seq.hold,
             "refusal": self.seq.refusal,
+            "autopilot_refusals": self.autopilot_refusals(),
             "airborne": airborne(self.core, self.clock.now()),
             "connected": ap.connected,
             "armed": ap.armed,

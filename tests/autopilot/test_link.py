@@ -221,6 +221,31 @@ def test_acks_update_arming_and_mode(udp_link):
     assert link.last_ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM).result == mavlink.MAV_RESULT_ACCEPTED
 
 
+def test_a_refused_arm_or_mode_is_a_refused_event_in_words(udp_link):
+    link, peer = udp_link
+    peer.send(peer.heartbeat())
+    pump(link, 0.05)
+    link.set_offboard()
+    link.arm(True)
+    link.drain_events()
+    peer.send(
+        peer.mav.command_ack_encode(
+            mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_TEMPORARILY_REJECTED, 0, 0, 0, 0
+        )
+    )
+    peer.send(peer.mav.command_ack_encode(mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+                                          mavlink.MAV_RESULT_DENIED, 0, 0, 0, 0))  # fmt: skip
+    pump(link, 0.05)
+    refused = [(e.detail, e.value) for e in link.drain_events() if e.kind == "refused"]
+    assert refused == [
+        ("the OFFBOARD mode request refused by the autopilot: TEMPORARILY_REJECTED (result 1)",
+         mavlink.MAV_CMD_DO_SET_MODE),
+        ("arming refused by the autopilot: DENIED (result 2)",
+         mavlink.MAV_CMD_COMPONENT_ARM_DISARM),
+    ]  # fmt: skip
+    assert not link.status.armed and not link.status.offboard
+
+
 def test_actuator_targets_group0_controls(udp_link):
     link, peer = udp_link
     peer.send(peer.heartbeat())

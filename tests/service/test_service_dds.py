@@ -62,3 +62,34 @@ def test_service_flies_the_sequence_over_dds(tmp_path, domain_id):
         px4.close()
     assert code == 0 and disarmed
     assert fake.commands[-1].command == 400 and fake.commands[-1].param1 == 0.0
+
+
+def test_a_refused_mode_request_is_a_warning_and_shown_in_status(tmp_path, domain_id, caplog):
+    """PX4 refuses OFFBOARD (TEMPORARILY_REJECTED) at every try: one warning in words, the
+    refusal and its count in the status reply while the sequence retries; gone once PX4
+    accepts."""
+    (mocap,) = free_udp_ports(1)
+    cfg = service_config_from_mapping(
+        {
+            "autopilot": {"backend": "px4-dds", "px4_version": "1.16", "domain_id": domain_id},
+            "mocap": {"listen": f"127.0.0.1:{mocap}"},
+            "sequence": {"auto_arm": True, "run_state": str(tmp_path / "run-state.json")},
+            "logging": {"directory": str(tmp_path)},
+        }
+    )
+    why = "the OFFBOARD mode request refused by the autopilot: TEMPORARILY_REJECTED (result 1)"
+    px4 = Stepping(FakePx4("1.16", domain_id, ack_result=1))
+    run = Running(cfg)
+    svc, fake = run.service, px4.fake
+    try:
+        assert wait_for(lambda: any("3 times" in r for r in svc.autopilot_refusals()), 20.0)
+        assert svc.autopilot_refusals()[0].startswith(why + ", ")
+        assert svc.status()["autopilot_refusals"][0].startswith(why)
+        warned = [r for r in caplog.records if r.levelname == "WARNING" and r.message == why]
+        assert len(warned) == 1  # said once while it repeats
+        fake.ack_result = None  # PX4 accepts from now on
+        assert wait_for(lambda: fake.nav_state == NAV_OFFBOARD and fake.armed, 20.0)
+        assert wait_for(lambda: svc.status()["autopilot_refusals"] == [], 5.0)
+    finally:
+        run.stop()
+        px4.close()

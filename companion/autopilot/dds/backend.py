@@ -74,6 +74,7 @@ from companion.autopilot.interface import (
     MotorCommand,
     MotorOutputs,
     ParamRequest,
+    refusal,
 )
 from companion.core.frames import ctrl_to_ned, ned_attitude_to_ctrl, ned_quat_to_euler
 from companion.core.measurements import AttitudeSample, PositionSample
@@ -470,7 +471,12 @@ class DdsAutopilot:
                 self.status.armed = params[0] > 0.5
             elif ack.command == CMD_DO_SET_MODE and params[1] == OFFBOARD_MAIN_MODE:
                 self.status.nav_state = NAV_STATE_OFFBOARD
-        self._events.append(AutopilotEvent("ack", f"command {ack.command}: result {ack.result}"))
+        self._events.append(
+            AutopilotEvent("ack", f"command {ack.command}: result {ack.result}", ack.command)
+        )
+        why = refusal(ack.command, ack.result, params)
+        if why is not None:
+            self._events.append(AutopilotEvent("refused", why, ack.command))
 
     # -- health --------------------------------------------------------------------------------
     def housekeeping(self) -> None:
