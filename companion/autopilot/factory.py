@@ -26,17 +26,19 @@ def make_autopilot(
     *,
     tlog: Any = None,
     signing: MavlinkSigning | None = None,
+    read_only: bool = False,
 ) -> Autopilot:
     """The backend ``autopilot`` selects, not yet opened.
 
     ``link`` is the ``[link]`` table (:class:`~companion.autopilot.mavlink_link.LinkConfig`):
     the MAVLink backend's, and its ``system_id`` / ``component_id`` / ``target_*`` for DDS
-    commands.  ``tlog`` and ``signing`` apply to MAVLink only."""
+    commands.  ``tlog`` and ``signing`` apply to MAVLink only; ``read_only`` to DDS only (no
+    DataWriter: ``companion check-link``; the MAVLink backend always sends its HEARTBEAT)."""
     autopilot.validate()
     if autopilot.backend == "px4-dds":
         from companion.autopilot.dds.backend import DdsAutopilot
 
-        return DdsAutopilot(autopilot, link, clock)
+        return DdsAutopilot(autopilot, link, clock, read_only=read_only)
     if signing is None:
         return AutopilotLink(link, clock, tlog)
     return SignedAutopilotLink(

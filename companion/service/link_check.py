@@ -4,8 +4,9 @@ For ``seconds`` it opens the configured autopilot backend (MAVLink, signed if co
 PX4's uXRCE-DDS topics) and the mocap socket as ``companion run`` does, reads everything, and
 commands nothing: no set-point, no offboard keep-alive, no mode or arming request (the MAVLink
 backend sends the companion's HEARTBEAT and asks for its message rates with
-MAV_CMD_SET_MESSAGE_INTERVAL, as it always does).  Then one line per finding,
-and ``OK`` or one ``FAIL:`` line per problem (exit status 0 or 2):
+MAV_CMD_SET_MESSAGE_INTERVAL, as it always does; the DDS backend opens read-only, with no
+DataWriter, so a flying companion sees no second writer of ``actuator_motors``).  Then one
+line per finding, and ``OK`` or one ``FAIL:`` line per problem (exit status 0 or 2):
 
 * the autopilot: connected, with its status (armed or not, ``nav_state``), or not within the
   time (naming ``link.target_system`` when only other systems' status came);
@@ -129,7 +130,7 @@ def _watch(cfg: ServiceConfig, seconds: float) -> Seen:
     if cfg.autopilot.backend == "mavlink" and cfg.signing.enabled:
         signing = MavlinkSigning(load_key(cfg.signing), cfg.signing.link_id,
                                  cfg.signing.allow_unsigned_in)  # fmt: skip
-    link = make_autopilot(cfg.autopilot, cfg.link, clock, signing=signing)
+    link = make_autopilot(cfg.autopilot, cfg.link, clock, signing=signing, read_only=True)
     try:
         mocap = MocapReceiver(cfg.mocap)
     except OSError as exc:

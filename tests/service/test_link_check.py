@@ -80,20 +80,24 @@ def test_over_mavlink_it_sees_the_autopilot_and_the_mocap_and_commands_nothing(t
     assert set(ap.commands) <= {mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
 
 
-def test_over_dds_it_sees_px4s_topics_and_sends_no_keepalive(tmp_path, domain_id):
+def _check_over_dds(tmp_path, domain_id, **fake_kw) -> tuple[int, list[str], FakePx4, set]:
+    """check-link against a fake PX4 at 100 Hz and a mocap sender beside it; also every topic
+    the check's participant published, as PX4's side discovered it while the check ran."""
     (mocap,) = free_udp_ports(1)
     cfg = _config(tmp_path, f'[autopilot]\nbackend = "px4-dds"\npx4_version = "1.17"\n'
                             f"domain_id = {domain_id}\n"
                             f'[mocap]\nlisten = "127.0.0.1:{mocap}"\n')  # fmt: skip
-    fake = FakePx4("1.17", domain_id)
+    fake = FakePx4("1.17", domain_id, **fake_kw)
+    published: set[str] = set()
     stop = threading.Event()
 
-    def px4() -> None:  # PX4 at 100 Hz, and a mocap sender beside it
+    def px4() -> None:
         enc = mavlink.MAVLink(None, 255, 197)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             t = 0
             while not stop.is_set():
                 fake.step()
+                published.update(fake.transport.other_topics())
                 t += 10_000
                 msg = enc.att_pos_mocap_encode(t, (1, 0, 0, 0), 0.0, 0.0, -1.0)
                 s.sendto(msg.pack(enc), ("127.0.0.1", mocap))
@@ -107,9 +111,34 @@ def test_over_dds_it_sees_px4s_topics_and_sends_no_keepalive(tmp_path, domain_id
         stop.set()
         thread.join(timeout=5.0)
         fake.close()
+    return status, lines, fake, published
+
+
+def test_over_dds_it_sees_px4s_topics_and_sends_no_keepalive(tmp_path, domain_id):
+    status, lines, fake, published = _check_over_dds(tmp_path, domain_id)
     assert status == 0, lines
     assert "connected, disarmed" in lines[0] and "PX4 1.17" in lines[0]
     assert fake.motors == [] and fake.keepalives == [] and fake.commands == []
+
+
+def test_over_dds_the_check_creates_no_writer_at_all(tmp_path, domain_id):
+    """A flying companion would take a writer of actuator_motors for a second one: the check
+    opens the backend read-only, and PX4's side discovers no topic published by it."""
+    from companion.autopilot.dds import topics
+
+    status, lines, _, published = _check_over_dds(tmp_path, domain_id)
+    assert status == 0, lines
+    assert topics.topic_name(topics.ACTUATOR_MOTORS, "1.17") == "rt/fmu/in/actuator_motors"
+    assert published == set()  # no actuator_motors, keep-alive, command or odometry writer
+
+
+def test_over_dds_another_systems_px4_is_a_fail_naming_the_key(tmp_path, domain_id):
+    status, lines, _, _ = _check_over_dds(tmp_path, domain_id, system_id=7)
+    assert status == 2
+    fails = [x for x in lines if x.startswith("FAIL: no status of system 1 (link.target_system)")]
+    assert len(fails) == 1, lines
+    assert any("vehicle_status of system 7 dropped" in x and "link.target_system = 7" in x
+               for x in lines)  # fmt: skip
 
 
 def test_a_port_in_use_is_one_line_naming_the_key(tmp_path):

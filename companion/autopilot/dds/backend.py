@@ -184,7 +184,9 @@ class DdsAutopilot:
     backend's only when addressed to them) and the autopilot's ``target_system`` /
     ``target_component`` (PX4's ``MAV_SYS_ID`` and its component: the target of every command;
     a vehicle_status of another system id is counted in ``other_system`` and dropped) apply.
-    ``wall`` is the clock of the liveness checks and (realtime) of the keep-alive period."""
+    ``wall`` is the clock of the liveness checks and (realtime) of the keep-alive period.
+    ``read_only`` (``companion check-link``): the transport has readers alone, no DataWriter
+    of any topic, and nothing is ever written (motors, keep-alive, commands, positions)."""
 
     def __init__(
         self,
@@ -192,12 +194,14 @@ class DdsAutopilot:
         link: Any,
         clock: Clock,
         wall: Callable[[], float] = time.monotonic,
+        read_only: bool = False,
     ) -> None:
         cfg.validate()
         self.cfg = cfg
         self.link = link
         self.clock = clock
         self.wall = wall
+        self.read_only = read_only
         self.status = AutopilotStatus()
         self.counters = DdsCounters()
         self.last_attitude_ns = 0
@@ -239,19 +243,23 @@ class DdsAutopilot:
         ns = self.cfg.namespace.strip("/") or "(none)"
         return f"px4-dds PX4 {self.cfg.release} domain {self.cfg.domain_id} namespace {ns}"
 
+    def _output_topics(self) -> tuple[topics.TopicSpec, ...]:
+        if self.read_only:
+            return ()
+        return OUTPUTS + ((topics.VEHICLE_VISUAL_ODOMETRY,) if self.cfg.forward_mocap else ())
+
     def open(self) -> bool:
-        """Create the DDS participant, readers and writers (once)."""
+        """Create the DDS participant, readers and writers (once; no writer if read-only)."""
         if self.transport is None:
             self.transport = DdsTransport(
                 self.cfg.release,
                 domain_id=self.cfg.domain_id,
                 namespace=self.cfg.namespace or None,
                 inputs=INPUTS + ((topics.ACTUATOR_OUTPUTS,) if self._watch_outputs else ()),
-                outputs=OUTPUTS
-                + ((topics.VEHICLE_VISUAL_ODOMETRY,) if self.cfg.forward_mocap else ()),
+                outputs=self._output_topics(),
                 wake_on=WAKE_ON,
             )
-            log.info("DDS open: %s", self.endpoint)
+            log.info("DDS open: %s%s", self.endpoint, " (read-only)" if self.read_only else "")
         return True
 
     def close(self) -> None:
@@ -489,7 +497,7 @@ class DdsAutopilot:
         wall = self.wall()
         if self.transport is not None and wall >= self._next_writer_check:
             self._next_writer_check = wall + WRITER_CHECK_PERIOD
-            self._check_motor_writers(self.transport.other_writers("actuator_motors"))
+            self._check_motor_writers(self.transport.other_writers(topics.ACTUATOR_MOTORS))
             self._check_topic_names(self.transport.other_topics())
         if not st.connected:
             return
@@ -591,7 +599,7 @@ class DdsAutopilot:
         written between an attitude and its motors, and in lockstep the motors' arrival is
         what steps PX4)."""
         tr = self.transport
-        if tr is None:
+        if tr is None or self.read_only:
             return
         self._write("actuator_motors", tr.new("actuator_motors", control=self._controls(cmd)))
         wall = self._keepalive_clock()
@@ -625,7 +633,7 @@ class DdsAutopilot:
         1 / ``forward_mocap_rate`` s (else ``positions_skipped``), and PX4's clock is known from
         an attitude (else ``positions_unmapped``); see the module docstring for the time."""
         tr = self.transport
-        if tr is None or not self.cfg.forward_mocap:
+        if tr is None or self.read_only or not self.cfg.forward_mocap:
             return
         if sample.t + RATE_EPS < self._next_position_t:
             self.counters.positions_skipped += 1
@@ -657,7 +665,7 @@ class DdsAutopilot:
 
     def _command(self, command: int, param1: float, param2: float) -> None:
         tr = self.transport
-        if tr is None:
+        if tr is None or self.read_only:
             return
         sample = tr.new(
             "vehicle_command",

@@ -272,10 +272,14 @@ class DdsTransport:
             return len(self.writers[topic].get_matched_subscriptions())
         raise KeyError(f"{topic} is not a topic of this transport")
 
-    def other_writers(self, topic: str) -> int:
-        """How many live DDS writers of ``topic``'s name, by DDS discovery, belong to other
-        participants than this one (whether or not their QoS matches this transport's)."""
-        name = self.topic_names[topic]
+    def other_writers(self, topic: str | TopicSpec) -> int:
+        """How many live DDS writers of ``topic``'s name (a topic of this transport, or any
+        topic's spec), by DDS discovery, belong to other participants than this one (whether
+        or not their QoS matches this transport's)."""
+        if isinstance(topic, TopicSpec):
+            name = topics.topic_name(topic, self.px4_version, self.namespace)
+        else:
+            name = self.topic_names[topic]
         return sum(1 for other in self._discovered() if other == name)
 
     def other_topics(self) -> set[str]:
