@@ -180,7 +180,12 @@ class DdsServer:
         self._status_wall = time.monotonic()
 
     def _advance(self, t: float, force_state: bool = False) -> None:
-        self._dispatch(self.autopilot.advance_to(t))
+        """Integrate to simulated time ``t`` (with a truth log, through every record time on
+        the way: one record each), then publish what is due."""
+        ap = self.autopilot
+        steps = [t] if self.truth is None else self.truth.steps_to(ap.t, t)
+        for step in steps:
+            self._dispatch(ap.advance_to(step))
         self._publish(force_state)
 
     # ---------------------------------------------------------------------------------------

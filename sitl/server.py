@@ -565,8 +565,17 @@ class SitlServer:
             self._last_tick_wall = time.monotonic()
             self.ticks += 1
             target = next_step_end(ap.steps, self._period_steps) / ap.config.physics_hz
-            self.dispatch(ap.advance_to(target, sync_links=(link.name,)))
+            self._advance(target, sync_links=(link.name,))
             self._spin_from = time.monotonic()
+
+    def _advance(self, t: float, sync_links: tuple[str, ...] = ()) -> None:
+        """Integrate to simulated time ``t`` and send what became due (with a truth log,
+        through every record time on the way: one record each; ``sync_links`` end the last)."""
+        ap = self.autopilot
+        steps = [t] if self.truth is None else self.truth.steps_to(ap.t, t)
+        for step in steps[:-1]:
+            self.dispatch(ap.advance_to(step))
+        self.dispatch(ap.advance_to(steps[-1], sync_links=sync_links))
 
     def _free_run(self, now: float) -> None:
         """Advance on the wall clock (realtime; lockstep after the timeout)."""
@@ -578,7 +587,7 @@ class SitlServer:
                 return
             self._free_running = True
             self._wall0, self._sim0 = now, ap.t
-        self.dispatch(ap.advance_to(self._sim0 + (now - self._wall0)))
+        self._advance(self._sim0 + (now - self._wall0))
 
     def _status(self, wall: float) -> None:
         ap = self.autopilot

@@ -1,7 +1,8 @@
 """The SITL's ground truth as JSON Lines (``sitl serve --truth-log FILE``).
 
 Line 1 is a header ``{"schema": "adaptive-flight/truth-log", "version": 1, "period": P}``; then
-one record every ``P`` simulated seconds (default 0.01 s)::
+one record every ``P`` simulated seconds (default 0.01 s), also while a server catches up after
+a stall or steps more than ``P`` at once (:meth:`TruthLog.steps_to`)::
 
     {"t": 12.34, "wall": 5012.345678, "p": [x, y, z], "v": [vx, vy, vz], "tilt_deg": 1.2,
      "armed": true, "mode": "OFFBOARD", "failsafe": false, "ground": false, "crashed": false}
@@ -115,6 +116,16 @@ class TruthLog:
             }
         )
         self.records += 1
+
+    def steps_to(self, t_from: float, t_to: float) -> list[float]:
+        """The simulated times to advance through, from ``t_from`` to ``t_to``, so that the
+        record of every period between falls due in a call of its own: each record time of
+        the grid after ``t_from`` and before ``t_to``, then ``t_to``.  A server catching up
+        after a stall (or stepping more than a period at once) advances through them, one
+        :meth:`observe` each, instead of integrating the gap in one call with one record."""
+        first = math.floor(t_from / self.period + 1e-9) + 1
+        last = math.ceil(t_to / self.period - 1e-9)
+        return [k * self.period for k in range(first, last)] + [t_to]
 
     def visual_odometry(self, t: float, vo: Any) -> None:
         """The event of a ``vehicle_visual_odometry`` (a :class:`sitl.px4.dds_face.VisualOdometry`)

@@ -277,3 +277,21 @@ def test_face_keeps_the_newest_visual_odometry_and_the_truth_log_records_it(tmp_
     assert event["event"] == "visual_odometry" and event["t"] == 1.52
     assert event["t_sample"] == pytest.approx(1.5)
     assert event["p"] == [0.5, 0.25, 1.0]  # NED -> world north, west, up
+
+
+def test_the_truth_log_keeps_every_period_while_the_server_catches_up(tmp_path, domain_id):
+    """After a stall the server integrates seconds at once: the truth log still has a record
+    every 10 ms of simulated time, and each STATUSTEXT at its own time."""
+    from sitl.truth_log import read_truth_log
+
+    path = tmp_path / "truth.jsonl"
+    server = DdsServer(DdsServerConfig(domain_id=domain_id, mocap_target=None, quiet=True,
+                                       truth_log=str(path)))  # fmt: skip
+    try:
+        server._advance(0.0, force_state=True)
+        server._advance(3.5)  # 3.5 s of simulated time in one catch-up
+    finally:
+        server.close()
+    ts = [r["t"] for r in read_truth_log(path).records]
+    assert len(ts) == 351 and ts[0] == 0.0 and ts[-1] == pytest.approx(3.5)
+    assert all(b - a == pytest.approx(0.01, abs=1e-6) for a, b in zip(ts, ts[1:], strict=False))

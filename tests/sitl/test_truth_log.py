@@ -60,3 +60,15 @@ def test_tilt_of_a_quaternion():
     c, s = 0.9238795325112867, 0.3826834323650898  # 45 deg about x
     assert tilt_deg((c, s, 0.0, 0.0)) == pytest.approx(45.0)
     assert tilt_deg((0.0, 1.0, 0.0, 0.0)) == pytest.approx(180.0)
+
+
+def test_steps_to_a_later_time_pass_every_record_time(tmp_path):
+    log = TruthLog(tmp_path / "truth.jsonl", period=0.01)
+    try:
+        assert log.steps_to(0.0, 0.005) == [0.005]
+        assert log.steps_to(0.0, 0.01) == [0.01]
+        steps = log.steps_to(0.123, 0.16)
+        assert steps == pytest.approx([0.13, 0.14, 0.15, 0.16])
+        assert len(log.steps_to(12.5, 16.04)) == 354  # 12.51 .. 16.03, then 16.04
+    finally:
+        log.close()
