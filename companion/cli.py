@@ -10,6 +10,7 @@ from typing import Any
 
 from companion.autopilot.interface import PX4_VERSIONS
 from companion.core.errors import ConfigError, run_command
+from companion.io.pipes import quiet_when_closed
 
 #: ``companion run`` flags that override configuration keys: flag dest -> (table, key)
 RUN_OVERRIDES = {
@@ -287,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_command(build_parser(), argv)
+    return quiet_when_closed(lambda: run_command(build_parser(), argv))  # ... | head -1
 
 
 if __name__ == "__main__":

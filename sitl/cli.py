@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from companion.autopilot.interface import DDS_DEFAULT, DDS_RELEASES, MAVLINK_MAX_PX4, dds_release
 from companion.cli import add_lab_commands
 from companion.core.errors import ConfigError, run_command
+from companion.io.pipes import quiet_when_closed
 
 
 def _signing_key(path: str | None) -> bytes | None:
@@ -289,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_command(build_parser(), argv)
+    return quiet_when_closed(lambda: run_command(build_parser(), argv))  # ... | head -1
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from contextlib import contextmanager
 
 from companion.ground.connect import add_zenoh_args, open_ground_session, wait_for_peers
 from companion.ground.view import CLEAR, FleetView, render
+from companion.io.pipes import quiet_when_closed
 
 
 @contextmanager
@@ -383,7 +384,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return args.func(args)
+        return quiet_when_closed(lambda: args.func(args))  # ``ground ... | head -1``
     except (ValueError, OSError, RuntimeError) as exc:
         print(f"ground {args.command}: {exc}", file=sys.stderr)
         return 2
