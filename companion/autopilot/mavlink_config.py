@@ -174,6 +174,7 @@ class LinkCounters(ScanCounters):
     other_system: int = 0
     other_component: int = 0
     not_autopilot: int = 0
+    foreign_acks: int = 0  # COMMAND_ACKs addressed to another system or component
     unlocked: int = 0
     foreign: int = 0
     unsigned: int = 0
@@ -193,7 +194,8 @@ class LinkCounters(ScanCounters):
             name: getattr(self, name)
             for name in (
                 "bad_data", "unknown_id", "bad_crc", "truncated", "other_system",
-                "other_component", "not_autopilot", "foreign", "unsigned", "bad_signature",
+                "other_component", "not_autopilot", "foreign_acks", "foreign", "unsigned",
+                "bad_signature",
                 "bad_attitude", "over_budget", "kernel_dropped",
             )
         }  # fmt: skip

@@ -319,6 +319,14 @@ class LinkReceiver:
         self._attitude(values, out)
 
     def _on_ack(self, msg: Any, out: list[AttitudeSample]) -> None:
+        """COMMAND_ACK: the answer to this link's command only when addressed to this link's
+        system and component (as PX4 addresses each ack to the command's sender; 0: not said,
+        MAVLink 1); an ack for another sender on the same link is counted (``foreign_acks``)
+        and changes nothing."""
+        to_sys, to_comp = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
+        if to_sys not in (0, self.cfg.system_id) or to_comp not in (0, self.cfg.component_id):
+            self.counters.foreign_acks += 1
+            return
         self.acks[msg.command] = CommandAck(msg.command, msg.result, self.clock.now())
         self._pending.pop(msg.command, None)
         params = self._requested.get(msg.command)

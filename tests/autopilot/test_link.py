@@ -221,6 +221,25 @@ def test_acks_update_arming_and_mode(udp_link):
     assert link.last_ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM).result == mavlink.MAV_RESULT_ACCEPTED
 
 
+def test_an_ack_for_another_sender_changes_nothing_and_is_counted(udp_link):
+    """A ground station's arm, answered by the autopilot on the same link, is not ours."""
+    link, peer = udp_link
+    peer.send(peer.heartbeat())
+    pump(link, 0.05)
+    link.arm(True)
+    own = (link.cfg.system_id, link.cfg.component_id)
+    arm, accepted = mavlink.MAV_CMD_COMPONENT_ARM_DISARM, mavlink.MAV_RESULT_ACCEPTED
+    for target in ((255, 190), (own[0], 190), (42, own[1])):
+        peer.send(peer.mav.command_ack_encode(arm, accepted, 0, 0, *target))
+    pump(link, 0.05)
+    assert not link.status.armed and link.counters.foreign_acks == 3
+    assert link.last_ack(mavlink.MAV_CMD_COMPONENT_ARM_DISARM) is None
+    assert link.counters.rejected()["foreign_acks"] == 3
+    peer.send(peer.mav.command_ack_encode(arm, accepted, 0, 0, *own))
+    pump(link, 0.05)
+    assert link.status.armed
+
+
 def test_a_refused_arm_or_mode_is_a_refused_event_in_words(udp_link):
     link, peer = udp_link
     peer.send(peer.heartbeat())
