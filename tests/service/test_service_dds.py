@@ -33,9 +33,11 @@ class Stepping:
         self.fake.close()
 
 
-def test_service_flies_the_sequence_over_dds(tmp_path, domain_id):
+def dds_service_config(tmp_path, domain_id: int):
+    """The service on PX4 1.16's DDS topics of ``domain_id``, arming by itself, its files in
+    ``tmp_path``."""
     (mocap,) = free_udp_ports(1)
-    cfg = service_config_from_mapping(
+    return service_config_from_mapping(
         {
             "autopilot": {"backend": "px4-dds", "px4_version": "1.16", "domain_id": domain_id},
             "mocap": {"listen": f"127.0.0.1:{mocap}"},
@@ -43,6 +45,10 @@ def test_service_flies_the_sequence_over_dds(tmp_path, domain_id):
             "logging": {"directory": str(tmp_path)},
         }
     )
+
+
+def test_service_flies_the_sequence_over_dds(tmp_path, domain_id):
+    cfg = dds_service_config(tmp_path, domain_id)
     px4 = Stepping(FakePx4("1.16", domain_id))
     run = Running(cfg)
     svc, fake = run.service, px4.fake
@@ -68,15 +74,7 @@ def test_a_refused_mode_request_is_a_warning_and_shown_in_status(tmp_path, domai
     """PX4 refuses OFFBOARD (TEMPORARILY_REJECTED) at every try: one warning in words, the
     refusal and its count in the status reply while the sequence retries; gone once PX4
     accepts."""
-    (mocap,) = free_udp_ports(1)
-    cfg = service_config_from_mapping(
-        {
-            "autopilot": {"backend": "px4-dds", "px4_version": "1.16", "domain_id": domain_id},
-            "mocap": {"listen": f"127.0.0.1:{mocap}"},
-            "sequence": {"auto_arm": True, "run_state": str(tmp_path / "run-state.json")},
-            "logging": {"directory": str(tmp_path)},
-        }
-    )
+    cfg = dds_service_config(tmp_path, domain_id)
     why = "the OFFBOARD mode request refused by the autopilot: TEMPORARILY_REJECTED (result 1)"
     px4 = Stepping(FakePx4("1.16", domain_id, ack_result=1))
     run = Running(cfg)
