@@ -40,6 +40,11 @@ from companion.core.vehicle_check import GeometryVerdict
 
 OFFBOARD_WARMUP = 1.2  # s of idle setpoints before asking for OFFBOARD (PX4 wants ~1 s > 2 Hz)
 RETRY = 0.5  # s (service clock) between mode / arm / disarm attempts
+#: s (service clock) from this run's first OFFBOARD or arming request until both are given up
+#: unless the autopilot confirmed them: a vehicle must not arm by itself long after it was
+#: refused, once whatever refused it (a person at the vehicle) has changed; PX4 refuses arming
+#: for a few seconds after boot while its estimator converges
+READY_TIMEOUT = 30.0
 DISARM_WAIT = 5.0  # s (wall) to wait for a disarm to be confirmed before exiting anyway
 
 
@@ -139,6 +144,8 @@ class SequenceState:
     stream_since: float | None = None  # s, service clock: idle stream start on this link
     next_mode_try: float = 0.0
     next_arm_try: float = 0.0
+    #: s, service clock: the first OFFBOARD or arming request of the current attempt
+    ready_since: float | None = None
     disarm_wanted: bool = False
     disarm_force: bool = False  # a forced disarm in the air: MAVLink's force flag, motors at 0
     takeoff_t: float | None = None
@@ -189,7 +196,7 @@ class Sequence:
     def link_up(self, reconnect: bool) -> list[Action]:
         """The autopilot's HEARTBEAT arrived (``reconnect``: not for the first time)."""
         seq = self.state
-        seq.stream_since = None
+        seq.stream_since = seq.ready_since = None
         if reconnect:
             seq.want_flight = seq.takeoff_pending = False
             self._phase("reconnected: on the ground, streaming idle (take-off on command)")
@@ -317,20 +324,46 @@ class Sequence:
             elif not (sc.auto_offboard or seq.commanded):
                 self._phase("streaming idle: waiting for the pilot to select OFFBOARD")
             elif t - seq.stream_since >= OFFBOARD_WARMUP and t >= seq.next_mode_try:
+                if self._requests_given_up(t, core, "OFFBOARD"):
+                    return
                 self._phase("requesting OFFBOARD")
                 self._out.append(SetOffboard())
                 seq.next_mode_try = t + RETRY
         elif not ap.armed:
             if not (sc.auto_arm or seq.commanded):
+                seq.ready_since = None  # OFFBOARD confirmed, and nothing else of ours asked
                 self._phase("OFFBOARD: waiting for the pilot to arm")
             elif t >= seq.next_arm_try:
+                if self._requests_given_up(t, core, "arming"):
+                    return
                 self._phase("OFFBOARD: arming")
                 self._out.append(Arm(True))
                 seq.next_arm_try = t + RETRY
-        elif seq.takeoff_pending:
-            self._try_takeoff(t, core)
         else:
-            self._phase("armed in OFFBOARD: on the ground, take-off on command")
+            seq.ready_since = None  # OFFBOARD and armed: confirmed
+            if seq.takeoff_pending:
+                self._try_takeoff(t, core)
+            else:
+                self._phase("armed in OFFBOARD: on the ground, take-off on command")
+
+    def _requests_given_up(self, t: float, core: FlightCore, what: str) -> bool:
+        """Before an OFFBOARD or arming request: True (and the attempt ended, on the ground
+        until a ``takeoff`` command) once :data:`READY_TIMEOUT` has passed since the attempt's
+        first request without the autopilot confirming OFFBOARD and arming."""
+        seq = self.state
+        if seq.ready_since is None:
+            seq.ready_since = t
+            return False
+        if t - seq.ready_since <= READY_TIMEOUT:
+            return False
+        why = (f"the autopilot did not confirm {what} within {READY_TIMEOUT:g} s of the first "
+               "request: requests stopped, take-off on command")  # fmt: skip
+        self._out.append(Log("warning", why))
+        self._event(core, t, "refused", why)
+        seq.want_flight = seq.takeoff_pending = seq.commanded = False
+        seq.ready_since = None
+        self._phase(f"{what} not confirmed: on the ground, take-off on command")
+        return True
 
     def _liftoff_failed(self, t: float, wall: float, core: FlightCore) -> None:
         """The core's lift-off check stopped the motors: disarm, and fly again only on a
@@ -425,6 +458,7 @@ class Sequence:
         seq.want_flight = seq.takeoff_pending = seq.commanded = True
         seq.disarm_wanted = False
         seq.takeoff_z = z
+        seq.ready_since = None  # a new attempt
         if seq.geometry_wait:
             return True, "reading the autopilot's rotor geometry; take-off follows", self._done()
         if ap.offboard and ap.armed:

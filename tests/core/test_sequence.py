@@ -11,6 +11,7 @@ from companion.core.measurements import AttitudeSample, PositionSample
 from companion.core.sequence import (
     DISARM_WAIT,
     OFFBOARD_WARMUP,
+    READY_TIMEOUT,
     RETRY,
     Arm,
     Exit,
@@ -378,3 +379,24 @@ def test_a_refusing_verdict_stops_the_sequence_and_the_takeoff_command_says_why(
     fresh(core, 6.0)
     ok, message, _ = seq.takeoff(6.0, None, armed, core)
     assert not ok and core.mode is Mode.IDLE
+
+
+def test_refused_requests_are_given_up_so_the_vehicle_never_arms_by_itself_much_later():
+    """The autopilot accepts OFFBOARD but refuses every arming: the requests stop after
+    READY_TIMEOUT (a warning and a refused event), and only a takeoff command asks again."""
+    seq, core, ap = Sequence(AUTO), FlightCore(), AP()
+    seq.link_up(reconnect=False)
+    arms, t = [], 0.0
+    while t < READY_TIMEOUT + 5.0:
+        fresh(core, t)
+        out = seq.step(t, t, ap, core)
+        ap.offboard = ap.offboard or SetOffboard() in out
+        arms += [a for a in out if a == Arm(True)]
+        t += 0.02
+    assert arms and seq.state.phase == "arming not confirmed: on the ground, take-off on command"
+    assert not seq.state.want_flight and "did not confirm arming" in events(core, "refused")[0]
+    quiet = seq.step(t, t, ap, core) + seq.step(t + 1.0, t + 1.0, ap, core)
+    assert Arm(True) not in quiet
+    fresh(core, t + 1.0)
+    ok, _, _ = seq.takeoff(t + 1.0, None, ap, core)
+    assert ok and Arm(True) in seq.step(t + 1.0, t + 1.0, ap, core)  # a new attempt
