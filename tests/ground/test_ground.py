@@ -48,9 +48,10 @@ from tests.telemetry.test_telemetry import hovering_core, run_loop
 REPO = Path(__file__).resolve().parents[2]
 
 
-def wait_peer(session, timeout: float) -> bool:
+def wait_peer(session, timeout: float, count: int = 1) -> bool:
+    """True once ``session`` has ``count`` peers, False after ``timeout`` s."""
     deadline = time.monotonic() + timeout
-    while not session.info.peers_zid():
+    while len(list(session.info.peers_zid())) < count:
         if time.monotonic() > deadline:
             return False
         time.sleep(0.05)

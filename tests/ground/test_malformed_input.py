@@ -199,8 +199,8 @@ def test_record_and_watch_survive_hostile_payloads_on_the_wire(tmp_path, procs):
         procs.extend(tools)
         for tool in tools[:2]:
             assert "ground record" in tool.stderr.readline()
-        assert wait_peer(session, 5.0)
-        time.sleep(1.5)  # the subscriptions reach this peer
+        assert wait_peer(session, 10.0, count=len(tools))  # every tool connected
+        time.sleep(1.5)  # and their subscriptions reach this peer
         session.put("adaptive/v1/state", _good(1))
         for payload in HOSTILE.values():
             session.put("adaptive/evil/events", payload.encode())
