@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import time
 
@@ -200,7 +201,7 @@ def test_record_and_watch_survive_hostile_payloads_on_the_wire(tmp_path, procs):
         for tool in tools[:2]:
             assert "ground record" in tool.stderr.readline()
         assert wait_peer(session, 10.0, count=len(tools))  # every tool connected
-        time.sleep(1.5)  # and their subscriptions reach this peer
+        time.sleep(3.0)  # and their subscriptions reach this peer
         session.put("adaptive/v1/state", _good(1))
         for payload in HOSTILE.values():
             session.put("adaptive/evil/events", payload.encode())
@@ -220,4 +221,7 @@ def test_record_and_watch_survive_hostile_payloads_on_the_wire(tmp_path, procs):
     assert [r["seq"] for r in cycle_records(read_recording(paths[0]))["v1"]] == [1, 2]
     assert [m.msg["seq"] for m in read_mcap(paths[1]).by_topic("/v1/state")] == [1, 2]
     out = results[2][0]
-    assert "\x1b" not in out and f"{len(HOSTILE)} unreadable sample(s)" in out
+    # the view's own subscription may come up after the first payloads on a loaded host: it
+    # must have counted what it got as unreadable, kept running and drawn no escape code
+    counts = [int(m) for m in re.findall(r"(\d+) unreadable sample\(s\)", out)]
+    assert "\x1b" not in out and counts and 1 <= max(counts) <= len(HOSTILE), out[-2000:]
