@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from companion.core.commands import apply_command
+from companion.core.config import FailsafeConfig
 from companion.core.errors import ConfigError
 from companion.core.flight import CycleOutput, Event, FlightCore, Mode
 from companion.core.measurements import AttitudeSample, PositionSample
@@ -119,10 +120,11 @@ def count_wakes(tm) -> list:
 
 def assert_kept_rate(res: dict, n: int, rate: float = RATE) -> None:
     """The loop ran all cycles on schedule: elapsed time within 10 % of n / rate, and no
-    cycle late by more than 4 periods (a generous bound for 2 shared CI cores)."""
+    period as long as the stale-attitude failsafe's timeout (what a blocking publisher would
+    trip: a stall of seconds; a shared 2-core host alone delays a period by up to ~0.1 s)."""
     expected = (n - 1) / rate
     assert res["elapsed"] < 1.1 * expected + 0.05, res["elapsed"]
-    assert res["periods"].max() < 4.0 / rate, res["periods"].max()
+    assert res["periods"].max() < FailsafeConfig().attitude_timeout, res["periods"].max()
 
 
 @pytest.fixture
