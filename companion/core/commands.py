@@ -64,8 +64,13 @@ class CommandError(ValueError):
 
 @dataclass(frozen=True)
 class Command:
+    """One parsed command: its name and arguments as sent; a ``trajectory`` command also
+    carries the trajectory its parse built (``built``), so that applying it does not solve it
+    again in the control loop."""
+
     name: str
     args: dict[str, Any] = field(default_factory=dict)
+    built: Any = field(default=None, compare=False, repr=False)
 
 
 def _number(obj: dict, key: str) -> float:
@@ -196,18 +201,18 @@ def setpoint_refusal(core: FlightCore) -> str | None:
 
 
 def _trajectory_command(data: dict) -> Command:
-    """``trajectory``: ``stop`` alone, or a trajectory table (checked here, built again when
-    applied, so the command's arguments stay the table the sender wrote)."""
+    """``trajectory``: ``stop`` alone, or a trajectory table (built and checked here; the
+    command's arguments stay the table the sender wrote)."""
     spec = {k: v for k, v in data.items() if k != "cmd"}
     if "stop" in spec:
         if spec != {"stop": True}:
             raise CommandError("'stop' must be true and come alone")
         return Command("trajectory", {"stop": True})
     try:
-        trajectory_from_mapping(spec)
+        built = trajectory_from_mapping(spec)
     except ConfigError as exc:
         raise CommandError(str(exc)) from None
-    return Command("trajectory", spec)
+    return Command("trajectory", spec, built)
 
 
 def apply_command(core: FlightCore, t: float, cmd: Command) -> tuple[bool, str]:
@@ -253,7 +258,7 @@ def apply_command(core: FlightCore, t: float, cmd: Command) -> tuple[bool, str]:
                 return False, f"no trajectory is running (mode {core.mode.value})"
             core.follow(t, None)
             return True, "trajectory stopped: holding"
-        trajectory = trajectory_from_mapping(a)
+        trajectory = cmd.built if cmd.built is not None else trajectory_from_mapping(a)
         why = core.trajectory_refusal(trajectory)
         if not core.follow(t, trajectory):  # which records the refusal as an event too
             return False, f"trajectory refused: {why}"

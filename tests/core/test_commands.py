@@ -184,3 +184,13 @@ def test_a_trajectory_beyond_the_vertical_acceleration_limit_is_refused():
     ok, message = apply_command(core, core.attitude.t, parse_command(drop))
     assert not ok and "vertical acceleration" in message and "max_vertical_accel = 2" in message
     assert not core.following and core.mode is Mode.HOLD
+
+
+def test_a_parsed_trajectory_is_not_solved_again_when_applied(monkeypatch):
+    import companion.core.commands as commands
+
+    core = holding_core()
+    cmd = parse_command({"cmd": "trajectory", "type": "waypoints", "points": [[0.3, 0, 0]]})
+    monkeypatch.setattr(commands, "trajectory_from_mapping", lambda spec: 1 / 0)
+    ok, message = apply_command(core, core.attitude.t, cmd)
+    assert ok and core.following and message.startswith("trajectory started")
