@@ -202,11 +202,12 @@ def test_record_and_watch_survive_hostile_payloads_on_the_wire(tmp_path, procs):
             assert "ground record" in tool.stderr.readline()
         assert wait_peer(session, 10.0, count=len(tools))  # every tool connected
         time.sleep(3.0)  # and their subscriptions reach this peer
-        session.put("adaptive/v1/state", _good(1))
+        block = {"congestion_control": zenoh.CongestionControl.BLOCK}  # Zenoh's put may drop
+        session.put("adaptive/v1/state", _good(1), **block)
         for payload in HOSTILE.values():
-            session.put("adaptive/evil/events", payload.encode())
+            session.put("adaptive/evil/events", payload.encode(), **block)
             time.sleep(0.02)
-        session.put("adaptive/v1/state", _good(2))
+        session.put("adaptive/v1/state", _good(2), **block)
         time.sleep(1.0)
         results = []
         for tool in tools:
