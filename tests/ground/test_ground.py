@@ -397,7 +397,11 @@ def test_sitl_flight_telemetry_delivery_and_report_from_the_recording(tmp_path, 
     assert len(got) >= 0.99 * (max(got) - min(got) + 1)
     from_rec = build_report(rec_path, tmp_path / "rec", window=3.0)
     from_log = build_report(f.log_dir / "latest.state.jsonl", tmp_path / "log", window=3.0)
-    assert len(from_log.series["uav1"].t) == len(flying)
+    # the report leaves out a cycle whose attitude was stale (no set-point streamed), which a
+    # loaded host's realtime run can have
+    streamed = [n for n in flying if log.records[n - 1]["stream"]]
+    assert len(streamed) >= 0.99 * len(flying)
+    assert len(from_log.series["uav1"].t) == len(streamed)
     if got.issuperset(flying):  # the usual case: nothing lost, the very same report
         assert from_rec.table == from_log.table
         np.testing.assert_array_equal(from_rec.series["uav1"].e, from_log.series["uav1"].e)

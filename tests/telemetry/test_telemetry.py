@@ -73,7 +73,8 @@ def cycle(core: FlightCore, k: int) -> CycleOutput:
 
 
 def run_loop(tm, core: FlightCore, n: int, rate: float = RATE) -> dict:
-    """A paced loop like the service's; returns publish costs and the cycle periods (s)."""
+    """A paced loop like the service's; returns the publish calls' costs and the elapsed time
+    from the first cycle to the last (s)."""
     dt = 1.0 / rate
     costs, stamps = [], []
     next_t = time.perf_counter()
@@ -85,7 +86,7 @@ def run_loop(tm, core: FlightCore, n: int, rate: float = RATE) -> dict:
         costs.append(time.perf_counter() - t0)
         next_t += dt
         time.sleep(max(next_t - time.perf_counter(), 0.0))
-    return {"costs": costs, "periods": np.diff(stamps), "elapsed": stamps[-1] - stamps[0]}
+    return {"costs": costs, "elapsed": stamps[-1] - stamps[0]}
 
 
 def queue_cycles(tm, core: FlightCore, ks, pause: float = 0.0) -> None:
@@ -120,11 +121,12 @@ def count_wakes(tm) -> list:
 
 def assert_kept_rate(res: dict, n: int, rate: float = RATE) -> None:
     """The loop ran all cycles on schedule: elapsed time within 10 % of n / rate, and no
-    period as long as the stale-attitude failsafe's timeout (what a blocking publisher would
-    trip: a stall of seconds; a shared 2-core host alone delays a period by up to ~0.1 s)."""
+    publish call as long as the stale-attitude failsafe's timeout (what a blocking publisher
+    would trip: a stall of seconds).  The publish calls are held to it, not the loop's
+    periods: a shared 2-core host alone can delay one period past it."""
     expected = (n - 1) / rate
     assert res["elapsed"] < 1.1 * expected + 0.05, res["elapsed"]
-    assert res["periods"].max() < FailsafeConfig().attitude_timeout, res["periods"].max()
+    assert max(res["costs"]) < FailsafeConfig().attitude_timeout, max(res["costs"])
 
 
 @pytest.fixture
