@@ -387,12 +387,17 @@ def run_flights(
     overrides fields of the tracking loop's configuration, ``controllers`` keeps only those
     variants, ``lam`` replaces the adaptive law's lam, ``robustness`` fields of its
     robustness parts (:func:`_specs`)."""
+    if workers is not None and workers < 1:
+        raise ConfigError("--workers", f"must be at least 1, got {workers}")
+    if random_count is not None and random_count < 1:
+        raise ConfigError("--random-count", f"must be at least 1, got {random_count}")
     workers = workers or min(2, os.cpu_count() or 1)
     specs = _specs(quick, random_count, tracking, controllers, lam, robustness)
     if scenarios:
-        unknown = set(scenarios) - {s.name for s in specs}
+        known = {s.name for s in specs}
+        unknown = set(scenarios) - known
         if unknown:
-            raise ValueError(f"unknown scenarios {sorted(unknown)}")
+            raise ConfigError("--scenarios", f"unknown {sorted(unknown)}; known: {sorted(known)}")
         specs = [s for s in specs if s.name in scenarios]
     tasks = plan_tasks(specs, workers)
     rows: list[dict] = []

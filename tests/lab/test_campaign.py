@@ -364,3 +364,16 @@ def test_robustness_overrides_reach_every_flight_and_bad_ones_name_the_key(capsy
     bad = ["campaign", "--quick", "--robustness", "torque_bias=true", "bias_gain=0,30,10,2"]
     assert sitl_main(bad) == 2
     assert "--robustness.bias_gain[1]" in capsys.readouterr().err
+
+
+def test_bad_campaign_selections_name_the_flag_and_what_is_known(capsys):
+    from sitl.cli import main as sitl_main
+
+    assert sitl_main(["campaign", "--quick", "--scenarios", "figure8", "hover"]) == 2
+    err = capsys.readouterr().err
+    assert "--scenarios: unknown ['hover']; known: [" in err and "'figure8'" in err
+    assert "Traceback" not in err
+    assert sitl_main(["campaign", "--quick", "--workers", "0"]) == 2
+    assert "--workers: must be at least 1, got 0" in capsys.readouterr().err
+    assert sitl_main(["campaign", "--quick", "--random-count", "0"]) == 2
+    assert "--random-count: must be at least 1, got 0" in capsys.readouterr().err
