@@ -11,16 +11,18 @@ and certificates readable, the signing key readable and well-formed: a systemd c
 there only inside the unit, where ``ExecStartPre=`` runs the check too), the command
 socket's group, the link's address (its host resolves and, where the link listens, is an
 address of this machine), the mocap addresses (the sources resolve, ``listen`` is an address
-of this machine), the log directory (writable, or creatable) and the run-state and model
-files (writable, or creatable, and not directories).  Any problem is one
-:class:`~companion.core.errors.ConfigError` naming the key or the file; :func:`error_line` makes
-it the single line both commands print.  Exit status 0 when valid, 2 when not.
+of this machine), the telemetry's endpoints (ports in range, hosts resolve, ``listen`` hosts
+are addresses of this machine; a ``listen`` port taken now is a warning), the log directory
+(writable, or creatable) and the run-state and model files (writable, or creatable, and not
+directories).  Any problem is one :class:`~companion.core.errors.ConfigError` naming the key
+or the file; :func:`error_line` makes it the single line both commands print.  Exit status 0 when valid, 2 when not.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import socket
 import stat
 from collections.abc import Mapping
 from pathlib import Path
@@ -39,6 +41,7 @@ from companion.core.vehicle_check import (
 )
 from companion.io.files import load_toml
 from companion.service.config import ServiceConfig, service_config_from_mapping
+from companion.telemetry.config import TelemetryConfig, endpoint_address
 
 LAYOUTS = {4: "quadrotor", 6: "hexarotor", 8: "octorotor"}
 
@@ -54,6 +57,16 @@ def _autopilot(cfg: ServiceConfig) -> str:
         return f"MAVLink, PX4 {a.release}, {link.url} (baud {link.baud}, clock {link.clock})"
     ns = a.namespace.strip("/") or "none"
     return f"PX4 {a.release} over uXRCE-DDS, domain {a.domain_id}, namespace {ns}"
+
+
+def _telemetry(tm: TelemetryConfig) -> str:
+    if not tm.enabled:
+        return "off"
+    where = ", ".join([*(f"listen {e}" for e in tm.listen), *(f"connect {e}" for e in tm.connect)])
+    auth = " and ".join(a for a, on in (("usrpwd", tm.usrpwd), ("mutual TLS", tm.tls_mtls)) if on)
+    commands = "on" if tm.commands_enabled else "off"
+    return (f"{tm.prefix}/{tm.vehicle_id}/*, Zenoh {tm.mode}, {where}, authentication "
+            f"{auth or 'none'}, ground commands {commands}")  # fmt: skip
 
 
 def summary(cfg: ServiceConfig) -> list[str]:
@@ -89,6 +102,7 @@ def summary(cfg: ServiceConfig) -> list[str]:
         f"auto take-off {_yes(sq.auto_takeoff)}; run state {sq.run_state} (an unclean end "
         "holds the next start on the ground)",
         f"commands: {commands}",
+        f"telemetry: {_telemetry(cfg.telemetry)}",
         f"autopilot: {_autopilot(cfg)}, mocap on {cfg.mocap.listen}",
         f"signing: {signing}",
         f"logs: {cfg.logging.directory} (tlog {'on' if cfg.logging.tlog else 'off'}, state log "
@@ -206,10 +220,55 @@ def check_machine(cfg: ServiceConfig) -> None:
     if cfg.autopilot.backend == "mavlink":
         check_link_address(cfg.link.url)
     check_addresses(cfg.mocap)
+    check_telemetry_addresses(cfg.telemetry)
     check_directory("logging.directory", state_path(cfg.logging.directory))
     check_state_file("sequence.run_state", state_path(cfg.sequence.run_state))
     if cfg.model.save:
         check_state_file("model.path", state_path(cfg.model.path))
+
+
+def _telemetry_endpoints(tm: TelemetryConfig) -> list[tuple[str, str, str, tuple[str, int]]]:
+    """(key, endpoint, protocol, (host, port)) of each IP endpoint of ``[telemetry]``."""
+    out = []
+    for name in ("listen", "connect") if tm.enabled else ():
+        for ep in getattr(tm, name):
+            address = endpoint_address(ep, f"telemetry.{name}", listening=name == "listen")
+            if address is not None:
+                out.append((f"telemetry.{name}", ep, ep.partition("/")[0], address))
+    return out
+
+
+def check_telemetry_addresses(tm: TelemetryConfig) -> None:
+    """Every IP endpoint's host resolves and a ``listen`` host is an address of this machine
+    (probed on a free port: a running companion may hold the configured one)."""
+    for key, ep, _, (host, _port) in _telemetry_endpoints(tm):
+        try:
+            family, _, _, _, sockaddr = socket.getaddrinfo(host, None)[0]
+        except (OSError, UnicodeError) as exc:
+            raise ConfigError(key, f"{ep!r}: host {host!r} does not resolve ({exc})") from exc
+        if key.endswith("listen"):
+            with socket.socket(family, socket.SOCK_STREAM) as probe:
+                try:
+                    probe.bind((sockaddr[0], 0))
+                except OSError as exc:
+                    raise ConfigError(key, f"{ep!r}: {host} is not an address of this "
+                                      f"machine ({exc.strerror})") from exc  # fmt: skip
+
+
+def busy_telemetry_ports(tm: TelemetryConfig) -> list[str]:
+    """The TCP-based ``listen`` endpoints (tcp, tls, ws) whose port is taken now: by a running
+    companion, or by another program (a Zenoh router), when ``companion run`` would start
+    without telemetry."""
+    busy = []
+    for key, ep, proto, (host, port) in _telemetry_endpoints(tm):
+        if key.endswith("listen") and proto in ("tcp", "tls", "ws") and port:
+            family, _, _, _, sockaddr = socket.getaddrinfo(host, port)[0]
+            with socket.socket(family, socket.SOCK_STREAM) as probe:
+                try:
+                    probe.bind(sockaddr)
+                except OSError:
+                    busy.append(ep)
+    return busy
 
 
 def check_layout_sanity(cfg: ServiceConfig) -> None:
@@ -262,6 +321,9 @@ def check_config(path: str | Path) -> tuple[int, list[str]]:
     try:
         cfg = checked_config(load_toml(path))
         lines = [f"OK: {path}", *("  " + line for line in summary(cfg))]
+        lines += [f"  WARNING: telemetry.listen {ep} is in use now: by a running companion, "
+                  "or by another program (a Zenoh router?), when companion run would start "
+                  "without telemetry" for ep in busy_telemetry_ports(cfg.telemetry)]  # fmt: skip
     except ConfigError as exc:
         return 2, [error_line(exc, path)]
     return 0, lines

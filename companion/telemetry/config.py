@@ -8,6 +8,30 @@ from typing import Literal
 from companion.core.config_loader import check_positive
 from companion.core.errors import ConfigError
 
+#: Zenoh link protocols whose locator address is ``HOST:PORT``
+IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def endpoint_address(endpoint: str, key: str, listening: bool) -> tuple[str, int] | None:
+    """``(host, port)`` of a Zenoh endpoint ``<proto>/<address>[?metadata][#config]`` whose
+    protocol is one of :data:`IP_PROTOCOLS` (the brackets of an IPv6 host removed), None for
+    another protocol (a Unix socket, a serial line).  ConfigError ``key`` when it is no
+    endpoint, or its port is not a number in 1..65535 (0, "any free port", where it listens)."""
+    proto, sep, rest = endpoint.partition("/")
+    address = rest.split("?", 1)[0].split("#", 1)[0]
+    if not sep or not proto or not address:
+        raise ConfigError(key, f"not a Zenoh endpoint (PROTOCOL/ADDRESS): {endpoint!r}")
+    if proto not in IP_PROTOCOLS:
+        return None
+    host, colon, port = address.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    lowest = 0 if listening else 1
+    if not colon or not host or not port.isdigit() or not lowest <= int(port) <= 65535:
+        raise ConfigError(
+            key, f"{endpoint!r}: expected {proto}/HOST:PORT with a port in {lowest}..65535"
+        )
+    return host, int(port)
+
 
 @dataclass(frozen=True)
 class TelemetryConfig:
@@ -70,9 +94,7 @@ class TelemetryConfig:
             raise ConfigError(f"{prefix}.listen", "give at least one listen or connect endpoint")
         for name in ("listen", "connect"):
             for ep in getattr(self, name):
-                proto, sep, addr = ep.partition("/")
-                if not sep or not proto or not addr:
-                    raise ConfigError(f"{prefix}.{name}", f"not a Zenoh endpoint: {ep!r}")
+                endpoint_address(ep, f"{prefix}.{name}", listening=name == "listen")
         self._validate_auth(prefix)
 
     def _validate_auth(self, prefix: str) -> None:

@@ -6,6 +6,7 @@ Each case goes through the file path a user takes (:func:`check_config`, what
 
 from __future__ import annotations
 
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -215,6 +216,58 @@ def test_the_link_urls_the_docs_give_pass(tmp_path, url):
     path.write_text(f"[link]\nurl = {url!r}\n")
     status, lines = check_config(path)
     assert status == 0, lines
+
+
+@pytest.mark.parametrize(
+    ("table", "words"),
+    [
+        ("listen = ['tcp/127.0.0.1:99999']",
+         "listen: 'tcp/127.0.0.1:99999': expected tcp/HOST:PORT with a port in 0..65535"),
+        ("listen = ['tcp/127.0.0.1']", "listen: 'tcp/127.0.0.1': expected tcp/HOST:PORT"),
+        ("connect = ['tls/router.example:0']",
+         "connect: 'tls/router.example:0': expected tls/HOST:PORT with a port in 1..65535"),
+        ("listen = ['7447']", "listen: not a Zenoh endpoint (PROTOCOL/ADDRESS): '7447'"),
+        ("listen = ['tcp/10.99.99.99:7447']",
+         "listen: 'tcp/10.99.99.99:7447': 10.99.99.99 is not an address of this machine"),
+        ("connect = ['tcp/no-such-host.invalid:7447']",
+         "connect: 'tcp/no-such-host.invalid:7447': host 'no-such-host.invalid' does not"),
+    ],
+)  # fmt: skip
+def test_a_telemetry_endpoint_run_cannot_use_is_refused_by_check_config(tmp_path, table, words):
+    path = tmp_path / "c.toml"
+    path.write_text(f"[telemetry]\n{table}\n")
+    status, lines = check_config(path)
+    assert status == 2 and len(lines) == 1, lines
+    assert f"telemetry.{words}" in lines[0], lines
+
+
+@pytest.mark.parametrize(
+    "endpoints",
+    ["listen = ['tcp/[::1]:7447', 'udp/0.0.0.0:0']", "listen = ['unixsock-stream/tmp/z.sock']",
+     "mode = 'client'\nlisten = []\nconnect = ['tls/localhost:7447#root_ca_certificate=ca.pem']"],
+)  # fmt: skip
+def test_the_telemetry_endpoints_zenoh_takes_pass(tmp_path, endpoints):
+    path = tmp_path / "c.toml"
+    path.write_text(f"[telemetry]\n{endpoints}\n")
+    status, lines = check_config(path)
+    assert status == 0, lines
+    assert any(line.startswith("  telemetry: adaptive/vehicle1/*, Zenoh") for line in lines)
+
+
+def test_a_telemetry_port_taken_now_is_a_warning_of_check_config(tmp_path):
+    """``companion run`` starts without telemetry when its listen port is taken (by a Zenoh
+    router, say): check-config says so, and still passes (a running companion holds it too)."""
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        path = tmp_path / "c.toml"
+        path.write_text(f"[telemetry]\nlisten = ['tcp/127.0.0.1:{port}']\n")
+        status, lines = check_config(path)
+    assert status == 0, lines
+    assert f"WARNING: telemetry.listen tcp/127.0.0.1:{port} is in use now" in lines[-1]
+    status, lines = check_config(path)  # released
+    assert status == 0 and not any("WARNING" in line for line in lines), lines
 
 
 def test_an_address_this_machine_lacks_ends_the_start_instead_of_retrying():
