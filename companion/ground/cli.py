@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from contextlib import contextmanager
 
 from companion.ground.connect import add_zenoh_args, open_ground_session, wait_for_peers
-from companion.ground.view import CLEAR, FleetView, render
+from companion.ground.view import CLEAR, FleetView, render, terminal_text
 from companion.io.pipes import quiet_when_closed
 
 
@@ -144,7 +144,13 @@ def _record(args: argparse.Namespace) -> int:
     except BaseException:
         recorder.close()
         raise
-    write = SampleGuard("record", recorder.write)
+    fleet = FleetView()
+
+    def keep(key: str, payload: bytes, rx: float) -> None:
+        fleet.update(key, payload, rx)
+        recorder.write(key, payload, rx)
+
+    write = SampleGuard("record", keep)
     sub, q = _subscribe_queue(session, key)
     deadline = time.monotonic() + (args.duration if args.duration else float("inf"))
     print(f"ground record: {key} -> {args.file}", file=sys.stderr, flush=True)
@@ -166,7 +172,29 @@ def _record(args: argparse.Namespace) -> int:
         f"in {args.file}",
         file=sys.stderr,
     )
+    for line in record_coverage(fleet):
+        print(f"ground record: {line}", file=sys.stderr)
     return 0
+
+
+def record_coverage(fleet: FleetView) -> list[str]:
+    """One line per vehicle: the state cycles recorded, the share of them between the first
+    and last received, and the cycles the vehicle ran before the first received (a recording
+    started late, or Zenoh still connecting: its ``seq`` n is the vehicle's n-th cycle)."""
+    from companion.ground.view import delivery_ratio
+
+    lines = []
+    for vid, v in sorted(fleet.vehicles.items()):
+        if v.state_seq is None:
+            lines.append(f"{terminal_text(vid)}: no state samples")
+            continue
+        first, last = v.state_seq
+        ratio = delivery_ratio(v) or 0.0
+        early = (f"; its first {first - 1} cycles are not in the recording (before it "
+                 "connected)" if first > 1 else "")  # fmt: skip
+        lines.append(f"{terminal_text(vid)}: cycles {first}..{last}, {v.state_count} recorded "
+                     f"({100.0 * ratio:.1f} %){early}")  # fmt: skip
+    return lines
 
 
 def _report(args: argparse.Namespace) -> int:

@@ -92,7 +92,7 @@ def _num(x: Any, fmt: str, scale: float = 1.0) -> str:
     return format(value, fmt) if math.isfinite(value) else "-"
 
 
-def _text(x: Any) -> str:
+def terminal_text(x: Any) -> str:
     """``x`` as a line of text for the terminal: non-printable characters (escape codes,
     newlines) as backslash escapes, cut to :data:`TEXT_MAX` characters."""
     out = "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in str(x)[: 4 * TEXT_MAX])
@@ -115,10 +115,10 @@ def vehicle_lines(view: VehicleView, now: float) -> list[str]:
     """The view's block of one vehicle.  A field of the wrong type shows ``-``; the vehicle's
     texts are escaped (:func:`_text`), so no payload reaches the terminal raw."""
     st, md, hl, tm, ah = view.state, view.mode, view.health, view.timing, view.a_hat
-    mode = _text(md.get("mode", st.get("mode", "?")))
+    mode = terminal_text(md.get("mode", st.get("mode", "?")))
     adapt = "adapting" if md.get("adapting", st.get("adapting")) else "not adapting"
     return [
-        f"== {_text(view.vehicle)}  t {_num(st.get('t'), '.2f')} s  mode {mode} ({adapt})  "
+        f"== {terminal_text(view.vehicle)}  t {_num(st.get('t'), '.2f')} s  mode {mode} ({adapt})  "
         f"last rx {_num(now - view.last_rx, '.2f')} s ago",
         f"   errors   {_errors(st.get('e'))}",
         f"   V' {_num(st.get('v_prime'), '.3e')}   |A_hat-A_hat_0|/|A_hat_0| "
@@ -142,17 +142,19 @@ def _event(ev: dict) -> str:
     if not ev:
         return "-"
     return (
-        f"{_num(ev.get('t'), '.2f')} s {_text(ev.get('kind', ''))}: {_text(ev.get('detail', ''))}"
+        f"{_num(ev.get('t'), '.2f')} s {terminal_text(ev.get('kind', ''))}: "
+        f"{terminal_text(ev.get('detail', ''))}"
     )
 
 
 def _health_line(hl: dict) -> str:
     return (
-        f"   health   failsafe {_text(hl.get('failsafe') or 'none')}  "
+        f"   health   failsafe {terminal_text(hl.get('failsafe') or 'none')}  "
         f"mocap age {_num(hl.get('mocap_age'), '.3f')} s  "
-        f"rejected att/mocap {_text(hl.get('rejected_attitude', '-'))}/"
-        f"{_text(hl.get('rejected_mocap', '-'))}  "
-        f"link {_text(hl.get('link') or '-')}  log drops {_text(hl.get('state_log_dropped', '-'))}"
+        f"rejected att/mocap {terminal_text(hl.get('rejected_attitude', '-'))}/"
+        f"{terminal_text(hl.get('rejected_mocap', '-'))}  "
+        f"link {terminal_text(hl.get('link') or '-')}  "
+        f"log drops {terminal_text(hl.get('state_log_dropped', '-'))}"
     )
 
 
@@ -162,7 +164,7 @@ def _loop_line(tm: dict, ratio: float | None) -> str:
         f"p99 {_num(tm.get('period_p99_ms'), '.2f')} ms  "
         f"compute p99 {_num(tm.get('compute_p99_ms'), '.2f')} ms  "
         f"cpu {_num(tm.get('cpu_percent'), '.1f')} %  "
-        f"drops {_text(tm.get('queue_drops', '-'))}  received {_num(ratio, '.1%')}"
+        f"drops {terminal_text(tm.get('queue_drops', '-'))}  received {_num(ratio, '.1%')}"
     )
 
 

@@ -15,7 +15,8 @@ of this machine), the telemetry's endpoints (ports in range, hosts resolve, ``li
 are addresses of this machine; a ``listen`` port taken now is a warning), the log directory
 (writable, or creatable) and the run-state and model files (writable, or creatable, and not
 directories).  Any problem is one :class:`~companion.core.errors.ConfigError` naming the key
-or the file; :func:`error_line` makes it the single line both commands print.  Exit status 0 when valid, 2 when not.
+or the file; :func:`error_line` makes it the single line both commands print.  Exit status 0
+when valid, 2 when not.
 """
 
 from __future__ import annotations

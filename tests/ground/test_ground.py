@@ -239,6 +239,23 @@ def test_fleet_view_shows_each_vehicle_and_counts_garbage():
     assert text.index("log drops 0") < text.index("uav2") < text.index("log drops 4")
 
 
+def test_the_record_summary_says_which_cycles_of_each_vehicle_it_holds():
+    from companion.ground.cli import record_coverage
+
+    fleet = FleetView()
+    for seq in [*range(40, 60), *range(61, 101)]:  # joined at cycle 40, cycle 60 lost
+        fleet.update("adaptive/uav1/state", msg(seq=seq, t=0.02 * seq, mode="hold"), 1.0)
+    for seq in range(1, 11):
+        fleet.update("adaptive/uav2/state", msg(seq=seq, t=0.02 * seq, mode="hold"), 1.0)
+    fleet.update("adaptive/uav3\x1b[2J/health", msg(failsafe=None), 1.0)
+    assert record_coverage(fleet) == [
+        "uav1: cycles 40..100, 60 recorded (98.4 %); its first 39 cycles are not in the "
+        "recording (before it connected)",
+        "uav2: cycles 1..10, 10 recorded (100.0 %)",
+        "uav3\\x1b[2J: no state samples",
+    ]
+
+
 # -- recordings -----------------------------------------------------------------------------------
 def test_a_cut_off_recording_is_still_readable(tmp_path):
     path = tmp_path / "rec.jsonl"
@@ -390,6 +407,7 @@ def test_sitl_flight_telemetry_delivery_and_report_from_the_recording(tmp_path, 
     assert rec.returncode == 0, err
     log = f.state_log()
     got = {r["seq"] for r in cycle_records(read_recording(rec_path))["uav1"]}
+    assert f"ground record: uav1: cycles {min(got)}..{max(got)}, " in err
     # seq n is the n-th cycle, i.e. the n-th record of the state log
     flying = [n for n, r in enumerate(log.records, 1) if r["mode"] not in ("idle", "landed")]
     assert len(flying) > 300
