@@ -179,6 +179,9 @@ DESCRIPTIONS = {
     "failsafe.blind_descent_rate": "m/s, descent rate without mocap",
     "failsafe.blind_descent_accel": "m/s^2, to reach that rate",
     "failsafe.blind_margin": "s of extra descent after the dead-reckoned ground",
+    "failsafe.fence": "land where the vehicle is once it is past the fence (the mission's "
+    "arena and max_altitude, widened by fence_margin) in take-off or hold",
+    "failsafe.fence_margin": "m the fence extends past arena_x, arena_y and max_altitude",
     "autopilot.backend": "'mavlink' (the [link] table) or 'px4-dds' (PX4 v1.15 and later: "
     "MAVLink cannot command motors there)",
     "autopilot.px4_version": "'1.13', '1.15', '1.16', '1.17' or 'auto' (1.13 for mavlink, 1.16 for "

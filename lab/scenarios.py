@@ -8,7 +8,8 @@ hover (as in Sec. IV-B), otherwise from take-off -- :class:`~companion.core.flig
 adapts only while airborne, so it learns from lift-off on.  Faults, steps and trajectories start
 well after convergence (30-35 s).
 
-Every scenario flies the default mission (:class:`~companion.core.config.MissionConfig`).  On the
+Every scenario flies the default mission (:class:`~companion.core.config.MissionConfig`), with
+the fence off (:data:`UNFENCED`: a vehicle that strays is measured, or counted lost).  On the
 strongly mismatched random vehicles the torque imbalance tips the vehicle while its CM is still
 within millimetres of the ground, so when adaptation is enabled it runs from the start of the
 take-off (the lateral law waits for ``airborne_altitude``, 3 cm); gating adaptation at an
@@ -23,7 +24,7 @@ import math
 from dataclasses import dataclass, replace
 from functools import lru_cache
 
-from companion.core.config import ControlConfig, FlightConfig, MissionConfig
+from companion.core.config import ControlConfig, FailsafeConfig, FlightConfig, MissionConfig
 from companion.core.flight import Vec3
 from companion.core.trajectory import Circle, FigureEight, Trajectory, minimum_snap
 from lab.metrics import MetricWindow
@@ -164,7 +165,7 @@ class ScenarioSpec:
         tracking = replace(self.control.tracking, enabled=outer == "tracking")
         control = replace(self.control, yaw_source=self.yaw_source, tracking=tracking)
         return FlightConfig(
-            estimate=vehicle.estimate, control=control, mission=self.mission
+            estimate=vehicle.estimate, control=control, mission=self.mission, failsafe=UNFENCED
         ).validate()
 
     def scenario(self, controller: str) -> Scenario:
@@ -181,6 +182,11 @@ class ScenarioSpec:
     def metric_window(self) -> MetricWindow:
         t0, t1 = self.window
         return MetricWindow(t0, t1, math.inf if self.settle_from is None else self.settle_from)
+
+
+#: the campaign measures the control laws: a vehicle that strays is measured (or counted
+#: lost), not landed by the fence
+UNFENCED = FailsafeConfig(fence=False)
 
 
 def _fault_vehicles(quick: bool) -> tuple[tuple[VehicleSpec, int], ...]:

@@ -198,6 +198,7 @@ FAILSAFE_LIMITS = {
     "blind_descent_rate": (2.0, "m/s"),
     "blind_descent_accel": (5.0, "m/s^2"),
     "blind_margin": (10.0, "s"),
+    "fence_margin": (10.0, "m"),
 }
 
 
@@ -210,6 +211,10 @@ class FailsafeConfig:
     blind_descent_rate: float = 0.4
     blind_descent_accel: float = 1.0
     blind_margin: float = 1.5
+    #: the fence: the mission's arena (x, y) and ceiling (max_altitude) widened by
+    #: ``fence_margin`` (m); a vehicle past it in take-off or hold lands where it is
+    fence: bool = True
+    fence_margin: float = 0.5
 
     def validate(self, prefix: str = "failsafe") -> None:
         for name in (
@@ -218,6 +223,7 @@ class FailsafeConfig:
             "blind_descent_rate",
             "blind_descent_accel",
             "blind_margin",
+            "fence_margin",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):

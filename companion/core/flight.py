@@ -26,6 +26,9 @@ Modes and failsafes (each tested):
   errors are zero, so only the thrust row learns); the lateral law waits for
   ``airborne_altitude``.
 * ``land`` -- the z reference descends at ``descent_rate``; touchdown -> ``landed``.
+* fence (``failsafe.fence``) -- in ``takeoff`` or ``hold`` with the position outside the
+  mission's arena or above its ceiling by more than ``failsafe.fence_margin``: ``land`` where
+  the vehicle is (the trajectory, if any, ends); a take-off outside the fence is refused.
 * ``blind_descent`` -- mocap stale in flight: attitude held level on the IMU (at the roll and
   pitch set-points that last kept the vehicle still, so an unadapted bias does not drift it);
   the z channel flies an open-loop descent profile (accelerate to ``blind_descent_rate``, then
@@ -79,6 +82,22 @@ REACHED_TOLERANCE = 0.05
 #: or the reference there and the estimate settled: within a SETTLED_BAND (m) for SETTLED_TIME (s)
 SETTLED_TIME = 1.5
 SETTLED_BAND = 0.10
+
+
+def fence_breach(config: FlightConfig, pos) -> str | None:
+    """How the position ``pos`` (x, y, z, m) is past the fence (the mission's arena and
+    ceiling widened by ``failsafe.fence_margin``), or None inside it (or with the fence off)."""
+    m, fs = config.mission, config.failsafe
+    if not fs.fence:
+        return None
+    margin = fs.fence_margin
+    for name, p, (lo, hi) in (("x", pos[0], m.arena_x), ("y", pos[1], m.arena_y)):
+        if not lo - margin <= p <= hi + margin:
+            return (f"{name} = {p:.2f} m, outside arena_{name} [{lo:g}, {hi:g}] m by more "
+                    f"than {margin:g} m")  # fmt: skip
+    if pos[2] > m.max_altitude + margin:
+        return f"z = {pos[2]:.2f} m, above max_altitude {m.max_altitude:g} m + {margin:g} m"
+    return None
 
 
 class Mode(StrEnum):
@@ -262,6 +281,10 @@ class FlightCore:
             self._event(t, "refused", f"takeoff refused in mode {self.mode.value}")
             return False
         (x, y, z), _ = self.positions.predict(t)
+        outside = self.fence_breach((x, y, z))
+        if outside is not None:
+            self._event(t, "refused", f"takeoff refused: outside the fence ({outside})")
+            return False
         for axis, p in zip(self._ref, (x, y, z), strict=True):
             axis.reset(p)
         self._settled = None
@@ -429,6 +452,8 @@ class FlightCore:
         mocap_ok = self.positions.age(t) <= cfg.failsafe.mocap_timeout
         if self.mode in (Mode.TAKEOFF, Mode.HOLD, Mode.LAND) and not mocap_ok:
             self._enter_blind_descent(t, pos, vel)
+        elif self.mode in (Mode.TAKEOFF, Mode.HOLD):
+            self._check_fence(t, pos)
         elif self.mode is Mode.BLIND_DESCENT and mocap_ok:
             self.target[2] = 0.0
             self._set_mode(t, Mode.LAND, "mocap restored")
@@ -575,6 +600,20 @@ class FlightCore:
             self._hover_v0 += a * (v0 - self._hover_v0)
             self._hover_att[0] += a * (phi_d - self._hover_att[0])
             self._hover_att[1] += a * (theta_d - self._hover_att[1])
+
+    def fence_breach(self, pos) -> str | None:
+        """:func:`fence_breach` of this core's configuration."""
+        return fence_breach(self.config, pos)
+
+    def _check_fence(self, t: float, pos) -> None:
+        """Past the fence in take-off or hold: land where the vehicle is (neither flying on
+        nor back over the arena's edge), the trajectory, if any, ended."""
+        why = self.fence_breach(pos)
+        if why is None:
+            return
+        self._event(t, "failsafe", f"outside the fence ({why}): landing where it is")
+        self._set_mode(t, Mode.LAND, f"outside the fence ({why})")
+        self.target = [float(pos[0]), float(pos[1]), 0.0]
 
     def _enter_blind_descent(self, t: float, pos, vel) -> None:
         self._blind = {"z": pos[2], "v": min(vel[2], 0.0), "t": t}

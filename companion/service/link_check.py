@@ -12,7 +12,9 @@ line per finding, and ``OK`` or one ``FAIL:`` line per problem (exit status 0 or
   time (naming ``link.target_system`` when only other systems' status came);
 * attitude samples and their rate: the control loop reads one per cycle, so below half the
   control rate (``[control] rate_hz``) is a failure;
-* mocap positions accepted and their rate, each refusal counted by its reason;
+* mocap positions accepted and their rate, each refusal counted by its reason, and the last
+  position: outside the fence (:func:`~companion.core.flight.fence_breach`), where a take-off
+  is refused, is a failure;
 * the backend's warnings, e.g. over DDS a topic PX4 publishes for another release or namespace.
 
 A port the configuration binds that is already in use (``companion run`` is running) is one
@@ -30,6 +32,7 @@ from pathlib import Path
 from companion.autopilot.factory import MavlinkSigning, make_autopilot
 from companion.autopilot.interface import AutopilotStatus
 from companion.core.errors import ConfigError
+from companion.core.flight import fence_breach
 from companion.io.clock import RealtimeClock
 from companion.io.instance import StartError
 from companion.mavlink.signing import load_key
@@ -54,6 +57,8 @@ class Seen:
     status: AutopilotStatus = field(default_factory=AutopilotStatus)
     attitude_t: list[float] = field(default_factory=list)
     mocap_t: list[float] = field(default_factory=list)
+    mocap_last: tuple[float, float, float] | None = None  # m, the last accepted position
+    fence: str | None = None  # how mocap_last is past the fence (flight.fence_breach), or None
     mocap_rejected: dict[str, int] = field(default_factory=dict)
     link_rejected: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
@@ -93,6 +98,14 @@ def findings(seen: Seen) -> tuple[int, list[str]]:
     if not seen.mocap_t:
         problems.append(f"no mocap position accepted on {seen.mocap_listen} "
                         "([mocap] listen, allowed_sources)")  # fmt: skip
+    if seen.mocap_last is not None:
+        x, y, z = (v + 0.0 for v in seen.mocap_last)  # + 0.0: no "-0.000"
+        lines.append(f"vehicle at x {x:+.3f} m, y {y:+.3f} m, z {z:+.3f} m (the last mocap "
+                     "position; world north, west, up)")  # fmt: skip
+    if seen.fence is not None:
+        problems.append(f"the vehicle is outside the fence ({seen.fence}): a take-off is "
+                        "refused; set [mission] arena_x, arena_y to the flight area in the "
+                        "mocap's frame")  # fmt: skip
     for what, counts in (("mocap", seen.mocap_rejected), ("autopilot", seen.link_rejected)):
         refused = {k: v for k, v in counts.items() if v}
         if refused:
@@ -144,12 +157,16 @@ def _watch(cfg: ServiceConfig, seconds: float) -> Seen:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             seen.attitude_t += [s.t for s in link.poll()]
-            seen.mocap_t += [p.t for p in mocap.poll(clock.now())]
+            for p in mocap.poll(clock.now()):
+                seen.mocap_t.append(p.t)
+                seen.mocap_last = (p.x, p.y, p.z)
             link.housekeeping()
             seen.warnings += [e.detail for e in link.drain_events() if e.kind == "warning"]
             time.sleep(POLL_S)
         seen.status = replace(link.status)  # as it was, whatever closing the link does
         seen.mocap_rejected = mocap.counters.rejected()
+        if seen.mocap_last is not None:
+            seen.fence = fence_breach(cfg, seen.mocap_last)
         seen.link_rejected = link.counters.rejected()
     finally:
         link.close()

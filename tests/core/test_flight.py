@@ -67,6 +67,61 @@ def test_set_target_refuses_out_of_range():
     assert core.set_target(0.0, 0.5, -0.5, 1.0) and core.target == [0.5, -0.5, 1.0]
 
 
+def drifting_core(x0: float, y0: float, velocity: tuple[float, float, float]):
+    """A core taking off at (x0, y0) on the ground, then fed a vehicle moving at
+    ``velocity`` (m/s) each cycle; yields (t, output) per cycle."""
+    core = FlightCore()
+    core.on_attitude(level(0.0))
+    core.on_position(PositionSample(0.0, x0, y0, 0.0))
+    assert core.takeoff(0.0)
+
+    def cycles(n: int):
+        for k in range(1, n + 1):
+            t = 0.02 * k
+            core.on_attitude(level(t))
+            x, y, z = (p + v * t for p, v in zip((x0, y0, 0.0), velocity, strict=True))
+            core.on_position(PositionSample(t, x, y, z))
+            yield t, core.step(t)
+
+    return core, cycles
+
+
+def test_past_the_fence_the_core_lands_where_the_vehicle_is():
+    core, cycles = drifting_core(3.3, 0.0, (0.5, -0.1, 0.5))
+    t, out = next((t, out) for t, out in cycles(40) if out.mode is not Mode.TAKEOFF)
+    assert out.mode is Mode.LAND and 0.4 <= t <= 0.46  # x passes 3.5 m at t = 0.4 s
+    assert core.target == [out.position[0], out.position[1], 0.0]
+    fence = [e.detail for e in core.events if e.kind == "failsafe"]
+    assert len(fence) == 1 and fence[0].startswith("outside the fence (x = 3.5")
+    assert fence[0].endswith("outside arena_x [-3, 3] m by more than 0.5 m): landing where it is")
+
+
+def test_the_fence_has_a_ceiling_and_a_take_off_outside_it_is_refused():
+    core, cycles = drifting_core(0.0, 0.0, (0.0, 0.0, 5.0))
+    for _t, out in cycles(40):
+        if out.mode is not Mode.TAKEOFF:
+            break
+    assert out.mode is Mode.LAND and out.position[2] > 2.5
+    assert "above max_altitude 2 m + 0.5 m" in core.events[-1].detail
+    core = FlightCore()
+    core.on_attitude(level(0.0))
+    core.on_position(PositionSample(0.0, 0.0, -3.7, 0.0))
+    assert not core.takeoff(0.01) and core.mode is Mode.IDLE
+    assert core.events[-1].detail.startswith("takeoff refused: outside the fence (y = -3.70 m")
+
+
+def test_a_vehicle_knocked_out_of_the_arena_lands_outside_it_and_not_back_over_it():
+    """A 2 m/s kick near the arena's edge carries the vehicle past the fence: it lands close
+    to where it crossed it."""
+    kick = Action(16.0, "plant", lambda p: p.set_state(velocity=(2.0, 0.0, 0.0)))
+    res = flight([Action(0.5, "takeoff"), Action(3.0, "adaptation", True),
+                  Action(8.0, "setpoint", (2.8, 0.0, 1.0)), kick])  # fmt: skip
+    fence = [e for e in res.events if e["event"] == "failsafe" and "fence" in e["detail"]]
+    assert len(fence) == 1 and 16.0 < fence[0]["t"] < 17.0
+    assert res.records[-1]["mode"] == "landed" and not res.crashed
+    assert 3.3 < res.plant.position[0] < 3.8  # where it crossed 3.5 m, not back at 2.8 m
+
+
 def flight(actions, duration=30.0, seed=3):
     return fly(load_vehicle("paper"), Scenario(duration, tuple(actions)), seed=seed)
 

@@ -61,6 +61,19 @@ def test_only_other_systems_status_is_a_fail_line_naming_the_key():
     assert "autopilot refused: other_system 12" in lines
 
 
+def test_the_vehicle_outside_the_fence_is_a_fail_line_naming_the_keys():
+    seen = _seen(attitude_t=_times(100.0, 200), mocap_t=_times(100.0, 200),
+                 mocap_last=(0.012, -4.25, 0.05), fence="y = -4.25 m, outside ...")  # fmt: skip
+    seen.status.connected = True
+    status, lines = findings(seen)
+    assert status == 2
+    assert "vehicle at x +0.012 m, y -4.250 m, z +0.050 m (the last mocap position; world " \
+        "north, west, up)" in lines  # fmt: skip
+    assert lines[-1] == ("FAIL: the vehicle is outside the fence (y = -4.25 m, outside ...): a "
+                         "take-off is refused; set [mission] arena_x, arena_y to the flight "
+                         "area in the mocap's frame")  # fmt: skip
+
+
 def _config(tmp_path, text: str) -> str:
     path = tmp_path / "companion.toml"
     path.write_text(f'[logging]\ndirectory = "{tmp_path / "logs"}"\n' + text)
@@ -78,6 +91,20 @@ def test_over_mavlink_it_sees_the_autopilot_and_the_mocap_and_commands_nothing(t
     assert ap.actuators == []  # no set-point
     # no mode, no arming: only the stream rates the link always asks for (SET_MESSAGE_INTERVAL)
     assert set(ap.commands) <= {mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
+    assert any(
+        line.startswith("vehicle at x +0.000 m, y +0.000 m, z +0.000 m") for line in lines
+    ), lines
+
+
+def test_a_vehicle_outside_the_fence_fails_the_check(tmp_path):
+    link, mocap = free_udp_ports(2)
+    cfg = _config(tmp_path, f'[link]\nurl = "udpin:127.0.0.1:{link}"\n'
+                            f'[mocap]\nlisten = "127.0.0.1:{mocap}"\n')  # fmt: skip
+    with FakeAutopilot(link, lockstep=False, mocap_port=mocap, mocap_up=2.75):
+        status, lines = check_link(cfg, seconds=1.0)
+    assert status == 2, lines
+    assert lines[-1].startswith("FAIL: the vehicle is outside the fence (z = 2.75 m, above "
+                                "max_altitude 2 m + 0.5 m)")  # fmt: skip
 
 
 def _check_over_dds(tmp_path, domain_id, **fake_kw) -> tuple[int, list[str], FakePx4, set]:
