@@ -182,6 +182,11 @@ DESCRIPTIONS = {
     "failsafe.fence": "land where the vehicle is once it is past the fence (the mission's "
     "arena and max_altitude, widened by fence_margin) in take-off or hold",
     "failsafe.fence_margin": "m the fence extends past arena_x, arena_y and max_altitude",
+    "failsafe.tumble": "stop the motors and disarm (forced) once the vehicle has tilted past "
+    "tumble_tilt for tumble_time in flight: it is lost",
+    "failsafe.tumble_tilt": "rad from level (60 deg); at least 10 deg above the outer loop's "
+    "tilt_max",
+    "failsafe.tumble_time": "s past tumble_tilt before the motors stop",
     "autopilot.backend": "'mavlink' (the [link] table) or 'px4-dds' (PX4 v1.15 and later: "
     "MAVLink cannot command motors there)",
     "autopilot.px4_version": "'1.13', '1.15', '1.16', '1.17' or 'auto' (1.13 for mavlink, 1.16 for "

@@ -9,7 +9,8 @@ adapts only while airborne, so it learns from lift-off on.  Faults, steps and tr
 well after convergence (30-35 s).
 
 Every scenario flies the default mission (:class:`~companion.core.config.MissionConfig`), with
-the fence off (:data:`UNFENCED`: a vehicle that strays is measured, or counted lost).  On the
+the fence and the tumble failsafe off (:data:`BARE_FAILSAFES`: a vehicle that strays or tumbles
+is measured, or counted lost).  On the
 strongly mismatched random vehicles the torque imbalance tips the vehicle while its CM is still
 within millimetres of the ground, so when adaptation is enabled it runs from the start of the
 take-off (the lateral law waits for ``airborne_altitude``, 3 cm); gating adaptation at an
@@ -165,7 +166,10 @@ class ScenarioSpec:
         tracking = replace(self.control.tracking, enabled=outer == "tracking")
         control = replace(self.control, yaw_source=self.yaw_source, tracking=tracking)
         return FlightConfig(
-            estimate=vehicle.estimate, control=control, mission=self.mission, failsafe=UNFENCED
+            estimate=vehicle.estimate,
+            control=control,
+            mission=self.mission,
+            failsafe=BARE_FAILSAFES,
         ).validate()
 
     def scenario(self, controller: str) -> Scenario:
@@ -184,9 +188,9 @@ class ScenarioSpec:
         return MetricWindow(t0, t1, math.inf if self.settle_from is None else self.settle_from)
 
 
-#: the campaign measures the control laws: a vehicle that strays is measured (or counted
-#: lost), not landed by the fence
-UNFENCED = FailsafeConfig(fence=False)
+#: the campaign measures the control laws: a vehicle that strays or tumbles is measured (or
+#: counted lost), not landed by the fence nor stopped by the tumble failsafe
+BARE_FAILSAFES = FailsafeConfig(fence=False, tumble=False)
 
 
 def _fault_vehicles(quick: bool) -> tuple[tuple[VehicleSpec, int], ...]:

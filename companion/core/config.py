@@ -199,7 +199,13 @@ FAILSAFE_LIMITS = {
     "blind_descent_accel": (5.0, "m/s^2"),
     "blind_margin": (10.0, "s"),
     "fence_margin": (10.0, "m"),
+    "tumble_tilt": (math.pi / 2, "rad"),
+    "tumble_time": (2.0, "s"),
 }
+
+
+#: rad, how far the tumble threshold must clear the outer loop's commanded tilt limit
+TUMBLE_CLEARANCE = math.radians(10.0)
 
 
 @dataclass(frozen=True)
@@ -215,6 +221,11 @@ class FailsafeConfig:
     #: ``fence_margin`` (m); a vehicle past it in take-off or hold lands where it is
     fence: bool = True
     fence_margin: float = 0.5
+    #: tumble: tilted past ``tumble_tilt`` (rad, from level) for ``tumble_time`` s in flight,
+    #: the vehicle is lost: the core stops the motors and the sequence disarms (forced)
+    tumble: bool = True
+    tumble_tilt: float = math.radians(60.0)
+    tumble_time: float = 0.3
 
     def validate(self, prefix: str = "failsafe") -> None:
         for name in (
@@ -224,6 +235,8 @@ class FailsafeConfig:
             "blind_descent_accel",
             "blind_margin",
             "fence_margin",
+            "tumble_tilt",
+            "tumble_time",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -244,8 +257,22 @@ class FlightConfig:
         self.control.validate("control")
         self.mission.validate("mission")
         self.failsafe.validate("failsafe")
+        self._check_tumble_tilt()
         self.spinup.validate("spinup")
         return self
+
+    def _check_tumble_tilt(self) -> None:
+        """The tumble threshold clear of every tilt the outer loops may command (10 deg)."""
+        lateral, tracking = self.control.lateral, self.control.tracking
+        commanded = tracking.tilt_max if tracking.enabled else lateral.tilt_max
+        if self.failsafe.tumble and self.failsafe.tumble_tilt < commanded + TUMBLE_CLEARANCE:
+            raise ConfigError(
+                "failsafe.tumble_tilt",
+                f"{math.degrees(self.failsafe.tumble_tilt):.1f} deg is within "
+                f"{math.degrees(TUMBLE_CLEARANCE):.0f} deg of the commanded tilt limit "
+                f"({math.degrees(commanded):.1f} deg, control."
+                f"{'tracking' if tracking.enabled else 'lateral'}.tilt_max)",
+            )
 
 
 def flight_config_from_mapping(data: dict[str, Any]) -> FlightConfig:

@@ -29,6 +29,9 @@ Modes and failsafes (each tested):
 * fence (``failsafe.fence``) -- in ``takeoff`` or ``hold`` with the position outside the
   mission's arena or above its ceiling by more than ``failsafe.fence_margin``: ``land`` where
   the vehicle is (the trajectory, if any, ends); a take-off outside the fence is refused.
+* tumble (``failsafe.tumble``) -- in flight, tilted past ``failsafe.tumble_tilt`` (60 deg) for
+  ``tumble_time`` (0.3 s): the vehicle is lost, the motors stop (``idle``) and
+  :attr:`FlightCore.tumble` says why; the sequence disarms, forced in the air.
 * ``blind_descent`` -- mocap stale in flight: attitude held level on the IMU (at the roll and
   pitch set-points that last kept the vehicle still, so an unadapted bias does not drift it);
   the z channel flies an open-loop descent profile (accelerate to ``blind_descent_rate``, then
@@ -231,6 +234,9 @@ class FlightCore:
         self._liftoff: LiftOffCheck | None = None
         #: the failed lift-off check of the last take-off (the motors were stopped), else None
         self.liftoff_failure: SpinUpVerdict | None = None
+        #: why the tumble failsafe stopped the motors in the last flight, else None
+        self.tumble: str | None = None
+        self._tilted_since: float | None = None
 
     # -- inputs ------------------------------------------------------------------------------
     def on_attitude(self, sample: AttitudeSample) -> bool:
@@ -298,6 +304,7 @@ class FlightCore:
         self._set_mode(t, Mode.TAKEOFF, f"to z = {self.target[2]:.2f} m")
         cfg = self.config
         self.liftoff_failure = None
+        self.tumble = self._tilted_since = None
         self._liftoff = (
             LiftOffCheck(self.a0, cfg.estimate.positions, cfg.control.rate_hz, cfg.spinup)
             if cfg.spinup.enabled
@@ -459,11 +466,33 @@ class FlightCore:
             self._set_mode(t, Mode.LAND, "mocap restored")
         psi = self.yaw.psi if cfg.control.yaw_source == "integrated" else att.psi
         beta = (pos[2], att.phi, att.theta, psi)
+        if self.mode in FLYING and self._tumbled(t, att):
+            return self._idle_output(t, beta, pos, vel)
         if self.mode in (Mode.IDLE, Mode.LANDED):
             return self._idle_output(t, beta, pos, vel)
         if self.mode is Mode.BLIND_DESCENT:
             return self._blind_cycle(t, beta, pos, vel, att)
         return self._check_liftoff(t, self._tracking_cycle(t, beta, pos, vel, att), att)
+
+    def _tumbled(self, t: float, att: AttitudeSample) -> bool:
+        """The tumble failsafe: tilted past ``failsafe.tumble_tilt`` for ``tumble_time`` s in
+        flight, the vehicle is lost: the motors stop (mode ``idle``) and :attr:`tumble` says
+        why.  True on the cycle it acts."""
+        fs = self.config.failsafe
+        tilt = math.acos(max(-1.0, min(1.0, math.cos(att.phi) * math.cos(att.theta))))
+        if not fs.tumble or tilt <= fs.tumble_tilt:
+            self._tilted_since = None
+            return False
+        if self._tilted_since is None:
+            self._tilted_since = t
+        if t - self._tilted_since < fs.tumble_time:
+            return False
+        self.tumble = (f"tilted {math.degrees(tilt):.0f} deg, past failsafe.tumble_tilt "
+                       f"{math.degrees(fs.tumble_tilt):.0f} deg, for "
+                       f"{t - self._tilted_since:.2f} s")  # fmt: skip
+        self._event(t, "failsafe", f"tumbled ({self.tumble}): motors stopped")
+        self.stop_motors(t, "tumbled: motors stopped")
+        return True
 
     def _check_liftoff(self, t: float, out: CycleOutput, att: AttitudeSample) -> CycleOutput:
         """The take-off's lift-off check (:class:`~companion.core.spinup.LiftOffCheck`) on this

@@ -2,6 +2,7 @@
 
 import math
 import re
+import tomllib
 
 import pytest
 
@@ -105,9 +106,22 @@ def test_every_default_is_within_the_upper_bounds():
     from companion.core.config import FAILSAFE_LIMITS, MISSION_LIMITS
 
     cfg = FlightConfig().validate()
+    spare = {"tumble_tilt": 1.5}  # an angle: 60 deg of at most 90
     for obj, limits in ((cfg.failsafe, FAILSAFE_LIMITS), (cfg.mission, MISSION_LIMITS)):
         for name, (hi, _) in limits.items():
-            assert getattr(obj, name) <= hi / 2, name  # with room to spare
+            assert getattr(obj, name) <= hi / spare.get(name, 2), name  # with room to spare
+
+
+def test_the_tumble_threshold_must_clear_the_commanded_tilt_limit():
+    text = "[control.tracking]\nenabled = true\ntilt_max = 0.9\n"  # 51.6 deg
+    with pytest.raises(ConfigError) as info:
+        flight_config_from_mapping(tomllib.loads(text))
+    assert str(info.value) == (
+        "failsafe.tumble_tilt: 60.0 deg is within 10 deg of the commanded tilt limit "
+        "(51.6 deg, control.tracking.tilt_max)"
+    )
+    flight_config_from_mapping(tomllib.loads(text + "[failsafe]\ntumble_tilt = 1.2\n"))
+    flight_config_from_mapping(tomllib.loads(text + "[failsafe]\ntumble = false\n"))
 
 
 def test_unknown_preset_is_refused():

@@ -110,6 +110,47 @@ def test_the_fence_has_a_ceiling_and_a_take_off_outside_it_is_refused():
     assert core.events[-1].detail.startswith("takeoff refused: outside the fence (y = -3.70 m")
 
 
+def test_tilted_past_60_deg_for_the_tumble_time_in_flight_the_motors_stop():
+    from dataclasses import replace
+
+    from companion.core.config import FlightConfig
+
+    cfg = FlightConfig()
+    core = FlightCore(replace(cfg, spinup=replace(cfg.spinup, enabled=False)))  # past lift-off
+    core.on_attitude(level(0.0))
+    core.on_position(PositionSample(0.0, 0.0, 0.0, 0.0))
+    assert core.takeoff(0.0)
+    for k in range(1, 30):
+        t = 0.02 * k
+        core.on_attitude(AttitudeSample(t, 1.2 if k >= 10 else 0.0, 0.3, 0.0, 0.0, 0.0, 0.0))
+        core.on_position(PositionSample(t, 0.0, 0.0, 0.5))
+        out = core.step(t)
+        if core.tumble is not None:
+            break
+    assert out.mode is Mode.IDLE and out.c == (0.0,) * 4
+    assert t == pytest.approx(0.2 + 0.3)  # tilted from 0.2 s, for failsafe.tumble_time
+    assert core.tumble == "tilted 70 deg, past failsafe.tumble_tilt 60 deg, for 0.30 s"
+    assert [e.detail for e in core.events if e.kind == "failsafe"][-1].startswith("tumbled (")
+    core.on_attitude(level(0.7))
+    core.on_position(PositionSample(0.7, 0.0, 0.0, 0.0))
+    assert core.takeoff(0.7) and core.tumble is None  # a new flight starts clean
+
+
+def test_a_lost_motor_tumbles_the_quad_and_stops_the_rest_a_recovered_flip_does_not():
+    lost = Action(12.0, "plant", lambda p: p.set_rotor_thrust_scale(0, 0.01))
+    flip = Action(12.0, "plant", lambda p: p.set_state(euler=(2.6, 0.0, 0.0)))
+    base = [Action(0.5, "takeoff"), Action(3.0, "adaptation", True),
+            Action(6.0, "setpoint", (0.0, 0.0, 1.8))]  # fmt: skip
+    res = flight([*base, lost], 16.0)
+    (tumble,) = [e for e in res.events if e["detail"].startswith("tumbled")]
+    assert 12.3 < tumble["t"] < 12.9
+    after = [r for r in res.records if r["t"] > tumble["t"]]
+    assert all(r["c"] == [0.0] * 4 and r["mode"] == "idle" for r in after)
+    res = flight([*base, flip], 16.0)  # upside down, righted within 0.3 s
+    assert not [e for e in res.events if e["detail"].startswith("tumbled")]
+    assert not res.crashed and res.records[-1]["mode"] == "hold"
+
+
 def test_a_vehicle_knocked_out_of_the_arena_lands_outside_it_and_not_back_over_it():
     """A 2 m/s kick near the arena's edge carries the vehicle past the fence: it lands close
     to where it crossed it."""

@@ -340,6 +340,24 @@ def test_a_failed_lift_off_check_disarms_and_waits_for_a_takeoff_command():
     ]
 
 
+def test_a_tumble_in_the_air_is_a_forced_disarm_with_the_idle_stream_kept_up():
+    cfg = replace(AUTO, exit_when_landed=True)
+    seq, core, ap = flying(cfg)
+    core.tumble = "tilted 95 deg ..."  # what the core's tumble failsafe sets, then
+    core.stop_motors(3.0, "tumbled: motors stopped")
+    fresh(core, 3.0, z=1.2)  # still in the air
+    actions = seq.step(3.02, 100.0, ap, core)
+    (critical,) = [a for a in actions if isinstance(a, Log)]
+    assert critical == Log("critical", "tumbled, motors stopped: tilted 95 deg ...")
+    assert Arm(False, force=True) in actions
+    assert seq.state.withhold is None  # zeros streamed, not the autopilot's failsafe
+    assert seq.state.phase == "tumbled: motors stopped, disarming (take-off on command)"
+    ap.armed = False
+    fresh(core, 3.5)
+    assert seq.step(3.5, 100.5, ap, core) == []  # acted on once; not armed again by itself
+    assert seq.exit_when_landed(100.5, ap)[-1] == Exit(1)
+
+
 # -- the autopilot's rotor geometry ------------------------------------------------------------
 def test_no_offboard_or_arming_while_the_geometry_is_read_then_the_sequence_goes_on():
     seq, core, ap = Sequence(AUTO), FlightCore(), AP()
