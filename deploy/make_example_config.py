@@ -182,6 +182,8 @@ DESCRIPTIONS = {
     "failsafe.fence": "land where the vehicle is once it is past the fence (the mission's "
     "arena and max_altitude, widened by fence_margin) in take-off or hold",
     "failsafe.fence_margin": "m the fence extends past arena_x, arena_y and max_altitude",
+    "failsafe.battery": "land when the autopilot says the battery is critical or worse (PX4's "
+    "BAT_CRIT_THR), and refuse a take-off then",
     "failsafe.tumble": "stop the motors and disarm (forced) once the vehicle has tilted past "
     "tumble_tilt for tumble_time in flight: it is lost",
     "failsafe.tumble_tilt": "rad from level (60 deg); at least 10 deg above the outer loop's "

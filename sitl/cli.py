@@ -64,6 +64,7 @@ def _serve(args: argparse.Namespace) -> int:
         position_noise=0.001 * noise,
         velocity_noise=0.005 * noise,
         own_flight=own,
+        battery_endurance=args.battery_endurance,
     )
     if args.interface == "px4-dds":
         return _serve_dds(args, autopilot)
@@ -119,6 +120,7 @@ def _check_serve_numbers(args: argparse.Namespace) -> None:
     finite("--lockstep-timeout", args.lockstep_timeout, 0.0, 3600.0, True)
     finite("--lockstep-spin", args.lockstep_spin, 0.0, 1.0, False)
     finite("--autopilot-flies-for", args.autopilot_flies_for, 0.0, 1e5, True)
+    finite("--battery-endurance", args.battery_endurance, 0.0, 1e6, True)
     steps = args.control_period * args.physics_hz
     if abs(steps - round(steps)) > 1e-6:
         raise ConfigError("--control-period", f"must be a whole number of physics steps (1 / "
@@ -235,6 +237,9 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--baud", type=int, default=921600)
     s.add_argument("--offboard-loss", choices=("land", "disarm"), default="land")
     s.add_argument("--offboard-loss-timeout", type=float, default=1.0, help="COM_OF_LOSS_T, s")
+    s.add_argument("--battery-endurance", type=float, default=1800.0, metavar="S",
+                   help="armed seconds a full battery lasts (linear drain; PX4's default "
+                   "thresholds: low 15 %%, critical 7 %%, emergency 5 %%)")  # fmt: skip
     s.add_argument(
         "--lockstep-timeout",
         type=float,

@@ -7,8 +7,9 @@ readers best effort, volatile), the mocap emitter of ``sitl serve`` (MAVLink ATT
 VISION_POSITION_ESTIMATE to the companion's mocap port) and the clock:
 
 * ``realtime`` -- the physics follows the wall clock; attitude, angular velocity and actuator
-  outputs are published every 1 / ``state_rate`` s of simulated time, ``vehicle_status`` every
-  1 / ``status_rate`` s and at once on a change of arming, nav_state or failsafe;
+  outputs are published every 1 / ``state_rate`` s of simulated time, ``vehicle_status`` (and
+  ``battery_status``) every 1 / ``status_rate`` s and at once on a change of arming, nav_state
+  or failsafe;
 * ``lockstep`` -- each ``actuator_motors`` sample advances the simulation by one control period
   on the grid of whole periods (:func:`sitl.server.next_step_end`), then the mocap datagrams
   and the state topics stamped at the new time are sent (:meth:`DdsFace.state
@@ -64,6 +65,7 @@ PUBLISHED = (
     topics.ACTUATOR_OUTPUTS,
     topics.VEHICLE_STATUS,
     topics.VEHICLE_COMMAND_ACK,
+    topics.BATTERY_STATUS,
 )
 #: PX4's readers keep the last 2 x the uORB queue; deep enough that no motor sample of a
 #: lockstep run is lost between two polls
@@ -176,7 +178,7 @@ class DdsServer:
             self._next_status = (math.floor((t + 1e-9) / period) + 1) * period
 
     def _write_status(self) -> None:
-        self._write([self.face.status()])
+        self._write([self.face.status(), self.face.battery()])
         self._status_wall = time.monotonic()
 
     def _advance(self, t: float, force_state: bool = False) -> None:

@@ -38,7 +38,7 @@ from enum import Enum
 from typing import Any, Literal, Protocol
 
 from companion.core.errors import ConfigError
-from companion.core.measurements import AttitudeSample, PositionSample
+from companion.core.measurements import AttitudeSample, BatterySample, PositionSample
 
 #: PX4's ``vehicle_status.nav_state`` of offboard control (NAVIGATION_STATE_OFFBOARD)
 NAV_STATE_OFFBOARD = 14
@@ -84,13 +84,15 @@ class AutopilotStatus:
     ``connected``: the link is alive; ``armed``; ``nav_state``: PX4's navigation state
     (:data:`NAV_STATE_OFFBOARD` = 14), :data:`NAV_STATE_UNKNOWN` until known;
     ``last_heartbeat_t``: the service time (s) at which the newest status message (HEARTBEAT,
-    vehicle_status) arrived.
+    vehicle_status) arrived; ``battery`` the newest battery state (BATTERY_STATUS,
+    battery_status; the worst warning of the batteries reported), None until one came.
     """
 
     connected: bool = False
     armed: bool = False
     nav_state: int = NAV_STATE_UNKNOWN
     last_heartbeat_t: float = -math.inf
+    battery: BatterySample | None = None
 
     @property
     def offboard(self) -> bool:

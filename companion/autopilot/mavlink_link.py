@@ -139,6 +139,7 @@ class AutopilotLink(LinkReceiver, LinkSender):
         self._watched_outputs: int | None = None  # shadow mode: the motor outputs' message id
         self._outputs_rate_hz = 0.0
         self._outputs: list[MotorOutputs] = []
+        self._battery_warnings: dict[int, int] = {}  # BATTERY_STATUS id -> its warning level
 
     # -- shadow mode -------------------------------------------------------------------------
     def watch_outputs(self, message: str, rate_hz: float) -> None:

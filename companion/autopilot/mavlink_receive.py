@@ -31,7 +31,16 @@ from companion.autopilot.mavlink_port import (
     readable,
 )
 from companion.core.frames import ned_attitude_to_ctrl
-from companion.core.measurements import AttitudeSample
+from companion.core.measurements import (
+    BATTERY_CRITICAL,
+    BATTERY_EMERGENCY,
+    BATTERY_FAILED,
+    BATTERY_LOW,
+    BATTERY_OK,
+    BATTERY_UNKNOWN,
+    AttitudeSample,
+    BatterySample,
+)
 from companion.io import rx_stamps
 from companion.mavlink.codec import (
     HEADER_LEN,
@@ -361,6 +370,21 @@ class LinkReceiver:
     def _on_ext_state(self, msg: Any, out: list[AttitudeSample]) -> None:
         self.status.landed_state = msg.landed_state
 
+    def _on_battery_status(self, msg: Any, out: list[AttitudeSample]) -> None:
+        """BATTERY_STATUS of each battery id: ``status.battery`` the newest message's figures
+        with the worst warning of every battery heard (PX4 sets ``charge_state`` from its
+        battery_status.warning)."""
+        warning = _CHARGE_STATES.get(getattr(msg, "charge_state", 0), BATTERY_UNKNOWN)
+        self._battery_warnings[msg.id] = warning
+        cells = [v for v in msg.voltages if v != 0xFFFF]
+        remaining = msg.battery_remaining / 100.0 if 0 <= msg.battery_remaining <= 100 else math.nan
+        self.status.battery = BatterySample(
+            self._arrival(),
+            max(self._battery_warnings.values()),
+            remaining,
+            sum(cells) / 1000.0 if cells else math.nan,
+        )
+
     def _on_param_value(self, msg: Any, out: list[AttitudeSample]) -> None:
         name = msg.param_id if isinstance(msg.param_id, str) else bytes(msg.param_id).decode()
         name = name.rstrip("\x00")
@@ -398,6 +422,17 @@ _HANDLERS = {
     mavlink.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS: LinkReceiver._on_actuator_outputs,
     mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: LinkReceiver._on_servo_outputs,
     mavlink.MAVLINK_MSG_ID_PARAM_VALUE: LinkReceiver._on_param_value,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: LinkReceiver._on_battery_status,
+}
+#: MAV_BATTERY_CHARGE_STATE -> PX4's warning level (0 undefined: unknown; charging: ok)
+_CHARGE_STATES = {
+    mavlink.MAV_BATTERY_CHARGE_STATE_OK: BATTERY_OK,
+    mavlink.MAV_BATTERY_CHARGE_STATE_LOW: BATTERY_LOW,
+    mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL: BATTERY_CRITICAL,
+    mavlink.MAV_BATTERY_CHARGE_STATE_EMERGENCY: BATTERY_EMERGENCY,
+    mavlink.MAV_BATTERY_CHARGE_STATE_FAILED: BATTERY_FAILED,
+    mavlink.MAV_BATTERY_CHARGE_STATE_UNHEALTHY: BATTERY_FAILED,
+    mavlink.MAV_BATTERY_CHARGE_STATE_CHARGING: BATTERY_OK,
 }
 #: The messages of the autopilot the link acts on (with signing on, never accepted unsigned).
 HANDLED_MESSAGES = frozenset(_HANDLERS)

@@ -224,6 +224,9 @@ class FailsafeConfig:
     #: tumble: tilted past ``tumble_tilt`` (rad, from level) for ``tumble_time`` s in flight,
     #: the vehicle is lost: the core stops the motors and the sequence disarms (forced)
     tumble: bool = True
+    #: battery: the autopilot's warning at critical or worse (PX4's BAT_CRIT_THR) lands the
+    #: vehicle from take-off or hold and refuses a take-off
+    battery: bool = True
     tumble_tilt: float = math.radians(60.0)
     tumble_time: float = 0.3
 

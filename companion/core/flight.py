@@ -29,6 +29,8 @@ Modes and failsafes (each tested):
 * fence (``failsafe.fence``) -- in ``takeoff`` or ``hold`` with the position outside the
   mission's arena or above its ceiling by more than ``failsafe.fence_margin``: ``land`` where
   the vehicle is (the trajectory, if any, ends); a take-off outside the fence is refused.
+* battery (``failsafe.battery``) -- the autopilot's battery warning (:meth:`FlightCore.on_battery`)
+  at critical or worse in ``takeoff`` or ``hold``: ``land``; a take-off is refused.
 * tumble (``failsafe.tumble``) -- in flight, tilted past ``failsafe.tumble_tilt`` (60 deg) for
   ``tumble_time`` (0.3 s): the vehicle is lost, the motors stop (``idle``) and
   :attr:`FlightCore.tumble` says why; the sequence disarms, forced in the air.
@@ -62,7 +64,13 @@ from companion.core.dynamic_matrix import nominal_matrix
 from companion.core.estimator import PositionFilter, YawIntegrator
 from companion.core.frames import wrap_pi
 from companion.core.lateral import LateralTarget, TrackingLaw, attitude_setpoint
-from companion.core.measurements import AttitudeSample, PositionSample
+from companion.core.measurements import (
+    BATTERY_CRITICAL,
+    BATTERY_OK,
+    AttitudeSample,
+    BatterySample,
+    PositionSample,
+)
 from companion.core.spinup import AXES, LiftOffCheck, SpinUpVerdict
 from companion.core.trajectory import (
     ANCHOR_TOLERANCE,
@@ -236,6 +244,8 @@ class FlightCore:
         self.liftoff_failure: SpinUpVerdict | None = None
         #: why the tumble failsafe stopped the motors in the last flight, else None
         self.tumble: str | None = None
+        #: the autopilot's newest battery state (None: none came)
+        self.battery: BatterySample | None = None
         self._tilted_since: float | None = None
 
     # -- inputs ------------------------------------------------------------------------------
@@ -288,6 +298,10 @@ class FlightCore:
             return False
         (x, y, z), _ = self.positions.predict(t)
         outside = self.fence_breach((x, y, z))
+        empty = self.battery_refusal()
+        if empty is not None:
+            self._event(t, "refused", f"takeoff refused: {empty}")
+            return False
         if outside is not None:
             self._event(t, "refused", f"takeoff refused: outside the fence ({outside})")
             return False
@@ -461,6 +475,7 @@ class FlightCore:
             self._enter_blind_descent(t, pos, vel)
         elif self.mode in (Mode.TAKEOFF, Mode.HOLD):
             self._check_fence(t, pos)
+            self._check_battery(t)
         elif self.mode is Mode.BLIND_DESCENT and mocap_ok:
             self.target[2] = 0.0
             self._set_mode(t, Mode.LAND, "mocap restored")
@@ -633,6 +648,29 @@ class FlightCore:
     def fence_breach(self, pos) -> str | None:
         """:func:`fence_breach` of this core's configuration."""
         return fence_breach(self.config, pos)
+
+    def on_battery(self, sample: BatterySample) -> None:
+        """The autopilot's battery state (the newest); a worse level than before is an event."""
+        old = self.battery
+        self.battery = sample
+        if sample.warning > (BATTERY_OK if old is None else max(old.warning, BATTERY_OK)):
+            self._event(sample.t, "battery", f"the autopilot says the battery is {sample.level}"
+                        f" ({sample.figures})")  # fmt: skip
+
+    def battery_refusal(self) -> str | None:
+        """Why a take-off is refused for the battery (critical or worse), or None."""
+        b = self.battery
+        if not self.config.failsafe.battery or b is None or b.warning < BATTERY_CRITICAL:
+            return None
+        return f"the battery is {b.level} ({b.figures})"
+
+    def _check_battery(self, t: float) -> None:
+        """Critical or worse in take-off or hold: land (``failsafe.battery``)."""
+        why = self.battery_refusal()
+        if why is not None:
+            self._event(t, "failsafe", f"{why}: landing")
+            self.target[2] = 0.0
+            self._set_mode(t, Mode.LAND, why)
 
     def _check_fence(self, t: float, pos) -> None:
         """Past the fence in take-off or hold: land where the vehicle is (neither flying on

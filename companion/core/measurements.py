@@ -7,6 +7,7 @@ The MAVLink link (``companion.autopilot.mavlink_link``) and the in-process simul
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -39,3 +40,41 @@ class PositionSample:
     x: float
     y: float
     z: float
+
+
+#: PX4's battery warning levels (uORB ``battery_status.warning``; MAVLink BATTERY_STATUS
+#: ``charge_state`` maps onto them), worst last; UNKNOWN: the autopilot gave none
+BATTERY_UNKNOWN, BATTERY_OK, BATTERY_LOW, BATTERY_CRITICAL, BATTERY_EMERGENCY, BATTERY_FAILED = (
+    -1, 0, 1, 2, 3, 4,
+)  # fmt: skip
+BATTERY_LEVELS = {
+    BATTERY_UNKNOWN: "unknown",
+    BATTERY_OK: "ok",
+    BATTERY_LOW: "low",
+    BATTERY_CRITICAL: "critical",
+    BATTERY_EMERGENCY: "emergency",
+    BATTERY_FAILED: "failed",
+}
+
+
+@dataclass(frozen=True, slots=True)
+class BatterySample:
+    """The autopilot's judgement of its battery: ``warning`` one of the ``BATTERY_*`` levels
+    (PX4's thresholds BAT_LOW_THR, BAT_CRIT_THR, BAT_EMERGEN_THR decide it), ``remaining``
+    0..1 (NaN: unknown), ``voltage`` V (NaN: unknown), ``t`` its arrival on the service clock."""
+
+    t: float
+    warning: int
+    remaining: float
+    voltage: float
+
+    @property
+    def level(self) -> str:
+        return BATTERY_LEVELS.get(self.warning, "unknown")
+
+    @property
+    def figures(self) -> str:
+        """``"62 %, 15.60 V"``, the known ones (``"no figures"`` when neither is)."""
+        parts = [f"{100 * self.remaining:.0f} %" if math.isfinite(self.remaining) else "",
+                 f"{self.voltage:.2f} V" if math.isfinite(self.voltage) else ""]  # fmt: skip
+        return ", ".join(p for p in parts if p) or "no figures"

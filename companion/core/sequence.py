@@ -319,8 +319,11 @@ class Sequence:
     def _get_ready(self, t: float, ap: AutopilotView, core: FlightCore) -> None:
         seq, sc = self.state, self.cfg
         blocked = self._blocked()
+        empty = core.battery_refusal()
         if blocked is not None:
             self._phase(blocked)
+        elif empty is not None:  # neither OFFBOARD, arming nor a take-off on this battery
+            self._phase(f"not flying: {empty}")
         elif not ap.offboard:
             up = airborne(core, t) if ap.armed else None
             if up is not None:  # OFFBOARD now would hand the motors our idle (zero) stream
@@ -430,6 +433,9 @@ class Sequence:
             self._phase(f"the autopilot flies the vehicle ({up}): not taking over")
             return False, f"take-off refused: the vehicle is in the air ({up})"
         if not core.takeoff(t, seq.takeoff_z):
+            last = core.events[-1].detail if core.events else ""
+            if last.startswith("takeoff refused: "):  # the fence, the battery: the core's words
+                return False, "take-off refused: " + last.removeprefix("takeoff refused: ")
             return False, f"take-off refused (mode {core.mode.value}, sensors not fresh?)"
         seq.takeoff_pending = False
         seq.takeoff_t = t
@@ -465,6 +471,9 @@ class Sequence:
             return False, "no autopilot link", self._done()
         if seq.refusal is not None:
             return False, f"take-off refused: {seq.refusal}", self._done()
+        empty = core.battery_refusal()
+        if empty is not None:
+            return False, f"take-off refused: {empty}", self._done()
         up = airborne(core, t)
         if up is not None:
             return False, f"take-off refused: the vehicle is in the air ({up}) under the "\

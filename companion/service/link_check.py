@@ -15,6 +15,8 @@ line per finding, and ``OK`` or one ``FAIL:`` line per problem (exit status 0 or
 * mocap positions accepted and their rate, each refusal counted by its reason, and the last
   position: outside the fence (:func:`~companion.core.flight.fence_breach`), where a take-off
   is refused, is a failure;
+* the autopilot's battery state (not a failure when unreported; critical or worse, where a
+  take-off is refused, is one);
 * the backend's warnings, e.g. over DDS a topic PX4 publishes for another release or namespace.
 
 A port the configuration binds that is already in use (``companion run`` is running) is one
@@ -33,6 +35,7 @@ from companion.autopilot.factory import MavlinkSigning, make_autopilot
 from companion.autopilot.interface import AutopilotStatus
 from companion.core.errors import ConfigError
 from companion.core.flight import fence_breach
+from companion.core.measurements import BATTERY_CRITICAL, BatterySample
 from companion.io.clock import RealtimeClock
 from companion.io.instance import StartError
 from companion.mavlink.signing import load_key
@@ -59,6 +62,7 @@ class Seen:
     mocap_t: list[float] = field(default_factory=list)
     mocap_last: tuple[float, float, float] | None = None  # m, the last accepted position
     fence: str | None = None  # how mocap_last is past the fence (flight.fence_breach), or None
+    battery: BatterySample | None = None  # the autopilot's, as last reported
     mocap_rejected: dict[str, int] = field(default_factory=dict)
     link_rejected: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
@@ -102,6 +106,11 @@ def findings(seen: Seen) -> tuple[int, list[str]]:
         x, y, z = (v + 0.0 for v in seen.mocap_last)  # + 0.0: no "-0.000"
         lines.append(f"vehicle at x {x:+.3f} m, y {y:+.3f} m, z {z:+.3f} m (the last mocap "
                      "position; world north, west, up)")  # fmt: skip
+    b = seen.battery
+    lines.append("battery: not reported by the autopilot" if b is None
+                 else f"battery: {b.level} ({b.figures}; the autopilot's judgement)")  # fmt: skip
+    if b is not None and b.warning >= BATTERY_CRITICAL:
+        problems.append(f"the battery is {b.level} ({b.figures}): a take-off is refused")
     if seen.fence is not None:
         problems.append(f"the vehicle is outside the fence ({seen.fence}): a take-off is "
                         "refused; set [mission] arena_x, arena_y to the flight area in the "
@@ -164,6 +173,7 @@ def _watch(cfg: ServiceConfig, seconds: float) -> Seen:
             seen.warnings += [e.detail for e in link.drain_events() if e.kind == "warning"]
             time.sleep(POLL_S)
         seen.status = replace(link.status)  # as it was, whatever closing the link does
+        seen.battery = link.status.battery
         seen.mocap_rejected = mocap.counters.rejected()
         if seen.mocap_last is not None:
             seen.fence = fence_breach(cfg, seen.mocap_last)

@@ -79,6 +79,7 @@ from companion.autopilot.interface import (
 from companion.core.commands import Command, CommandError, airborne, apply_command, check_limits
 from companion.core.errors import ConfigError
 from companion.core.flight import FLYING, Event, FlightCore
+from companion.core.measurements import BatterySample
 from companion.core.sequence import (
     Action,
     Arm,
@@ -132,6 +133,15 @@ class ServiceStats:
 
 
 # -- the service ------------------------------------------------------------------------------
+def battery_status(b: BatterySample | None) -> dict | None:
+    """The ``status`` reply's battery: level, remaining (0..1) and voltage (V), None unknown."""
+    if b is None:
+        return None
+    remaining = b.remaining if math.isfinite(b.remaining) else None
+    voltage = b.voltage if math.isfinite(b.voltage) else None
+    return {"level": b.level, "remaining": remaining, "voltage": voltage}
+
+
 class Service:
     """One companion: link, mocap, commands, sequence and the flight core; :meth:`run` it."""
 
@@ -563,6 +573,7 @@ class Service:
             "connected": ap.connected,
             "armed": ap.armed,
             "offboard": ap.offboard,
+            "battery": battery_status(ap.battery),
             "adaptation": self.core.adaptation_enabled,
             "control_mode": self.cfg.control.mode,
             "cycles": self.stats.cycles,
@@ -571,6 +582,9 @@ class Service:
 
     # -- the sequence ------------------------------------------------------------------------
     def _sequence(self, t: float) -> None:
+        battery = self.link.status.battery
+        if battery is not None and battery is not self.core.battery:
+            self.core.on_battery(battery)
         self._perform(self.sequence.step(t, time.monotonic(), self.link.status, self.core))
 
     def _maybe_exit_landed(self) -> None:

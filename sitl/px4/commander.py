@@ -178,7 +178,8 @@ class AutopilotConfig:
     ``land_speed`` MPC_LAND_SPEED; ``idle_command`` the motor command when armed on the ground
     outside OFFBOARD; ``mocap_message`` what the mocap emitter sends (None: no mocap);
     ``position_noise`` / ``velocity_noise`` the white noise std of LOCAL_POSITION_NED (EKF2 with
-    mocap fused).
+    mocap fused); ``battery_endurance`` the armed seconds a full battery lasts (it drains
+    linearly while armed; :meth:`Commander.battery`).
     """
 
     system_id: int = 1
@@ -199,13 +200,15 @@ class AutopilotConfig:
     velocity_noise: float = 0.005
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     own_flight: OwnFlightPlan | None = None
+    battery_endurance: float = 1800.0
 
     def validate(self) -> AutopilotConfig:
         """Raise :class:`ConfigError` naming the first invalid field."""
         for name in ("system_id", "component_id"):
             if not 1 <= getattr(self, name) <= 255:
                 raise ConfigError(name, f"must be in 1..255, got {getattr(self, name)}")
-        for name in ("offboard_loss_timeout", "offboard_min_rate", "land_speed", "physics_hz"):
+        for name in ("offboard_loss_timeout", "offboard_min_rate", "land_speed", "physics_hz",
+                     "battery_endurance"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(name, f"must be > 0, got {v}")
@@ -279,6 +282,10 @@ def scaled_sensors(scale: float, base: SensorConfig | None = None) -> SensorConf
     )
 
 
+#: (remaining below, PX4's battery_status.warning) worst first: emergency, critical, low
+BATTERY_THRESHOLDS = ((0.05, 3), (0.07, 2), (0.15, 1))
+
+
 @dataclass
 class _Signal:
     """The offboard signal, in simulated time."""
@@ -306,6 +313,8 @@ class Commander:
         self.sub_mode = int(AutoSubMode.LOITER)
         self.failsafe = False
         self.flights_completed = 0
+        self.armed_time = 0.0
+        """Simulated seconds armed since boot: the battery drains with it."""
         """Flights ended by a disarm on the ground after being airborne."""
         self.attitude = AttitudeSample(0.0, *self.plant.euler(), *self.plant.rates)
         """The newest attitude sample of the sensors."""
@@ -371,6 +380,14 @@ class Commander:
         if self._auto is None or self._auto_period != period:
             self._auto, self._auto_period = self._fly(), period
         return self._auto
+
+    def battery(self) -> tuple[float, int, float]:
+        """(remaining 0..1, PX4's warning level, voltage V) of a 4S battery drained linearly
+        over ``battery_endurance`` armed seconds, judged with PX4's default thresholds
+        (BAT_LOW_THR 0.15, BAT_CRIT_THR 0.07, BAT_EMERGEN_THR 0.05)."""
+        remaining = max(0.0, 1.0 - self.armed_time / self.config.battery_endurance)
+        warning = next((w for thr, w in BATTERY_THRESHOLDS if remaining < thr), 0)
+        return remaining, warning, 4 * (3.5 + 0.7 * remaining)
 
     def offboard_signal_ok(self) -> bool:
         """The offboard signal is fresh and has run for ``offboard_warmup`` s."""
@@ -502,6 +519,8 @@ class Commander:
         v0 = self.plant.velocity
         self.applied = self.motor_commands()
         self.plant.step(self.applied, dt)
+        if self.armed:
+            self.armed_time += dt
         v1 = self.plant.velocity
         if self.plant.on_ground:
             self.specific_force = (0.0, 0.0, G)

@@ -57,6 +57,7 @@ _TYPES = {
     "actuator_outputs": "ActuatorOutputs",
     "vehicle_status": "VehicleStatus",
     "vehicle_command_ack": "VehicleCommandAck",
+    "battery_status": "BatteryStatus",
 }
 
 Sample = tuple[str, Any]
@@ -255,6 +256,13 @@ class DdsFace:
             component_id=c.config.component_id,
         )
         return ("vehicle_status", st)
+
+    def battery(self) -> Sample:
+        """``battery_status`` now (:meth:`~sitl.px4.commander.Commander.battery`)."""
+        remaining, warning, volts = self.core.battery()
+        b = self.new("battery_status", timestamp=self._us(), connected=True, voltage_v=volts,
+                     remaining=remaining, cell_count=4, warning=warning)  # fmt: skip
+        return ("battery_status", b)
 
     def status_key(self) -> tuple[bool, int, bool]:
         """What a change of makes PX4 publish ``vehicle_status`` at once."""

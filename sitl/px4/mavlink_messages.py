@@ -9,6 +9,7 @@ Commander's simulated time since boot.
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -67,6 +68,16 @@ EXTENDED_SYS_STATE = ml.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 AUTOPILOT_VERSION = ml.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 SERVO_OUTPUT_RAW = ml.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
 ACTUATOR_OUTPUT_STATUS = ml.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
+BATTERY_STATUS = ml.MAVLINK_MSG_ID_BATTERY_STATUS
+
+#: PX4's battery_status.warning -> MAVLink charge_state, as PX4's BATTERY_STATUS stream maps it
+CHARGE_STATES = (
+    ml.MAV_BATTERY_CHARGE_STATE_OK,
+    ml.MAV_BATTERY_CHARGE_STATE_LOW,
+    ml.MAV_BATTERY_CHARGE_STATE_CRITICAL,
+    ml.MAV_BATTERY_CHARGE_STATE_EMERGENCY,
+    ml.MAV_BATTERY_CHARGE_STATE_FAILED,
+)
 
 
 def encode_custom_mode(main: int, sub: int = 0) -> int:
@@ -217,14 +228,15 @@ class MessageBuilder:
             if not self.commander.plant.crashed
             else sensors & ~ml.MAV_SYS_STATUS_PREARM_CHECK
         )
+        remaining, _, volts = self.commander.battery()
         return ml.MAVLink_sys_status_message(
             sensors,
             sensors,
             health,
             250,
-            16200,
+            round(volts * 1000),
             500 if self.commander.armed else 50,
-            90,
+            math.ceil(remaining * 100),
             0,
             0,
             0,
@@ -232,6 +244,15 @@ class MessageBuilder:
             0,
             0,
         )
+
+    def _battery_status_msg(self) -> Any:
+        remaining, warning, volts = self.commander.battery()
+        cell_mv = round(volts / 4 * 1000)
+        return ml.MAVLink_battery_status_message(
+            0, ml.MAV_BATTERY_FUNCTION_ALL, ml.MAV_BATTERY_TYPE_LIPO, 2500,
+            [cell_mv] * 4 + [0xFFFF] * 6, 500 if self.commander.armed else 50, -1, -1,
+            math.ceil(remaining * 100), 0, CHARGE_STATES[warning],
+        )  # fmt: skip
 
     def _extended_sys_state_msg(self) -> Any:
         if self.commander.plant.on_ground:
@@ -292,6 +313,7 @@ class MessageBuilder:
         HEARTBEAT: heartbeat,
         SYS_STATUS: _sys_status_msg,
         EXTENDED_SYS_STATE: _extended_sys_state_msg,
+        BATTERY_STATUS: _battery_status_msg,
         HOME_POSITION: _home_position_msg,
         ATTITUDE: attitude,
         ATTITUDE_QUATERNION: _attitude_quaternion_msg,

@@ -123,6 +123,29 @@ def connect(link: AutopilotLink, peer: Peer) -> None:
     assert link.peer == peer.sock.getsockname()
 
 
+def test_battery_status_is_read_and_the_worst_battery_counts(udp_link):
+    link, peer = udp_link
+    connect(link, peer)
+    cells = [3900, 3900, 3900, 3900] + [0xFFFF] * 6
+
+    def battery(i: int, remaining: int, state: int):
+        return peer.mav.battery_status_encode(i, 0, 1, 2500, cells, 500, -1, -1, remaining, 0,
+                                              state)  # fmt: skip
+
+    peer.send(battery(0, 62, mavlink.MAV_BATTERY_CHARGE_STATE_OK))
+    assert wait_for(lambda: link.poll() is not None and link.status.battery is not None, 2.0)
+    b = link.status.battery
+    assert (b.level, b.remaining, b.voltage) == ("ok", pytest.approx(0.62), pytest.approx(15.6))
+    peer.send(battery(1, 6, mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL))
+    peer.send(battery(0, -1, mavlink.MAV_BATTERY_CHARGE_STATE_OK))  # the other, fine, after it
+    assert wait_for(lambda: link.poll() is not None and math.isnan(link.status.battery.remaining),
+                    2.0)  # fmt: skip
+    assert link.status.battery.level == "critical"  # battery 1's, the worst heard
+    requested = [m for m in peer.received() if m.get_type() == "COMMAND_LONG"
+                 and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]  # fmt: skip
+    assert any(int(m.param1) == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS for m in requested)
+
+
 @pytest.mark.parametrize("message", ["actuator_output_status", "servo_output_raw"])
 def test_watched_motor_outputs_are_requested_and_collected(udp_link, message):
     """Shadow mode: the watched message is requested at its rate after the connect, and its

@@ -151,6 +151,33 @@ def test_a_lost_motor_tumbles_the_quad_and_stops_the_rest_a_recovered_flip_does_
     assert not res.crashed and res.records[-1]["mode"] == "hold"
 
 
+def test_the_autopilots_critical_battery_lands_from_hold_and_refuses_a_take_off():
+    from companion.core.measurements import (
+        BATTERY_CRITICAL,
+        BATTERY_LOW,
+        BATTERY_OK,
+        BatterySample,
+    )
+
+    core, cycles = drifting_core(0.0, 0.0, (0.0, 0.0, 0.0))
+    core.on_battery(BatterySample(0.0, BATTERY_OK, 0.5, 15.2))
+    core.on_battery(BatterySample(0.01, BATTERY_LOW, 0.12, 14.6))
+    assert [e.detail for e in core.events if e.kind == "battery"] == [
+        "the autopilot says the battery is low (12 %, 14.60 V)"]  # fmt: skip
+    _, out = next(cycles(1))
+    assert out.mode is Mode.TAKEOFF  # low: flies on
+    core.on_battery(BatterySample(0.03, BATTERY_CRITICAL, 0.06, math.nan))
+    _, out = next(cycles(1))
+    assert out.mode is Mode.LAND and core.target[2] == 0.0
+    assert core.events[-2].detail == "the battery is critical (6 %): landing"
+    fresh = FlightCore()
+    fresh.on_attitude(level(0.0))
+    fresh.on_position(PositionSample(0.0, 0.0, 0.0, 0.0))
+    fresh.on_battery(BatterySample(0.0, BATTERY_CRITICAL, math.nan, math.nan))
+    assert not fresh.takeoff(0.01)
+    assert fresh.events[-1].detail == "takeoff refused: the battery is critical (no figures)"
+
+
 def test_a_vehicle_knocked_out_of_the_arena_lands_outside_it_and_not_back_over_it():
     """A 2 m/s kick near the arena's edge carries the vehicle past the fence: it lands close
     to where it crossed it."""

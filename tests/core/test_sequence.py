@@ -358,6 +358,22 @@ def test_a_tumble_in_the_air_is_a_forced_disarm_with_the_idle_stream_kept_up():
     assert seq.exit_when_landed(100.5, ap)[-1] == Exit(1)
 
 
+def test_on_a_critical_battery_the_sequence_neither_switches_arms_nor_takes_off():
+    from companion.core.measurements import BATTERY_CRITICAL, BatterySample
+
+    seq, core, ap = Sequence(AUTO), FlightCore(), AP()
+    seq.link_up(reconnect=False)
+    core.on_battery(BatterySample(0.0, BATTERY_CRITICAL, 0.05, 13.9))
+    fresh(core, 0.0)
+    seq.step(0.0, 100.0, ap, core)  # the idle stream starts
+    fresh(core, OFFBOARD_WARMUP + 0.1)
+    out = seq.step(OFFBOARD_WARMUP + 0.1, 100.0, ap, core)  # past the warm-up
+    assert SetOffboard() not in out and Arm(True) not in out
+    assert seq.state.phase == "not flying: the battery is critical (5 %, 13.90 V)"
+    ok, reply, _ = seq.takeoff(OFFBOARD_WARMUP + 0.2, None, ap, core)
+    assert not ok and reply == "take-off refused: the battery is critical (5 %, 13.90 V)"
+
+
 # -- the autopilot's rotor geometry ------------------------------------------------------------
 def test_no_offboard_or_arming_while_the_geometry_is_read_then_the_sequence_goes_on():
     seq, core, ap = Sequence(AUTO), FlightCore(), AP()

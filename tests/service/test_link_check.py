@@ -74,6 +74,22 @@ def test_the_vehicle_outside_the_fence_is_a_fail_line_naming_the_keys():
                          "area in the mocap's frame")  # fmt: skip
 
 
+def test_the_autopilots_battery_is_shown_and_critical_is_a_fail_line():
+    from companion.core.measurements import BATTERY_CRITICAL, BATTERY_OK, BatterySample
+
+    seen = _seen(attitude_t=_times(100.0, 200), mocap_t=_times(100.0, 200))
+    seen.status.connected = True
+    status, lines = findings(seen)
+    assert status == 0 and "battery: not reported by the autopilot" in lines
+    seen.battery = BatterySample(1.0, BATTERY_OK, 0.81, 16.02)
+    status, lines = findings(seen)
+    assert status == 0 and "battery: ok (81 %, 16.02 V; the autopilot's judgement)" in lines
+    seen.battery = BatterySample(1.0, BATTERY_CRITICAL, 0.06, 14.1)
+    status, lines = findings(seen)
+    assert status == 2
+    assert "FAIL: the battery is critical (6 %, 14.10 V): a take-off is refused" in lines
+
+
 def _config(tmp_path, text: str) -> str:
     path = tmp_path / "companion.toml"
     path.write_text(f'[logging]\ndirectory = "{tmp_path / "logs"}"\n' + text)

@@ -8,6 +8,7 @@ Topics (names per release and namespace: :mod:`companion.autopilot.dds.topics`):
   ``vehicle_odometry.angular_velocity`` (bridged by PX4's default ``dds_topics.yaml``; once
   ``vehicle_angular_velocity`` has come, the odometry is read no more: its reader is deleted);
   ``vehicle_status`` (arming_state, nav_state: the link's heartbeat); ``vehicle_command_ack``;
+  ``battery_status`` (each battery ``id``'s ``warning``, the worst one the status's battery);
   in shadow mode (:meth:`DdsAutopilot.watch_outputs`) ``actuator_outputs`` (the first
   ``noutputs`` values of ``output``: PWM us on PWM outputs), which PX4's default
   ``dds_topics.yaml`` does not bridge (docs/px4-dds.md).
@@ -77,7 +78,13 @@ from companion.autopilot.interface import (
     refusal,
 )
 from companion.core.frames import ctrl_to_ned, ned_attitude_to_ctrl, ned_quat_to_euler
-from companion.core.measurements import AttitudeSample, PositionSample
+from companion.core.measurements import (
+    BATTERY_FAILED,
+    BATTERY_LOW,
+    AttitudeSample,
+    BatterySample,
+    PositionSample,
+)
 from companion.io.clock import Clock
 
 log = logging.getLogger("companion.autopilot.dds.backend")
@@ -88,6 +95,7 @@ INPUTS = (
     topics.VEHICLE_ODOMETRY,
     topics.VEHICLE_STATUS,
     topics.VEHICLE_COMMAND_ACK,
+    topics.BATTERY_STATUS,
 )
 OUTPUTS = (topics.ACTUATOR_MOTORS, topics.OFFBOARD_CONTROL_MODE, topics.VEHICLE_COMMAND)
 #: lockstep: the inputs whose arrival wakes the loop (the rates come just before an attitude)
@@ -228,6 +236,7 @@ class DdsAutopilot:
         self._position_variance = cfg.mocap_position_std**2 if cfg.mocap_position_std else _NAN
         self._watch_outputs = False  # shadow mode: keep actuator_outputs
         self._outputs: list[MotorOutputs] = []
+        self._battery_warnings: dict[int, int] = {}  # battery_status id -> its warning level
         self._motor_slots: int | None = None  # len(ActuatorMotors.control) of the release
 
     # -- connection ----------------------------------------------------------------------------
@@ -311,6 +320,8 @@ class DdsAutopilot:
             self._on_status(r)
         for r in got["vehicle_command_ack"]:
             self._on_ack(r)
+        for r in got["battery_status"]:
+            self._on_battery(r)
         for r in got["vehicle_attitude"]:
             self._on_attitude(r, out)
         if self._watch_outputs:
@@ -457,6 +468,24 @@ class DdsAutopilot:
             if self.counters.heartbeat_losses:
                 self.counters.reconnects += 1
             self._events.append(AutopilotEvent("connected", f"vehicle_status: {st.describe()}"))
+
+    def _on_battery(self, r: Received) -> None:
+        """battery_status of each battery ``id``: ``status.battery`` the newest sample's figures
+        with the worst ``warning`` of every connected battery heard."""
+        msg = r.data
+        if not msg.connected:
+            self._battery_warnings.pop(int(msg.id), None)
+            return
+        warning = int(msg.warning)
+        # a level past FAILED (none in px4_msgs' WARNING_* list) is a warning, not a landing
+        self._battery_warnings[int(msg.id)] = warning if warning <= BATTERY_FAILED else BATTERY_LOW
+        remaining = float(msg.remaining)
+        self.status.battery = BatterySample(
+            self._service_time(r),
+            max(self._battery_warnings.values()),
+            remaining if 0.0 <= remaining <= 1.0 else math.nan,
+            float(msg.voltage_v) if msg.voltage_v > 0 else math.nan,
+        )
 
     def _on_ack(self, r: Received) -> None:
         """An ack is the answer to this backend's command only when PX4 addressed it here: PX4

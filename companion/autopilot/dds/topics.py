@@ -110,6 +110,7 @@ VEHICLE_ANGULAR_VELOCITY = TopicSpec(
     "vehicle_angular_velocity", "VehicleAngularVelocity", Direction.OUT
 )
 VEHICLE_STATUS = TopicSpec("vehicle_status", "VehicleStatus", Direction.OUT)
+BATTERY_STATUS = TopicSpec("battery_status", "BatteryStatus", Direction.OUT)
 VEHICLE_COMMAND_ACK = TopicSpec("vehicle_command_ack", "VehicleCommandAck", Direction.OUT)
 ACTUATOR_OUTPUTS = TopicSpec("actuator_outputs", "ActuatorOutputs", Direction.OUT)
 # PX4's default bridge configuration publishes vehicle_odometry (with body rates) but not
@@ -126,6 +127,7 @@ INPUTS = (
     VEHICLE_STATUS,
     VEHICLE_COMMAND_ACK,
     ACTUATOR_OUTPUTS,
+    BATTERY_STATUS,
 )
 OUTPUTS = (ACTUATOR_MOTORS, OFFBOARD_CONTROL_MODE, VEHICLE_COMMAND, VEHICLE_VISUAL_ODOMETRY)
 

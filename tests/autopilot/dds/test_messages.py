@@ -48,13 +48,18 @@ def test_message_versions_of_v1_16():
     assert all(spec.message_version == 0 for spec in messages.definitions("1.15").values())
 
 
-def test_v1_17_changes_constants_and_one_version_not_layouts():
+def test_v1_17_changes_constants_two_versions_and_one_layout():
     """v1.17 against v1.16 (px4_msgs tags v1.16.2 and v1.17.0): VehicleLocalPosition goes to
-    ``MESSAGE_VERSION`` 1, VehicleStatus and VehicleCommand gain or rename constants; no field
-    of any shipped message moves."""
+    ``MESSAGE_VERSION`` 1 with its fields kept, BatteryStatus to 1 with fields removed and
+    moved (its topic is ``battery_status_v1``), VehicleStatus and VehicleCommand gain or rename
+    constants; no field of any other shipped message moves."""
     for name, spec in messages.definitions("1.17").items():
-        assert spec.fields == messages.definition("1.16", name).fields, name
+        if name != "BatteryStatus":
+            assert spec.fields == messages.definition("1.16", name).fields, name
     assert messages.definition("1.17", "VehicleLocalPosition").message_version == 1
+    battery = messages.definition("1.17", "BatteryStatus")
+    assert battery.message_version == 1
+    assert battery.fields != messages.definition("1.16", "BatteryStatus").fields
     status = messages.idl_type("1.17", "VehicleStatus")
     assert status.NAVIGATION_STATE_ALTITUDE_CRUISE == 8 and status.VEHICLE_TYPE_UNSPECIFIED == 0
     assert not hasattr(status, "NAVIGATION_STATE_FREE4")
