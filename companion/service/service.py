@@ -584,6 +584,8 @@ class Service:
     def _sequence(self, t: float) -> None:
         battery = self.link.status.battery
         if battery is not None and battery is not self.core.battery:
+            if self.core.battery is None or battery.warning != self.core.battery.warning:
+                self.telemetry.set_link_status(battery=f"{battery.level} ({battery.figures})")
             self.core.on_battery(battery)
         self._perform(self.sequence.step(t, time.monotonic(), self.link.status, self.core))
 

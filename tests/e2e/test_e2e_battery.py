@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import pytest
 
+from companion.service.command_socket import send_command
 from tests.e2e_helpers import start_flight, wait_for
 
 pytestmark = pytest.mark.slow
@@ -25,6 +26,16 @@ def test_a_critical_battery_lands_the_vehicle(tmp_path, backend, request):
         dds_domain=dds,
     )
     try:
+
+        def battery():
+            try:
+                return send_command({"cmd": "status"}, tmp_path / "commands.sock")["battery"]
+            except (OSError, KeyError, ValueError):
+                return None
+
+        assert wait_for(lambda: battery() is not None, 30.0)
+        seen = battery() or {}  # as the status reply shows it (None: gone since)
+        assert set(seen) in (set(), {"level", "remaining", "voltage"})
         assert wait_for(lambda: flight.companion.popen.poll() is not None, 90.0), (
             flight.companion.output()[-3000:]
         )
