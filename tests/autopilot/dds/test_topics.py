@@ -24,6 +24,7 @@ def test_v1_15_names_carry_no_version():
         "vehicle_status": "rt/fmu/out/vehicle_status",
         "vehicle_command_ack": "rt/fmu/out/vehicle_command_ack",
         "actuator_outputs": "rt/fmu/out/actuator_outputs",
+        "battery_status": "rt/fmu/out/battery_status",
         "actuator_motors": "rt/fmu/in/actuator_motors",
         "offboard_control_mode": "rt/fmu/in/offboard_control_mode",
         "vehicle_command": "rt/fmu/in/vehicle_command",
@@ -40,9 +41,11 @@ def test_v1_16_suffixes_only_versioned_messages():
     assert changed == {"vehicle_status"}
 
 
-def test_v1_17_names_every_topic_used_as_v1_16_does():
-    assert names("1.17") == names("1.16")
-    assert names("1.17", "uav_1") == names("1.16", "uav_1")
+def test_v1_17_names_every_topic_used_as_v1_16_does_but_battery_status():
+    for ns in (None, "uav_1"):
+        v16, v17 = names("1.16", ns), names("1.17", ns)
+        assert v17.pop("battery_status") == v16.pop("battery_status") + "_v1"
+        assert v17 == v16
 
 
 def test_v1_17_suffixes_vehicle_local_position_from_its_definition():
