@@ -246,6 +246,7 @@ class FlightCore:
         self.tumble: str | None = None
         #: the autopilot's newest battery state (None: none came)
         self.battery: BatterySample | None = None
+        self._battery_worst = BATTERY_OK  # the worst level said so far
         self._tilted_since: float | None = None
 
     # -- inputs ------------------------------------------------------------------------------
@@ -650,10 +651,11 @@ class FlightCore:
         return fence_breach(self.config, pos)
 
     def on_battery(self, sample: BatterySample) -> None:
-        """The autopilot's battery state (the newest); a worse level than before is an event."""
-        old = self.battery
+        """The autopilot's battery state (the newest); a level worse than any before is an
+        event (a warning that flaps between two levels is said once)."""
         self.battery = sample
-        if sample.warning > (BATTERY_OK if old is None else max(old.warning, BATTERY_OK)):
+        if sample.warning > self._battery_worst:
+            self._battery_worst = sample.warning
             self._event(sample.t, "battery", f"the autopilot says the battery is {sample.level}"
                         f" ({sample.figures})")  # fmt: skip
 
@@ -667,7 +669,7 @@ class FlightCore:
     def _check_battery(self, t: float) -> None:
         """Critical or worse in take-off or hold: land (``failsafe.battery``)."""
         why = self.battery_refusal()
-        if why is not None:
+        if why is not None and self.mode in (Mode.TAKEOFF, Mode.HOLD):  # (the fence may land)
             self._event(t, "failsafe", f"{why}: landing")
             self.target[2] = 0.0
             self._set_mode(t, Mode.LAND, why)

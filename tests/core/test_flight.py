@@ -170,6 +170,9 @@ def test_the_autopilots_critical_battery_lands_from_hold_and_refuses_a_take_off(
     _, out = next(cycles(1))
     assert out.mode is Mode.LAND and core.target[2] == 0.0
     assert core.events[-2].detail == "the battery is critical (6 %): landing"
+    core.on_battery(BatterySample(1.03, BATTERY_LOW, 0.08, math.nan))  # flapping: said once
+    core.on_battery(BatterySample(2.03, BATTERY_CRITICAL, 0.06, math.nan))
+    assert len([e for e in core.events if e.kind == "battery"]) == 2
     fresh = FlightCore()
     fresh.on_attitude(level(0.0))
     fresh.on_position(PositionSample(0.0, 0.0, 0.0, 0.0))
