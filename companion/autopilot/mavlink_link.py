@@ -140,6 +140,7 @@ class AutopilotLink(LinkReceiver, LinkSender):
         self._outputs_rate_hz = 0.0
         self._outputs: list[MotorOutputs] = []
         self._battery_warnings: dict[int, int] = {}  # BATTERY_STATUS id -> its warning level
+        self._last_attitude = (-1, float("-inf"))  # (time_boot_ms, service time) of the newest
 
     # -- shadow mode -------------------------------------------------------------------------
     def watch_outputs(self, message: str, rate_hz: float) -> None:

@@ -319,6 +319,13 @@ class LinkReceiver:
             t = self._arrival()
         else:
             t = self.clock.stamp(t_msg)
+        last_ms, last_t = self._last_attitude
+        if time_boot_ms > last_ms and t <= last_t:
+            # a burst (an autopilot catching up): arrival stamps that mix the kernel's wall
+            # clock with the service's monotonic one can tie or cross by microseconds; the
+            # newer sample stays the newer one
+            t = last_t + 1e-6
+        self._last_attitude = (time_boot_ms, t)
         self.last_attitude_ns = time.perf_counter_ns() - age_ns
         out.append(attitude_sample(t, values))
 

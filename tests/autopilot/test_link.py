@@ -123,6 +123,22 @@ def connect(link: AutopilotLink, peer: Peer) -> None:
     assert link.peer == peer.sock.getsockname()
 
 
+def test_a_burst_of_attitudes_keeps_its_order_when_arrival_stamps_tie_or_cross(udp_link):
+    """Kernel stamps (wall clock) against the service clock (monotonic) can tie or cross by
+    microseconds in a burst; a newer ATTITUDE is then stamped just after the one before it,
+    so the core does not refuse it as out of order."""
+    link, _ = udp_link
+    arrivals = iter([5.000010, 5.000004, 5.000004, 5.000001])  # crossing, tying, a repeat
+    link._arrival = lambda: next(arrivals)
+    link._rx_age_ns = 1_000
+    out: list = []
+    for ms in (100, 104, 108, 108):
+        link._attitude((ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0), out)
+    times = [s.t for s in out]
+    assert times[0] == 5.000010 and times[0] < times[1] < times[2] < 5.000013
+    assert times[3] == 5.000001  # the autopilot's own repeat is left for the core to refuse
+
+
 def test_battery_status_is_read_and_the_worst_battery_counts(udp_link):
     link, peer = udp_link
     connect(link, peer)
