@@ -87,6 +87,7 @@ from companion.autopilot.mavlink_port import UDP_SCHEMES, Address, TlogSink, Udp
 from companion.autopilot.mavlink_receive import HANDLED_MESSAGES, LinkReceiver, attitude_sample
 from companion.autopilot.mavlink_send import _ACTUATOR_TARGET, LinkSender
 from companion.core.errors import ConfigError
+from companion.core.measurements import BatterySample
 from companion.io import rx_stamps
 from companion.io.clock import Clock
 from companion.io.instance import PortInUse
@@ -139,7 +140,7 @@ class AutopilotLink(LinkReceiver, LinkSender):
         self._watched_outputs: int | None = None  # shadow mode: the motor outputs' message id
         self._outputs_rate_hz = 0.0
         self._outputs: list[MotorOutputs] = []
-        self._battery_warnings: dict[int, int] = {}  # BATTERY_STATUS id -> its warning level
+        self._batteries: dict[int, BatterySample] = {}  # BATTERY_STATUS id -> its newest
         self._last_attitude = (-1, float("-inf"))  # (time_boot_ms, service time) of the newest
 
     # -- shadow mode -------------------------------------------------------------------------

@@ -40,6 +40,7 @@ from companion.core.measurements import (
     BATTERY_UNKNOWN,
     AttitudeSample,
     BatterySample,
+    worst_battery,
 )
 from companion.io import rx_stamps
 from companion.mavlink.codec import (
@@ -378,19 +379,22 @@ class LinkReceiver:
         self.status.landed_state = msg.landed_state
 
     def _on_battery_status(self, msg: Any, out: list[AttitudeSample]) -> None:
-        """BATTERY_STATUS of each battery id: ``status.battery`` the newest message's figures
-        with the worst warning of every battery heard (PX4 sets ``charge_state`` from its
-        battery_status.warning)."""
-        warning = _CHARGE_STATES.get(getattr(msg, "charge_state", 0), BATTERY_UNKNOWN)
-        self._battery_warnings[msg.id] = warning
+        """BATTERY_STATUS of each battery id (PX4 sets ``charge_state`` from its
+        battery_status.warning): ``status.battery`` the worst of them, its level and figures.
+        A message with neither a voltage nor a remaining charge (PX4's of a disconnected
+        instance) is left out."""
         cells = [v for v in msg.voltages if v != 0xFFFF]
-        remaining = msg.battery_remaining / 100.0 if 0 <= msg.battery_remaining <= 100 else math.nan
-        self.status.battery = BatterySample(
+        cells += [v for v in getattr(msg, "voltages_ext", ()) if 0 < v != 0xFFFF]  # cells 11-14
+        known = 0 <= msg.battery_remaining <= 100
+        if not cells and not known:  # PX4's message of a disconnected battery instance
+            return
+        self._batteries[msg.id] = BatterySample(
             self._arrival(),
-            max(self._battery_warnings.values()),
-            remaining,
+            _CHARGE_STATES.get(getattr(msg, "charge_state", 0), BATTERY_UNKNOWN),
+            msg.battery_remaining / 100.0 if known else math.nan,
             sum(cells) / 1000.0 if cells else math.nan,
         )
+        self.status.battery = worst_battery(self._batteries)
 
     def _on_param_value(self, msg: Any, out: list[AttitudeSample]) -> None:
         name = msg.param_id if isinstance(msg.param_id, str) else bytes(msg.param_id).decode()

@@ -206,6 +206,8 @@ FAILSAFE_LIMITS = {
 
 #: rad, how far the tumble threshold must clear the outer loop's commanded tilt limit
 TUMBLE_CLEARANCE = math.radians(10.0)
+#: s, the shortest tumble_time: a few control cycles, not one noisy sample
+TUMBLE_TIME_MIN = 0.1
 
 
 @dataclass(frozen=True)
@@ -220,7 +222,7 @@ class FailsafeConfig:
     #: the fence: the mission's arena (x, y) and ceiling (max_altitude) widened by
     #: ``fence_margin`` (m); a vehicle past it in take-off or hold lands where it is
     fence: bool = True
-    fence_margin: float = 0.5
+    fence_margin: float = 1.0
     #: tumble: tilted past ``tumble_tilt`` (rad, from level) for ``tumble_time`` s in flight,
     #: the vehicle is lost: the core stops the motors and the sequence disarms (forced)
     tumble: bool = True
@@ -245,6 +247,9 @@ class FailsafeConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{prefix}.{name}", f"must be > 0, got {v}")
         check_upper_limits(prefix, self, FAILSAFE_LIMITS)
+        if self.tumble_time < TUMBLE_TIME_MIN:
+            raise ConfigError(f"{prefix}.tumble_time", f"must be at least {TUMBLE_TIME_MIN} s (a "
+                              f"few control cycles), got {self.tumble_time}")  # fmt: skip
 
 
 @dataclass(frozen=True)

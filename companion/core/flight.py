@@ -298,13 +298,9 @@ class FlightCore:
             self._event(t, "refused", f"takeoff refused in mode {self.mode.value}")
             return False
         (x, y, z), _ = self.positions.predict(t)
-        outside = self.fence_breach((x, y, z))
-        empty = self.battery_refusal()
-        if empty is not None:
-            self._event(t, "refused", f"takeoff refused: {empty}")
-            return False
-        if outside is not None:
-            self._event(t, "refused", f"takeoff refused: outside the fence ({outside})")
+        why = self.takeoff_refusal(t)
+        if why is not None:
+            self._event(t, "refused", f"takeoff refused: {why}")
             return False
         for axis, p in zip(self._ref, (x, y, z), strict=True):
             axis.reset(p)
@@ -466,6 +462,7 @@ class FlightCore:
             if not self._attitude_stale:
                 self._event(t, "failsafe", "attitude stale: setpoint stream stopped")
                 self._attitude_stale = True
+            self._tilted_since = None  # a tumble is judged on attitudes that keep coming
             return self._no_output(t)
         if self._attitude_stale:
             self._attitude_stale = False
@@ -658,6 +655,15 @@ class FlightCore:
             self._battery_worst = sample.warning
             self._event(sample.t, "battery", f"the autopilot says the battery is {sample.level}"
                         f" ({sample.figures})")  # fmt: skip
+
+    def takeoff_refusal(self, t: float) -> str | None:
+        """Why :meth:`takeoff` would refuse for the battery or the fence now (the position
+        predicted at ``t``; none yet: not judged), or None."""
+        why = self.battery_refusal()
+        if why is None and self.positions.t is not None:
+            outside = self.fence_breach(self.positions.predict(t)[0])
+            why = None if outside is None else f"outside the fence ({outside})"
+        return why
 
     def battery_refusal(self) -> str | None:
         """Why a take-off is refused for the battery (critical or worse), or None."""

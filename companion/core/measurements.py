@@ -8,6 +8,7 @@ The MAVLink link (``companion.autopilot.mavlink_link``) and the in-process simul
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 
@@ -78,3 +79,10 @@ class BatterySample:
         parts = [f"{100 * self.remaining:.0f} %" if math.isfinite(self.remaining) else "",
                  f"{self.voltage:.2f} V" if math.isfinite(self.voltage) else ""]  # fmt: skip
         return ", ".join(p for p in parts if p) or "no figures"
+
+
+def worst_battery(batteries: Mapping[int, BatterySample]) -> BatterySample | None:
+    """The battery of the highest warning level (the newest of equals), None when none."""
+    if not batteries:
+        return None
+    return max(batteries.values(), key=lambda b: (b.warning, b.t))

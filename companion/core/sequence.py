@@ -319,11 +319,11 @@ class Sequence:
     def _get_ready(self, t: float, ap: AutopilotView, core: FlightCore) -> None:
         seq, sc = self.state, self.cfg
         blocked = self._blocked()
-        empty = core.battery_refusal()
+        refused = core.takeoff_refusal(t)
         if blocked is not None:
             self._phase(blocked)
-        elif empty is not None:  # neither OFFBOARD, arming nor a take-off on this battery
-            self._phase(f"not flying: {empty}")
+        elif refused is not None:  # neither OFFBOARD, arming nor a take-off: given up
+            self._give_up(t, core, refused)
         elif not ap.offboard:
             up = airborne(core, t) if ap.armed else None
             if up is not None:  # OFFBOARD now would hand the motors our idle (zero) stream
@@ -416,6 +416,17 @@ class Sequence:
                     "command")  # fmt: skip
         self._phase("disarmed by the autopilot on the ground: arm and take off on command")
 
+    def _give_up(self, t: float, core: FlightCore, why: str) -> None:
+        """The battery or the fence refuses the flight: no OFFBOARD, arming or take-off, and
+        none later by itself (a resting battery recovers, a vehicle carried into the arena
+        would take off in someone's hands): only a ``takeoff`` command flies."""
+        seq = self.state
+        seq.want_flight = seq.takeoff_pending = seq.commanded = False
+        seq.ready_since = None
+        self._out.append(Log("warning", f"not flying: {why}"))
+        self._event(core, t, "refused", f"not flying: {why}; take-off on command")
+        self._phase(f"not flying: {why} (take-off on command)")
+
     def _blocked(self) -> str | None:
         """Why the sequence may not request OFFBOARD, arm or take off now (None: it may)."""
         if self.state.refusal is not None:
@@ -471,9 +482,9 @@ class Sequence:
             return False, "no autopilot link", self._done()
         if seq.refusal is not None:
             return False, f"take-off refused: {seq.refusal}", self._done()
-        empty = core.battery_refusal()
-        if empty is not None:
-            return False, f"take-off refused: {empty}", self._done()
+        refused = core.takeoff_refusal(t)
+        if refused is not None:
+            return False, f"take-off refused: {refused}", self._done()
         up = airborne(core, t)
         if up is not None:
             return False, f"take-off refused: the vehicle is in the air ({up}) under the "\
@@ -484,7 +495,7 @@ class Sequence:
             self._event(core, t, "restart", "hold cleared by a takeoff command")
             seq.hold = None
         seq.want_flight = seq.takeoff_pending = seq.commanded = True
-        seq.disarm_wanted = False
+        seq.disarm_wanted = seq.disarm_force = False
         seq.takeoff_z = z
         seq.ready_since = None  # a new attempt
         if seq.geometry_wait:

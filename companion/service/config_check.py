@@ -60,6 +60,18 @@ def _autopilot(cfg: ServiceConfig) -> str:
     return f"PX4 {a.release} over uXRCE-DDS, domain {a.domain_id}, namespace {ns}"
 
 
+def _failsafes(cfg: ServiceConfig) -> str:
+    fs = cfg.failsafe
+    fence = f"fence {fs.fence_margin:g} m past the arena" if fs.fence else "fence OFF"
+    tumble = (f"tumble past {math.degrees(fs.tumble_tilt):.0f} deg for {fs.tumble_time:g} s"
+              if fs.tumble else "tumble OFF")  # fmt: skip
+    battery = "battery (lands at critical)" if fs.battery else "battery OFF"
+    return (
+        f"mocap {fs.mocap_timeout:g} s, attitude {fs.attitude_timeout:g} s, {fence}, "
+        f"{tumble}, {battery}"
+    )
+
+
 def _telemetry(tm: TelemetryConfig) -> str:
     if not tm.enabled:
         return "off"
@@ -102,6 +114,7 @@ def summary(cfg: ServiceConfig) -> list[str]:
         f"sequence: auto OFFBOARD {_yes(sq.auto_offboard)}, auto arm {_yes(sq.auto_arm)}, "
         f"auto take-off {_yes(sq.auto_takeoff)}; run state {sq.run_state} (an unclean end "
         "holds the next start on the ground)",
+        f"failsafes: {_failsafes(cfg)}",
         f"commands: {commands}",
         f"telemetry: {_telemetry(cfg.telemetry)}",
         f"autopilot: {_autopilot(cfg)}, mocap on {cfg.mocap.listen}",

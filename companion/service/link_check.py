@@ -63,6 +63,7 @@ class Seen:
     mocap_last: tuple[float, float, float] | None = None  # m, the last accepted position
     fence: str | None = None  # how mocap_last is past the fence (flight.fence_breach), or None
     battery: BatterySample | None = None  # the autopilot's, as last reported
+    battery_failsafe: bool = True  # failsafe.battery: critical or worse refuses a take-off
     mocap_rejected: dict[str, int] = field(default_factory=dict)
     link_rejected: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
@@ -109,7 +110,7 @@ def findings(seen: Seen) -> tuple[int, list[str]]:
     b = seen.battery
     lines.append("battery: not reported by the autopilot" if b is None
                  else f"battery: {b.level} ({b.figures}; the autopilot's judgement)")  # fmt: skip
-    if b is not None and b.warning >= BATTERY_CRITICAL:
+    if b is not None and b.warning >= BATTERY_CRITICAL and seen.battery_failsafe:
         problems.append(f"the battery is {b.level} ({b.figures}): a take-off is refused")
     if seen.fence is not None:
         problems.append(f"the vehicle is outside the fence ({seen.fence}): a take-off is "
@@ -174,6 +175,7 @@ def _watch(cfg: ServiceConfig, seconds: float) -> Seen:
             time.sleep(POLL_S)
         seen.status = replace(link.status)  # as it was, whatever closing the link does
         seen.battery = link.status.battery
+        seen.battery_failsafe = cfg.failsafe.battery
         seen.mocap_rejected = mocap.counters.rejected()
         if seen.mocap_last is not None:
             seen.fence = fence_breach(cfg, seen.mocap_last)

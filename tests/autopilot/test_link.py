@@ -144,19 +144,25 @@ def test_battery_status_is_read_and_the_worst_battery_counts(udp_link):
     connect(link, peer)
     cells = [3900, 3900, 3900, 3900] + [0xFFFF] * 6
 
-    def battery(i: int, remaining: int, state: int):
-        return peer.mav.battery_status_encode(i, 0, 1, 2500, cells, 500, -1, -1, remaining, 0,
+    def battery(i: int, remaining: int, state: int, volts=cells):
+        return peer.mav.battery_status_encode(i, 0, 1, 2500, volts, 500, -1, -1, remaining, 0,
                                               state)  # fmt: skip
 
+    def seen(test) -> bool:
+        return wait_for(lambda: link.poll() is not None and test(link.status.battery), 2.0)
+
     peer.send(battery(0, 62, mavlink.MAV_BATTERY_CHARGE_STATE_OK))
-    assert wait_for(lambda: link.poll() is not None and link.status.battery is not None, 2.0)
+    assert seen(lambda b: b is not None)
     b = link.status.battery
     assert (b.level, b.remaining, b.voltage) == ("ok", pytest.approx(0.62), pytest.approx(15.6))
     peer.send(battery(1, 6, mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL))
-    peer.send(battery(0, -1, mavlink.MAV_BATTERY_CHARGE_STATE_OK))  # the other, fine, after it
-    assert wait_for(lambda: link.poll() is not None and math.isnan(link.status.battery.remaining),
-                    2.0)  # fmt: skip
-    assert link.status.battery.level == "critical"  # battery 1's, the worst heard
+    assert seen(lambda b: b.level == "critical")
+    peer.send(battery(0, 50, mavlink.MAV_BATTERY_CHARGE_STATE_OK))  # the other, fine, after it
+    peer.send(battery(2, -1, mavlink.MAV_BATTERY_CHARGE_STATE_OK, [0xFFFF] * 10))  # not there
+    peer.send(battery(1, 5, mavlink.MAV_BATTERY_CHARGE_STATE_CRITICAL))
+    assert seen(lambda b: b.remaining == pytest.approx(0.05))
+    b = link.status.battery  # the worst battery's level with its own figures
+    assert (b.level, b.figures) == ("critical", "5 %, 15.60 V")
     requested = [m for m in peer.received() if m.get_type() == "COMMAND_LONG"
                  and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]  # fmt: skip
     assert any(int(m.param1) == mavlink.MAVLINK_MSG_ID_BATTERY_STATUS for m in requested)

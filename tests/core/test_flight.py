@@ -87,13 +87,13 @@ def drifting_core(x0: float, y0: float, velocity: tuple[float, float, float]):
 
 
 def test_past_the_fence_the_core_lands_where_the_vehicle_is():
-    core, cycles = drifting_core(3.3, 0.0, (0.5, -0.1, 0.5))
+    core, cycles = drifting_core(3.8, 0.0, (0.5, -0.1, 0.5))
     t, out = next((t, out) for t, out in cycles(40) if out.mode is not Mode.TAKEOFF)
-    assert out.mode is Mode.LAND and 0.4 <= t <= 0.46  # x passes 3.5 m at t = 0.4 s
+    assert out.mode is Mode.LAND and 0.4 <= t <= 0.46  # x passes 4 m (3 + 1) at t = 0.4 s
     assert core.target == [out.position[0], out.position[1], 0.0]
     fence = [e.detail for e in core.events if e.kind == "failsafe"]
-    assert len(fence) == 1 and fence[0].startswith("outside the fence (x = 3.5")
-    assert fence[0].endswith("outside arena_x [-3, 3] m by more than 0.5 m): landing where it is")
+    assert len(fence) == 1 and fence[0].startswith("outside the fence (x = 4.0")
+    assert fence[0].endswith("outside arena_x [-3, 3] m by more than 1 m): landing where it is")
 
 
 def test_the_fence_has_a_ceiling_and_a_take_off_outside_it_is_refused():
@@ -101,13 +101,13 @@ def test_the_fence_has_a_ceiling_and_a_take_off_outside_it_is_refused():
     for _t, out in cycles(40):
         if out.mode is not Mode.TAKEOFF:
             break
-    assert out.mode is Mode.LAND and out.position[2] > 2.5
-    assert "above max_altitude 2 m + 0.5 m" in core.events[-1].detail
+    assert out.mode is Mode.LAND and out.position[2] > 3.0
+    assert "above max_altitude 2 m + 1 m" in core.events[-1].detail
     core = FlightCore()
     core.on_attitude(level(0.0))
-    core.on_position(PositionSample(0.0, 0.0, -3.7, 0.0))
+    core.on_position(PositionSample(0.0, 0.0, -4.2, 0.0))
     assert not core.takeoff(0.01) and core.mode is Mode.IDLE
-    assert core.events[-1].detail.startswith("takeoff refused: outside the fence (y = -3.70 m")
+    assert core.events[-1].detail.startswith("takeoff refused: outside the fence (y = -4.20 m")
 
 
 def test_tilted_past_60_deg_for_the_tumble_time_in_flight_the_motors_stop():
@@ -134,6 +134,28 @@ def test_tilted_past_60_deg_for_the_tumble_time_in_flight_the_motors_stop():
     core.on_attitude(level(0.7))
     core.on_position(PositionSample(0.7, 0.0, 0.0, 0.0))
     assert core.takeoff(0.7) and core.tumble is None  # a new flight starts clean
+
+
+def test_the_tumble_timer_starts_again_after_an_attitude_outage():
+    from dataclasses import replace
+
+    from companion.core.config import FlightConfig
+
+    cfg = FlightConfig()
+    core = FlightCore(replace(cfg, spinup=replace(cfg.spinup, enabled=False)))
+    core.on_attitude(level(0.0))
+    core.on_position(PositionSample(0.0, 0.0, 0.0, 0.0))
+    assert core.takeoff(0.0)
+    core.on_attitude(AttitudeSample(0.12, 1.2, 0.0, 0.0, 0.0, 0.0, 0.0))  # one 69 deg sample
+    core.on_position(PositionSample(0.12, 0.0, 0.0, 0.3))
+    core.step(0.12)
+    for k in range(7, 41):  # no attitude for 0.7 s (stale after 0.2 s)
+        core.on_position(PositionSample(0.02 * k, 0.0, 0.0, 0.3))
+        core.step(0.02 * k)
+    core.on_attitude(AttitudeSample(0.82, 1.1, 0.0, 0.0, 0.0, 0.0, 0.0))  # 63 deg, once
+    core.on_position(PositionSample(0.82, 0.0, 0.0, 0.3))
+    core.step(0.82)
+    assert core.tumble is None  # two samples 0.7 s apart are no 0.3 s of tumbling
 
 
 def test_a_lost_motor_tumbles_the_quad_and_stops_the_rest_a_recovered_flip_does_not():
@@ -182,15 +204,15 @@ def test_the_autopilots_critical_battery_lands_from_hold_and_refuses_a_take_off(
 
 
 def test_a_vehicle_knocked_out_of_the_arena_lands_outside_it_and_not_back_over_it():
-    """A 2 m/s kick near the arena's edge carries the vehicle past the fence: it lands close
-    to where it crossed it."""
-    kick = Action(16.0, "plant", lambda p: p.set_state(velocity=(2.0, 0.0, 0.0)))
+    """A 3.5 m/s kick near the arena's edge carries the vehicle past the fence: it lands
+    close to where it crossed it."""
+    kick = Action(16.0, "plant", lambda p: p.set_state(velocity=(3.5, 0.0, 0.0)))
     res = flight([Action(0.5, "takeoff"), Action(3.0, "adaptation", True),
                   Action(8.0, "setpoint", (2.8, 0.0, 1.0)), kick])  # fmt: skip
     fence = [e for e in res.events if e["event"] == "failsafe" and "fence" in e["detail"]]
     assert len(fence) == 1 and 16.0 < fence[0]["t"] < 17.0
     assert res.records[-1]["mode"] == "landed" and not res.crashed
-    assert 3.3 < res.plant.position[0] < 3.8  # where it crossed 3.5 m, not back at 2.8 m
+    assert 3.8 < res.plant.position[0] < 4.5  # where it crossed 4 m, not back at 2.8 m
 
 
 def flight(actions, duration=30.0, seed=3):

@@ -369,9 +369,46 @@ def test_on_a_critical_battery_the_sequence_neither_switches_arms_nor_takes_off(
     fresh(core, OFFBOARD_WARMUP + 0.1)
     out = seq.step(OFFBOARD_WARMUP + 0.1, 100.0, ap, core)  # past the warm-up
     assert SetOffboard() not in out and Arm(True) not in out
-    assert seq.state.phase == "not flying: the battery is critical (5 %, 13.90 V)"
+    assert seq.state.phase == ("not flying: the battery is critical (5 %, 13.90 V) (take-off "
+                               "on command)")  # fmt: skip
     ok, reply, _ = seq.takeoff(OFFBOARD_WARMUP + 0.2, None, ap, core)
     assert not ok and reply == "take-off refused: the battery is critical (5 %, 13.90 V)"
+    core.on_battery(BatterySample(5.0, 1, 0.09, 14.6))  # rested: PX4 says low again
+    fresh(core, 5.0)
+    out = seq.step(5.0, 100.0, ap, core)
+    assert SetOffboard() not in out and Arm(True) not in out  # given up: on command only
+
+
+def test_outside_the_fence_the_sequence_neither_switches_arms_nor_takes_off_by_itself():
+    seq, core, ap = Sequence(AUTO), FlightCore(), AP()
+    seq.link_up(reconnect=False)
+    core.on_attitude(AttitudeSample(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    core.on_position(PositionSample(0.0, 4.2, 0.0, 0.0))  # arena +-3 m, fence 1 m further
+    seq.step(0.0, 100.0, ap, core)
+    ok, reply, _ = seq.takeoff(0.1, None, ap, core)
+    assert not ok and reply.startswith("take-off refused: outside the fence (x = 4.20 m")
+    for k in range(1, 40):  # carried in by hand, slowly
+        t = 0.1 * k
+        core.on_attitude(AttitudeSample(t, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+        core.on_position(PositionSample(t, 4.2 - 0.05 * k, 0.0, 0.0))
+        out = seq.step(t, 100.0, ap, core)
+        assert SetOffboard() not in out and Arm(True) not in out
+    assert core.mode is Mode.IDLE and "take-off on command" in seq.state.phase
+
+
+def test_a_takeoff_command_after_a_tumble_clears_the_forced_disarm():
+    seq, core, ap = flying()
+    for k in range(1, 51):
+        fresh(core, 2.0 + 0.02 * k)  # mocap at its rate
+    core.tumble = "tilted 95 deg ..."
+    core.stop_motors(3.0, "tumbled: motors stopped")
+    seq.step(3.02, 100.0, ap, core)
+    assert seq.state.disarm_force
+    for k in range(1, 6):
+        fresh(core, 3.0 + 0.02 * k)
+    ok, reply, _ = seq.takeoff(3.1, None, ap, core)  # before the autopilot confirmed the disarm
+    assert ok, reply
+    assert not seq.state.disarm_force and not seq.state.disarm_wanted
 
 
 # -- the autopilot's rotor geometry ------------------------------------------------------------

@@ -88,6 +88,9 @@ def test_the_autopilots_battery_is_shown_and_critical_is_a_fail_line():
     status, lines = findings(seen)
     assert status == 2
     assert "FAIL: the battery is critical (6 %, 14.10 V): a take-off is refused" in lines
+    seen.battery_failsafe = False  # failsafe.battery = false: nothing is refused for it
+    status, lines = findings(seen)
+    assert status == 0 and "battery: critical (6 %, 14.10 V; the autopilot's judgement)" in lines
 
 
 def _config(tmp_path, text: str) -> str:
@@ -116,11 +119,11 @@ def test_a_vehicle_outside_the_fence_fails_the_check(tmp_path):
     link, mocap = free_udp_ports(2)
     cfg = _config(tmp_path, f'[link]\nurl = "udpin:127.0.0.1:{link}"\n'
                             f'[mocap]\nlisten = "127.0.0.1:{mocap}"\n')  # fmt: skip
-    with FakeAutopilot(link, lockstep=False, mocap_port=mocap, mocap_up=2.75):
+    with FakeAutopilot(link, lockstep=False, mocap_port=mocap, mocap_up=3.25):
         status, lines = check_link(cfg, seconds=1.0)
     assert status == 2, lines
-    assert lines[-1].startswith("FAIL: the vehicle is outside the fence (z = 2.75 m, above "
-                                "max_altitude 2 m + 0.5 m)")  # fmt: skip
+    assert lines[-1].startswith("FAIL: the vehicle is outside the fence (z = 3.25 m, above "
+                                "max_altitude 2 m + 1 m)")  # fmt: skip
 
 
 def _check_over_dds(tmp_path, domain_id, **fake_kw) -> tuple[int, list[str], FakePx4, set]:

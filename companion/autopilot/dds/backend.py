@@ -79,11 +79,15 @@ from companion.autopilot.interface import (
 )
 from companion.core.frames import ctrl_to_ned, ned_attitude_to_ctrl, ned_quat_to_euler
 from companion.core.measurements import (
+    BATTERY_CRITICAL,
+    BATTERY_EMERGENCY,
     BATTERY_FAILED,
     BATTERY_LOW,
+    BATTERY_OK,
     AttitudeSample,
     BatterySample,
     PositionSample,
+    worst_battery,
 )
 from companion.io.clock import Clock
 
@@ -104,6 +108,17 @@ KEEPALIVE_PERIOD = 0.1  # s between OffboardControlMode samples (10 Hz; PX4 want
 RATES_MAX_AGE = 0.05  # s between an attitude's arrival and that of the rates paired with it
 WRITER_CHECK_PERIOD = 1.0  # s between two looks at discovery (other writers, topic names)
 STATUS_STALE_FACTOR = 4.0  # no vehicle_status for this many link_timeout: lost
+#: battery_status.warning -> the level: WARNING_* as they are, STATE_UNHEALTHY (6) failed,
+#: STATE_CHARGING (7) ok; any other value a warning (low), not a landing
+_DDS_BATTERY_STATES = {0: BATTERY_OK, 1: BATTERY_LOW, 2: BATTERY_CRITICAL, 3: BATTERY_EMERGENCY,
+                       4: BATTERY_FAILED, 6: BATTERY_FAILED, 7: BATTERY_OK}  # fmt: skip
+
+
+def battery_level(warning: int) -> int:
+    """The ``BATTERY_*`` level of a battery_status ``warning`` (:data:`_DDS_BATTERY_STATES`)."""
+    return _DDS_BATTERY_STATES.get(warning, BATTERY_LOW)
+
+
 ATTITUDE_MAX_LAG_US = 100_000  # us: an attitude this far behind PX4's newest time is stale
 #: a sample more than ATTITUDE_MAX_LAG_US past PX4's newest time (advanced by the time since
 #: it arrived) is not of PX4's clock: one accepted X us ahead would make PX4's real attitudes
@@ -236,7 +251,7 @@ class DdsAutopilot:
         self._position_variance = cfg.mocap_position_std**2 if cfg.mocap_position_std else _NAN
         self._watch_outputs = False  # shadow mode: keep actuator_outputs
         self._outputs: list[MotorOutputs] = []
-        self._battery_warnings: dict[int, int] = {}  # battery_status id -> its warning level
+        self._batteries: dict[int, BatterySample] = {}  # battery_status id -> its newest
         self._motor_slots: int | None = None  # len(ActuatorMotors.control) of the release
 
     # -- connection ----------------------------------------------------------------------------
@@ -470,22 +485,21 @@ class DdsAutopilot:
             self._events.append(AutopilotEvent("connected", f"vehicle_status: {st.describe()}"))
 
     def _on_battery(self, r: Received) -> None:
-        """battery_status of each battery ``id``: ``status.battery`` the newest sample's figures
-        with the worst ``warning`` of every connected battery heard."""
+        """battery_status of each connected battery ``id``: ``status.battery`` the worst of
+        them (its level and figures).  PX4's bridge carries uORB instance 0 only unless its
+        ``dds_topics.yaml`` names more (docs/px4-dds.md)."""
         msg = r.data
         if not msg.connected:
-            self._battery_warnings.pop(int(msg.id), None)
-            return
-        warning = int(msg.warning)
-        # a level past FAILED (none in px4_msgs' WARNING_* list) is a warning, not a landing
-        self._battery_warnings[int(msg.id)] = warning if warning <= BATTERY_FAILED else BATTERY_LOW
-        remaining = float(msg.remaining)
-        self.status.battery = BatterySample(
-            self._service_time(r),
-            max(self._battery_warnings.values()),
-            remaining if 0.0 <= remaining <= 1.0 else math.nan,
-            float(msg.voltage_v) if msg.voltage_v > 0 else math.nan,
-        )
+            self._batteries.pop(int(msg.id), None)
+        else:
+            remaining = float(msg.remaining)
+            self._batteries[int(msg.id)] = BatterySample(
+                self._service_time(r),
+                battery_level(int(msg.warning)),
+                remaining if 0.0 <= remaining <= 1.0 else math.nan,
+                float(msg.voltage_v) if msg.voltage_v > 0 else math.nan,
+            )
+        self.status.battery = worst_battery(self._batteries)
 
     def _on_ack(self, r: Received) -> None:
         """An ack is the answer to this backend's command only when PX4 addressed it here: PX4

@@ -649,3 +649,14 @@ def test_lockstep_one_attitude_cannot_jump_the_service_clock(domain_id):
     finally:
         ap.close()
         fake.close()
+
+
+def test_battery_warnings_map_as_the_mavlink_side_maps_them_and_the_worst_battery_counts():
+    from companion.autopilot.dds.backend import battery_level
+    from companion.core.measurements import BATTERY_LEVELS, BatterySample, worst_battery
+
+    levels = {w: BATTERY_LEVELS[battery_level(w)] for w in (0, 1, 2, 3, 4, 6, 7, 9)}
+    assert levels == {0: "ok", 1: "low", 2: "critical", 3: "emergency", 4: "failed",
+                      6: "failed", 7: "ok", 9: "low"}  # fmt: skip
+    a, b = BatterySample(1.0, 0, 0.6, 16.0), BatterySample(0.5, 2, 0.05, 14.0)
+    assert worst_battery({0: a, 1: b}) is b and worst_battery({}) is None
