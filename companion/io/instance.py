@@ -59,9 +59,12 @@ def bind_udp(sock: socket.socket, address: Address, key: str) -> None:
         raise
 
 
-def port_in_use(address: Address) -> bool:
-    """True if a UDP socket could not be bound to ``address`` now (someone holds it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+def port_in_use(
+    address: tuple, kind: int = socket.SOCK_DGRAM, family: int = socket.AF_INET
+) -> bool:
+    """True if a socket of ``kind`` (UDP by default) and ``family`` could not be bound to
+    ``address`` now (someone holds it)."""
+    with socket.socket(family, kind) as probe:
         try:
             probe.bind(address)
         except OSError as exc:

@@ -41,6 +41,7 @@ from companion.core.vehicle_check import (
     thrust_to_weight_problem,
 )
 from companion.io.files import load_toml
+from companion.io.instance import port_in_use
 from companion.service.config import ServiceConfig, service_config_from_mapping
 from companion.telemetry.config import TelemetryConfig, endpoint_address
 
@@ -277,11 +278,8 @@ def busy_telemetry_ports(tm: TelemetryConfig) -> list[str]:
     for key, ep, proto, (host, port) in _telemetry_endpoints(tm):
         if key.endswith("listen") and proto in ("tcp", "tls", "ws") and port:
             family, _, _, _, sockaddr = socket.getaddrinfo(host, port)[0]
-            with socket.socket(family, socket.SOCK_STREAM) as probe:
-                try:
-                    probe.bind(sockaddr)
-                except OSError:
-                    busy.append(ep)
+            if port_in_use(sockaddr, socket.SOCK_STREAM, family):
+                busy.append(ep)
     return busy
 
 
