@@ -443,10 +443,7 @@ class Sequence:
         if up is not None:  # a take-off from the air would take over the autopilot's flight
             self._phase(f"the autopilot flies the vehicle ({up}): not taking over")
             return False, f"take-off refused: the vehicle is in the air ({up})"
-        if not core.takeoff(t, seq.takeoff_z):
-            last = core.events[-1].detail if core.events else ""
-            if last.startswith("takeoff refused: "):  # the fence, the battery: the core's words
-                return False, "take-off refused: " + last.removeprefix("takeoff refused: ")
+        if not core.takeoff(t, seq.takeoff_z):  # (the battery and the fence: judged before)
             return False, f"take-off refused (mode {core.mode.value}, sensors not fresh?)"
         seq.takeoff_pending = False
         seq.takeoff_t = t
