@@ -189,6 +189,10 @@ DESCRIPTIONS = {
     "failsafe.tumble_tilt": "rad from level (60 deg); at least 10 deg above the outer loop's "
     "tilt_max",
     "failsafe.tumble_time": "s past tumble_tilt before the motors stop",
+    "failsafe.ground_contact": "stop the motors and disarm (forced) once the vehicle has sat on "
+    "the ground (below the mission's airborne_altitude, still) for ground_contact_time in hold: "
+    "it came down without landing",
+    "failsafe.ground_contact_time": "s on the ground in hold before the motors stop",
     "autopilot.backend": "'mavlink' (the [link] table) or 'px4-dds' (PX4 v1.15 and later: "
     "MAVLink cannot command motors there)",
     "autopilot.px4_version": "'1.13', '1.15', '1.16', '1.17' or 'auto' (1.13 for mavlink, 1.16 for "

@@ -9,8 +9,8 @@ adapts only while airborne, so it learns from lift-off on.  Faults, steps and tr
 well after convergence (30-35 s).
 
 Every scenario flies the default mission (:class:`~companion.core.config.MissionConfig`), with
-the fence and the tumble failsafe off (:data:`BARE_FAILSAFES`: a vehicle that strays or tumbles
-is measured, or counted lost).  On the
+the fence, the tumble and the ground-contact failsafe off (:data:`BARE_FAILSAFES`: a vehicle that
+strays, tumbles or comes down is measured, or counted lost).  On the
 strongly mismatched random vehicles the torque imbalance tips the vehicle while its CM is still
 within millimetres of the ground, so when adaptation is enabled it runs from the start of the
 take-off (the lateral law waits for ``airborne_altitude``, 3 cm); gating adaptation at an
@@ -188,9 +188,10 @@ class ScenarioSpec:
         return MetricWindow(t0, t1, math.inf if self.settle_from is None else self.settle_from)
 
 
-#: the campaign measures the control laws: a vehicle that strays or tumbles is measured (or
-#: counted lost), not landed by the fence nor stopped by the tumble failsafe
-BARE_FAILSAFES = FailsafeConfig(fence=False, tumble=False)
+#: the campaign measures the control laws: a vehicle that strays, tumbles or comes down is
+#: measured (or counted lost), not landed by the fence nor stopped by the tumble or the
+#: ground-contact failsafe
+BARE_FAILSAFES = FailsafeConfig(fence=False, tumble=False, ground_contact=False)
 
 
 def _fault_vehicles(quick: bool) -> tuple[tuple[VehicleSpec, int], ...]:

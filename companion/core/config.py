@@ -201,12 +201,14 @@ FAILSAFE_LIMITS = {
     "fence_margin": (10.0, "m"),
     "tumble_tilt": (math.pi / 2, "rad"),
     "tumble_time": (2.0, "s"),
+    "ground_contact_time": (10.0, "s"),
 }
 
 
 #: rad, how far the tumble threshold must clear the outer loop's commanded tilt limit
 TUMBLE_CLEARANCE = math.radians(10.0)
-#: s, the shortest tumble_time: a few control cycles, not one noisy sample
+#: s, the shortest tumble_time and ground_contact_time: a few control cycles, not one noisy
+#: sample
 TUMBLE_TIME_MIN = 0.1
 
 
@@ -231,6 +233,11 @@ class FailsafeConfig:
     battery: bool = True
     tumble_tilt: float = math.radians(60.0)
     tumble_time: float = 0.3
+    #: ground contact: in hold, on the ground (below the mission's ``airborne_altitude``, still)
+    #: for ``ground_contact_time`` s, the vehicle came down without landing (a lost motor, a
+    #: collision): the core stops the motors and the sequence disarms (forced)
+    ground_contact: bool = True
+    ground_contact_time: float = 1.0
 
     def validate(self, prefix: str = "failsafe") -> None:
         for name in (
@@ -242,6 +249,7 @@ class FailsafeConfig:
             "fence_margin",
             "tumble_tilt",
             "tumble_time",
+            "ground_contact_time",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -250,6 +258,9 @@ class FailsafeConfig:
         if self.tumble_time < TUMBLE_TIME_MIN:
             raise ConfigError(f"{prefix}.tumble_time", f"must be at least {TUMBLE_TIME_MIN} s (a "
                               f"few control cycles), got {self.tumble_time}")  # fmt: skip
+        if self.ground_contact_time < TUMBLE_TIME_MIN:
+            raise ConfigError(f"{prefix}.ground_contact_time", f"must be at least "
+                              f"{TUMBLE_TIME_MIN} s, got {self.ground_contact_time}")  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,12 @@ Modes and failsafes (each tested):
   at critical or worse in ``takeoff`` or ``hold``: ``land``; a take-off is refused.
 * tumble (``failsafe.tumble``) -- in flight, tilted past ``failsafe.tumble_tilt`` (60 deg) for
   ``tumble_time`` (0.3 s): the vehicle is lost, the motors stop (``idle``) and
-  :attr:`FlightCore.tumble` says why; the sequence disarms, forced in the air.
+  :attr:`FlightCore.crash` says why; the sequence disarms, forced in the air.
+* ground contact (``failsafe.ground_contact``) -- in ``hold``, below the mission's
+  ``airborne_altitude`` and still for ``ground_contact_time`` (1 s): the vehicle came down
+  without a landing (a lost motor that left it level, a collision) and sits with its motors
+  pushing; they stop (``idle``), :attr:`FlightCore.crash` says why, and the sequence disarms
+  as after a tumble.
 * ``blind_descent`` -- mocap stale in flight: attitude held level on the IMU (at the roll and
   pitch set-points that last kept the vehicle still, so an unadapted bias does not drift it);
   the z channel flies an open-loop descent profile (accelerate to ``blind_descent_rate``, then
@@ -242,12 +247,14 @@ class FlightCore:
         self._liftoff: LiftOffCheck | None = None
         #: the failed lift-off check of the last take-off (the motors were stopped), else None
         self.liftoff_failure: SpinUpVerdict | None = None
-        #: why the tumble failsafe stopped the motors in the last flight, else None
-        self.tumble: str | None = None
+        #: why the tumble or the ground-contact failsafe stopped the motors in the last
+        #: flight (``"tumbled: ..."``, ``"down in hold: ..."``), else None
+        self.crash: str | None = None
         #: the autopilot's newest battery state (None: none came)
         self.battery: BatterySample | None = None
         self._battery_worst = BATTERY_OK  # the worst level said so far
         self._tilted_since: float | None = None
+        self._grounded_since: float | None = None
 
     # -- inputs ------------------------------------------------------------------------------
     def on_attitude(self, sample: AttitudeSample) -> bool:
@@ -315,7 +322,7 @@ class FlightCore:
         self._set_mode(t, Mode.TAKEOFF, f"to z = {self.target[2]:.2f} m")
         cfg = self.config
         self.liftoff_failure = None
-        self.tumble = self._tilted_since = None
+        self.crash = self._tilted_since = self._grounded_since = None
         self._liftoff = (
             LiftOffCheck(self.a0, cfg.estimate.positions, cfg.control.rate_hz, cfg.spinup)
             if cfg.spinup.enabled
@@ -462,7 +469,8 @@ class FlightCore:
             if not self._attitude_stale:
                 self._event(t, "failsafe", "attitude stale: setpoint stream stopped")
                 self._attitude_stale = True
-            self._tilted_since = None  # a tumble is judged on attitudes that keep coming
+            # a tumble and a ground contact are judged on samples that keep coming
+            self._tilted_since = self._grounded_since = None
             return self._no_output(t)
         if self._attitude_stale:
             self._attitude_stale = False
@@ -479,7 +487,7 @@ class FlightCore:
             self._set_mode(t, Mode.LAND, "mocap restored")
         psi = self.yaw.psi if cfg.control.yaw_source == "integrated" else att.psi
         beta = (pos[2], att.phi, att.theta, psi)
-        if self.mode in FLYING and self._tumbled(t, att):
+        if self.mode in FLYING and (self._tumbled(t, att) or self._down(t, pos, vel)):
             return self._idle_output(t, beta, pos, vel)
         if self.mode in (Mode.IDLE, Mode.LANDED):
             return self._idle_output(t, beta, pos, vel)
@@ -500,11 +508,32 @@ class FlightCore:
             self._tilted_since = t
         if t - self._tilted_since < fs.tumble_time:
             return False
-        self.tumble = (f"tilted {math.degrees(tilt):.0f} deg, past failsafe.tumble_tilt "
-                       f"{math.degrees(fs.tumble_tilt):.0f} deg, for "
-                       f"{t - self._tilted_since:.2f} s")  # fmt: skip
-        self._event(t, "failsafe", f"tumbled ({self.tumble}): motors stopped")
+        self.crash = (f"tumbled: tilted {math.degrees(tilt):.0f} deg, past "
+                      f"failsafe.tumble_tilt {math.degrees(fs.tumble_tilt):.0f} deg, for "
+                      f"{t - self._tilted_since:.2f} s")  # fmt: skip
+        self._event(t, "failsafe", f"{self.crash}: motors stopped")
         self.stop_motors(t, "tumbled: motors stopped")
+        return True
+
+    def _down(self, t: float, pos, vel) -> bool:
+        """The ground-contact failsafe: in ``hold``, below ``airborne_altitude`` and still
+        (vertical speed under 0.1 m/s, as a touchdown) for ``ground_contact_time`` s, the
+        vehicle is on the ground, not flying: the motors stop (mode ``idle``) and
+        :attr:`crash` says why.  True on the cycle it acts."""
+        fs = self.config.failsafe
+        z = float(pos[2])
+        low = z < self.config.mission.airborne_altitude and abs(vel[2]) < 0.1
+        if not fs.ground_contact or self.mode is not Mode.HOLD or not low:
+            self._grounded_since = None
+            return False
+        if self._grounded_since is None:
+            self._grounded_since = t
+        if t - self._grounded_since < fs.ground_contact_time:
+            return False
+        self.crash = (f"down in hold: on the ground (z {z:.2f} m, the target "
+                      f"{self.target[2]:.2f} m) for {t - self._grounded_since:.2f} s")  # fmt: skip
+        self._event(t, "failsafe", f"{self.crash}: motors stopped")
+        self.stop_motors(t, "down in hold: motors stopped")
         return True
 
     def _check_liftoff(self, t: float, out: CycleOutput, att: AttitudeSample) -> CycleOutput:

@@ -160,8 +160,8 @@ class SequenceState:
     withhold: str | None = None
     #: the failed lift-off check already acted on (the core's ``liftoff_failure``)
     liftoff_failure: SpinUpVerdict | None = None
-    #: the tumble already acted on (the core's ``tumble``)
-    tumble: str | None = None
+    #: the crash already acted on (the core's ``crash``: a tumble or a ground contact)
+    crash: str | None = None
     phase: str = "waiting for the autopilot"
     #: the shell reads the autopilot's rotor layout: no OFFBOARD, arming or take-off yet
     geometry_wait: bool = False
@@ -250,8 +250,8 @@ class Sequence:
         if seq.stream_since is None:
             seq.stream_since = t
         flying = core.mode in FLYING
-        if core.tumble is not None and core.tumble is not seq.tumble:
-            self._tumbled(t, wall, core)  # before the stream check: a forced disarm streams
+        if core.crash is not None and core.crash is not seq.crash:
+            self._crashed(t, wall, core)  # before the stream check: a forced disarm streams
         self._check_idle_stream(t, ap.armed and not flying, core)
         fresh = seq.takeoff_t is not None and ap.last_heartbeat_t > seq.takeoff_t
         if flying and fresh and not (ap.offboard and ap.armed):
@@ -387,20 +387,21 @@ class Sequence:
         self._phase("lift-off check failed: motors stopped, disarming (fix the layout; "
                     "take-off on command)")  # fmt: skip
 
-    def _tumbled(self, t: float, wall: float, core: FlightCore) -> None:
-        """The core's tumble failsafe stopped the motors: disarm, forced (the vehicle may be in
-        the air, and the autopilot must neither fly on nor take over: its own modes cannot fly
-        a pass-through mixer), with the idle stream kept up; fly again only on a ``takeoff``
-        command; with ``exit_when_landed`` the service then ends with status 1."""
+    def _crashed(self, t: float, wall: float, core: FlightCore) -> None:
+        """The core's tumble or ground-contact failsafe stopped the motors: disarm, forced (the
+        vehicle may be in the air, and the autopilot must neither fly on nor take over: its own
+        modes cannot fly a pass-through mixer; on the ground PX4 may still think it flies), with
+        the idle stream kept up; fly again only on a ``takeoff`` command; with
+        ``exit_when_landed`` the service then ends with status 1."""
         seq = self.state
-        seq.tumble = core.tumble
+        seq.crash = core.crash
         seq.want_flight = seq.takeoff_pending = seq.commanded = False
         seq.disarm_wanted = True
         seq.disarm_force = True  # PX4 refuses a plain disarm while it may think it flies
         seq.next_arm_try = t
         seq.landed_wall = wall
-        self._out.append(Log("critical", f"tumbled, motors stopped: {core.tumble}"))
-        self._phase("tumbled: motors stopped, disarming (take-off on command)")
+        self._out.append(Log("critical", f"crashed, motors stopped: {core.crash}"))
+        self._phase("crashed: motors stopped, disarming (take-off on command)")
 
     def _disarmed_on_the_ground(self, t: float, core: FlightCore) -> None:
         """The autopilot disarmed the vehicle on the ground, unasked (PX4's COM_DISARM_PRFLT: no
@@ -450,7 +451,7 @@ class Sequence:
         seq.adapt_done = seq.land_done = False
         seq.flown = True
         seq.landed_wall = None
-        seq.liftoff_failure = seq.tumble = None
+        seq.liftoff_failure = seq.crash = None
         self._phase("flying")
         return True, "taking off"
 
@@ -559,7 +560,7 @@ class Sequence:
             if not disarmed:
                 self._out.append(Log("warning", f"disarm not confirmed after {DISARM_WAIT:.0f} "
                                      "s; exiting anyway"))  # fmt: skip
-            failed = seq.liftoff_failure is not None or seq.tumble is not None
+            failed = seq.liftoff_failure is not None or seq.crash is not None
             self._phase("landed and disarmed: exiting (sequence.exit_when_landed)")
             self._out.append(Exit(1 if failed else 0))
         return self._done()

@@ -147,13 +147,29 @@ def _event(ev: dict) -> str:
     )
 
 
+def _battery(link: Any) -> str:
+    """The health's battery (``link.battery``: level, remaining 0..1, voltage V) as
+    ``ok 84 % 16.25 V``; ``-`` when the autopilot reports none."""
+    b = link.get("battery") if isinstance(link, dict) else None
+    if not isinstance(b, dict):
+        return "-"
+    return (
+        f"{terminal_text(b.get('level', '-'))} {_num(b.get('remaining'), '.0f', 100)} % "
+        f"{_num(b.get('voltage'), '.2f')} V"
+    )
+
+
 def _health_line(hl: dict) -> str:
+    link = hl.get("link")
+    if isinstance(link, dict):
+        link = {k: v for k, v in link.items() if k != "battery"}
     return (
         f"   health   failsafe {terminal_text(hl.get('failsafe') or 'none')}  "
         f"mocap age {_num(hl.get('mocap_age'), '.3f')} s  "
         f"rejected att/mocap {terminal_text(hl.get('rejected_attitude', '-'))}/"
         f"{terminal_text(hl.get('rejected_mocap', '-'))}  "
-        f"link {terminal_text(hl.get('link') or '-')}  "
+        f"battery {_battery(hl.get('link'))}  "
+        f"link {terminal_text(link or '-')}  "
         f"log drops {terminal_text(hl.get('state_log_dropped', '-'))}"
     )
 

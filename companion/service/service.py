@@ -134,7 +134,8 @@ class ServiceStats:
 
 # -- the service ------------------------------------------------------------------------------
 def battery_status(b: BatterySample | None) -> dict | None:
-    """The ``status`` reply's battery: level, remaining (0..1) and voltage (V), None unknown."""
+    """The ``status`` reply's and the ``health`` message's battery: level, remaining (0..1)
+    and voltage (V), each None when unknown; None without a sample."""
     if b is None:
         return None
     remaining = b.remaining if math.isfinite(b.remaining) else None
@@ -583,9 +584,8 @@ class Service:
     # -- the sequence ------------------------------------------------------------------------
     def _sequence(self, t: float) -> None:
         battery = self.link.status.battery
-        if battery is not None and battery is not self.core.battery:
-            if self.core.battery is None or battery.warning != self.core.battery.warning:
-                self.telemetry.set_link_status(battery=f"{battery.level} ({battery.figures})")
+        if battery is not None and battery is not self.core.battery:  # a new sample (~1 Hz)
+            self.telemetry.set_link_status(battery=battery_status(battery))
             self.core.on_battery(battery)
         self._perform(self.sequence.step(t, time.monotonic(), self.link.status, self.core))
 

@@ -906,7 +906,8 @@ def test_a_junk_flood_costs_datagrams_not_cycles(tmp_path, budget):
         "mocap": {"listen": f"127.0.0.1:{mocap_port}"},
         "sequence": {"auto_arm": True, "auto_takeoff": True},
         "logging": {"directory": str(tmp_path)},
-        "spinup": {"enabled": False},  # the fake has no physics: it never lifts off
+        "spinup": {"enabled": False},  # the fake has no physics: it never lifts off,
+        "failsafe": {"ground_contact": False},  # and its hold is on the ground
     })  # fmt: skip
     with FloodedAutopilot(link_port, mocap_port=mocap_port) as ap:
         svc = Service(cfg)

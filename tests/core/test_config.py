@@ -75,6 +75,7 @@ def test_lateral_gains_above_attitude_gains_are_refused():
         ({"mission": {"takeoff_altitude": 0.001}}, "mission.takeoff_altitude"),  # not airborne
         ({"mission": {"max_vertical_accel": 10.0}}, "mission.max_vertical_accel"),  # above g
         ({"failsafe": {"mocap_timeout": -1.0}}, "failsafe.mocap_timeout"),
+        ({"failsafe": {"ground_contact_time": 0.04}}, "failsafe.ground_contact_time"),  # 2 cycles
         ({"controll": {}}, "controll"),
     ],
 )
@@ -90,6 +91,7 @@ def test_bad_mapping_is_refused_naming_the_key(data, field):
         ("failsafe", "mocap_timeout", 1e6, "at most 2 s"),
         ("failsafe", "attitude_timeout", 100.0, "at most 1 s"),
         ("failsafe", "blind_descent_rate", 50.0, "at most 2 m/s"),
+        ("failsafe", "ground_contact_time", 60.0, "at most 10 s"),
         ("spinup", "liftoff_timeout", 1e9, "at most 30 s"),
         ("mission", "climb_rate", 100.0, "at most 5 m/s"),
         ("mission", "max_speed", 1e9, "at most 20 m/s"),

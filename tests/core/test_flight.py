@@ -125,15 +125,90 @@ def test_tilted_past_60_deg_for_the_tumble_time_in_flight_the_motors_stop():
         core.on_attitude(AttitudeSample(t, 1.2 if k >= 10 else 0.0, 0.3, 0.0, 0.0, 0.0, 0.0))
         core.on_position(PositionSample(t, 0.0, 0.0, 0.5))
         out = core.step(t)
-        if core.tumble is not None:
+        if core.crash is not None:
             break
     assert out.mode is Mode.IDLE and out.c == (0.0,) * 4
     assert t == pytest.approx(0.2 + 0.3)  # tilted from 0.2 s, for failsafe.tumble_time
-    assert core.tumble == "tilted 70 deg, past failsafe.tumble_tilt 60 deg, for 0.30 s"
-    assert [e.detail for e in core.events if e.kind == "failsafe"][-1].startswith("tumbled (")
+    assert core.crash == "tumbled: tilted 70 deg, past failsafe.tumble_tilt 60 deg, for 0.30 s"
+    assert [e.detail for e in core.events if e.kind == "failsafe"][-1] == (
+        f"{core.crash}: motors stopped"
+    )
     core.on_attitude(level(0.7))
     core.on_position(PositionSample(0.7, 0.0, 0.0, 0.0))
-    assert core.takeoff(0.7) and core.tumble is None  # a new flight starts clean
+    assert core.takeoff(0.7) and core.crash is None  # a new flight starts clean
+
+
+def held_then_down(cfg=None, bounce_at: float | None = None):
+    """A core brought to hold at 0.8 m (a vehicle that follows the z reference), then fed one
+    that comes down at 1 m/s from t = 6 s and sits level on the ground from 6.8 s (and, at
+    ``bounce_at``, hops 5 cm for 0.1 s); returns the core and its (t, output) per cycle."""
+    from dataclasses import replace
+
+    from companion.core.config import FlightConfig
+
+    cfg = cfg or FlightConfig()
+    core = FlightCore(replace(cfg, spinup=replace(cfg.spinup, enabled=False)))
+    core.on_attitude(level(0.0))
+    core.on_position(PositionSample(0.0, 0.0, 0.0, 0.0))
+    assert core.takeoff(0.0)
+    outs, z = [], 0.0
+    for k in range(1, 600):
+        t = 0.02 * k
+        if t >= 6.0:
+            z = max(0.0, 0.8 - (t - 6.0))
+        if bounce_at is not None and bounce_at <= t < bounce_at + 0.1:
+            z = 0.05
+        core.on_attitude(level(t))
+        core.on_position(PositionSample(t, 0.0, 0.0, z))
+        out = core.step(t)
+        outs.append((t, out))
+        z = out.beta_d[0] if t < 6.0 else z
+    return core, outs
+
+
+def test_down_in_hold_on_the_ground_for_the_contact_time_the_motors_stop():
+    core, outs = held_then_down()
+    assert all(out.mode is Mode.HOLD for t, out in outs if 5.0 < t < 7.8)
+    (t_stop,) = [e.t for e in core.events if e.kind == "failsafe"]
+    # on the ground (z < airborne_altitude, still) from about 7 s, for ground_contact_time
+    assert 7.9 < t_stop < 8.2
+    assert all(out.mode is Mode.IDLE and out.c == (0.0,) * 4 for t, out in outs if t >= t_stop)
+    assert all(out.stream for t, out in outs)  # zeros streamed: the sequence disarms
+    assert core.crash.startswith("down in hold: on the ground (z ")
+    assert core.crash.endswith(" m, the target 0.80 m) for 1.00 s")
+    assert core.events[-1].detail == "hold -> idle: down in hold: motors stopped"
+    core.on_attitude(level(12.0))
+    core.on_position(PositionSample(12.0, 0.0, 0.0, 0.0))
+    assert core.takeoff(12.0) and core.crash is None  # a new flight starts clean
+
+
+def test_a_hop_restarts_the_ground_contact_timer_and_the_failsafe_can_be_switched_off():
+    from dataclasses import replace
+
+    from companion.core.config import FlightConfig
+
+    _, plain = held_then_down()
+    core, outs = held_then_down(bounce_at=7.5)
+    t_plain = next(t for t, out in plain if out.mode is Mode.IDLE)
+    t_hop = next(t for t, out in outs if out.mode is Mode.IDLE)
+    assert t_hop - t_plain > 0.5  # counted again from the hop's landing at 7.6 s
+    cfg = FlightConfig()
+    core, outs = held_then_down(replace(cfg, failsafe=replace(cfg.failsafe, ground_contact=False)))
+    assert core.crash is None and outs[-1][1].mode is Mode.HOLD
+
+
+def test_two_lost_motors_that_leave_the_vehicle_level_on_the_ground_stop_the_rest():
+    def two_lost(p):
+        p.set_rotor_thrust_scale(0, 0.01)
+        p.set_rotor_thrust_scale(2, 0.01)
+
+    base = [Action(0.5, "takeoff"), Action(3.0, "adaptation", True)]
+    res = flight([*base, Action(10.0, "plant", two_lost)], 16.0)
+    (down,) = [e for e in res.events if e["detail"].startswith("down in hold")]
+    assert 10.5 < down["t"] < 12.5  # the fall (0.8 m) and ground_contact_time
+    after = [r for r in res.records if r["t"] > down["t"]]
+    assert after and all(r["c"] == [0.0] * 4 and r["mode"] == "idle" for r in after)
+    assert res.plant.position[2] == 0.0
 
 
 def test_the_tumble_timer_starts_again_after_an_attitude_outage():
@@ -155,7 +230,7 @@ def test_the_tumble_timer_starts_again_after_an_attitude_outage():
     core.on_attitude(AttitudeSample(0.82, 1.1, 0.0, 0.0, 0.0, 0.0, 0.0))  # 63 deg, once
     core.on_position(PositionSample(0.82, 0.0, 0.0, 0.3))
     core.step(0.82)
-    assert core.tumble is None  # two samples 0.7 s apart are no 0.3 s of tumbling
+    assert core.crash is None  # two samples 0.7 s apart are no 0.3 s of tumbling
 
 
 def test_a_lost_motor_tumbles_the_quad_and_stops_the_rest_a_recovered_flip_does_not():

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import pytest
+
 from companion.core.commands import Command
 from companion.core.flight import FlightCore, Mode
 from companion.core.measurements import AttitudeSample, PositionSample
@@ -340,18 +342,21 @@ def test_a_failed_lift_off_check_disarms_and_waits_for_a_takeoff_command():
     ]
 
 
-def test_a_tumble_in_the_air_is_a_forced_disarm_with_the_idle_stream_kept_up():
+@pytest.mark.parametrize(
+    ("crash", "z"), [("tumbled: tilted 95 deg ...", 1.2), ("down in hold: on the ground ...", 0.0)]
+)
+def test_a_crash_is_a_forced_disarm_with_the_idle_stream_kept_up(crash, z):
     cfg = replace(AUTO, exit_when_landed=True)
     seq, core, ap = flying(cfg)
-    core.tumble = "tilted 95 deg ..."  # what the core's tumble failsafe sets, then
-    core.stop_motors(3.0, "tumbled: motors stopped")
-    fresh(core, 3.0, z=1.2)  # still in the air
+    core.crash = crash  # what the core's tumble or ground-contact failsafe sets, then
+    core.stop_motors(3.0, "motors stopped")
+    fresh(core, 3.0, z=z)  # still in the air, or on the ground
     actions = seq.step(3.02, 100.0, ap, core)
     (critical,) = [a for a in actions if isinstance(a, Log)]
-    assert critical == Log("critical", "tumbled, motors stopped: tilted 95 deg ...")
+    assert critical == Log("critical", f"crashed, motors stopped: {crash}")
     assert Arm(False, force=True) in actions
     assert seq.state.withhold is None  # zeros streamed, not the autopilot's failsafe
-    assert seq.state.phase == "tumbled: motors stopped, disarming (take-off on command)"
+    assert seq.state.phase == "crashed: motors stopped, disarming (take-off on command)"
     ap.armed = False
     fresh(core, 3.5)
     assert seq.step(3.5, 100.5, ap, core) == []  # acted on once; not armed again by itself
@@ -400,7 +405,7 @@ def test_a_takeoff_command_after_a_tumble_clears_the_forced_disarm():
     seq, core, ap = flying()
     for k in range(1, 51):
         fresh(core, 2.0 + 0.02 * k)  # mocap at its rate
-    core.tumble = "tilted 95 deg ..."
+    core.crash = "tumbled: tilted 95 deg ..."
     core.stop_motors(3.0, "tumbled: motors stopped")
     seq.step(3.02, 100.0, ap, core)
     assert seq.state.disarm_force

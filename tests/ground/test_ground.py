@@ -226,7 +226,10 @@ def test_fleet_view_shows_each_vehicle_and_counts_garbage():
         fleet.update(f"adaptive/{vid}/events", msg(t=2.5, kind="adaptation", detail="on"), now)
         timing = msg(period_p50_ms=20.0, period_p99_ms=21.5, cpu_percent=2.91)
         fleet.update(f"adaptive/{vid}/timing", timing, now)
-        health = msg(failsafe=None, mocap_age=0.01, state_log_dropped=4 if vid == "uav2" else 0)
+        battery = {"level": "low", "remaining": 0.14, "voltage": 14.82} if vid == "uav1" else 7
+        link = {"connected": True, "detail": "armed", "battery": battery}
+        health = msg(failsafe=None, mocap_age=0.01, state_log_dropped=4 if vid == "uav2" else 0,
+                     link=link)  # fmt: skip
         fleet.update(f"adaptive/{vid}/health", health, now)
     fleet.update("adaptive/uav1/state", b"\x00garbage", now)
     fleet.update("adaptive/uav1/unknown", msg(x=1), now)
@@ -237,6 +240,9 @@ def test_fleet_view_shows_each_vehicle_and_counts_garbage():
     assert "mode hold" in text and "0.123" in text and "adaptation: on" in text
     assert "z~ +1.000 cm" in text and "p99 21.50 ms" in text and "cpu 2.9 %" in text
     assert text.index("log drops 0") < text.index("uav2") < text.index("log drops 4")
+    # the autopilot's battery on its own (a malformed one as a dash), not inside the link's text
+    assert text.index("battery low 14 % 14.82 V") < text.index("uav2") < text.index("battery -")
+    assert "link {'connected': True, 'detail': 'armed'}" in text
 
 
 def test_the_record_summary_says_which_cycles_of_each_vehicle_it_holds():

@@ -59,7 +59,8 @@ def test_lockstep_clock_advances_only_by_observation():
 def service_config(tmp_path, ports, **sequence):
     """Lockstep against the fake autopilot; it takes off by itself unless ``sequence`` says
     otherwise; commands at ``tmp_path/commands.sock``, the run state in ``tmp_path``.  The fake
-    has no physics (it never lifts off), so the lift-off check is off."""
+    has no physics (it never lifts off), so the lift-off check and the ground-contact failsafe
+    are off."""
     link, mocap = ports[:2]
     sequence = {"auto_arm": True, "auto_takeoff": True,
                 "run_state": str(tmp_path / "run-state.json"), **sequence}  # fmt: skip
@@ -75,6 +76,7 @@ def service_config(tmp_path, ports, **sequence):
             "sequence": sequence,
             "logging": {"directory": str(tmp_path)},
             "spinup": {"enabled": False},
+            "failsafe": {"ground_contact": False},
         }
     )
 
@@ -264,6 +266,33 @@ def test_link_loss_stops_the_stream_and_reconnect_does_not_take_off(tmp_path):
             run.stop()
     kinds = [e["event"] for e in read_state_log(tmp_path / "latest.state.jsonl").events]
     assert "failsafe" in kinds and kinds.count("link") == 2
+
+
+def test_the_health_carries_the_autopilots_battery_as_each_sample_comes(tmp_path):
+    ports = free_udp_ports(2)
+    hooks = Recorder()
+    cells = [3800] * 4 + [0xFFFF] * 6
+
+    def battery(remaining: int, state: int):
+        return ap.mav.battery_status_encode(0, 0, 1, 2500, cells, 500, -1, -1, remaining, 0,
+                                            state)  # fmt: skip
+
+    def reported() -> list:
+        return [f["battery"] for f in hooks.link_status if "battery" in f]
+
+    with FakeAutopilot(ports[0], mocap_port=ports[1]) as ap:
+        run = Running(service_config(tmp_path, ports), watchdog=hooks, telemetry=hooks)
+        try:
+            assert wait_for(lambda: run.service.link.status.connected, 10.0)
+            ap.send(battery(62, mavlink.MAV_BATTERY_CHARGE_STATE_OK))
+            assert wait_for(lambda: len(reported()) == 1, 5.0)
+            ap.send(battery(61, mavlink.MAV_BATTERY_CHARGE_STATE_OK))  # the same level, drained
+            assert wait_for(lambda: len(reported()) == 2, 5.0)
+        finally:
+            run.stop()
+    first, second = reported()
+    assert first == {"level": "ok", "remaining": pytest.approx(0.62), "voltage": 15.2}
+    assert second["remaining"] == pytest.approx(0.61)  # not the level's first figures
 
 
 @pytest.mark.parametrize("refused", [False, True])
