@@ -65,6 +65,7 @@ def _serve(args: argparse.Namespace) -> int:
         velocity_noise=0.005 * noise,
         own_flight=own,
         battery_endurance=args.battery_endurance,
+        motor_failure=_motor_failure(args.motor_failure),
     )
     if args.interface == "px4-dds":
         return _serve_dds(args, autopilot)
@@ -100,6 +101,23 @@ def _serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError("serve", str(exc)) from None
     return serve(config)
+
+
+def _motor_failure(text: str | None) -> tuple[float, tuple[int, ...]] | None:
+    """``--motor-failure S:I[,J...]`` -> (S armed seconds, rotor indices); ConfigError."""
+    if text is None:
+        return None
+    after, sep, rotors = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        failure = (float(after), tuple(int(i) for i in rotors.split(",")))
+    except ValueError:
+        raise ConfigError("--motor-failure", f"must be S:I[,J...] (armed seconds, rotor "
+                          f"indices from 0), got {text!r}") from None  # fmt: skip
+    if not (math.isfinite(failure[0]) and failure[0] >= 0):
+        raise ConfigError("--motor-failure", f"armed seconds must be >= 0, got {after}")
+    return failure
 
 
 def _check_serve_numbers(args: argparse.Namespace) -> None:
@@ -240,6 +258,9 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--battery-endurance", type=float, default=1800.0, metavar="S",
                    help="armed seconds a full battery lasts (linear drain; PX4's default "
                    "thresholds: low 15 %%, critical 7 %%, emergency 5 %%)")  # fmt: skip
+    s.add_argument("--motor-failure", metavar="S:I[,J]",
+                   help="after S armed seconds rotors I, J, ... (from 0) lose their thrust for "
+                   "good (a burnt ESC, a lost propeller)")  # fmt: skip
     s.add_argument(
         "--lockstep-timeout",
         type=float,

@@ -179,7 +179,9 @@ class AutopilotConfig:
     outside OFFBOARD; ``mocap_message`` what the mocap emitter sends (None: no mocap);
     ``position_noise`` / ``velocity_noise`` the white noise std of LOCAL_POSITION_NED (EKF2 with
     mocap fused); ``battery_endurance`` the armed seconds a full battery lasts (it drains
-    linearly while armed; :meth:`Commander.battery`).
+    linearly while armed; :meth:`Commander.battery`); ``motor_failure`` (armed seconds, rotor
+    indices): after that long armed those rotors stop producing thrust, for good (a burnt ESC
+    or a lost propeller; PX4 SITL's ``failure motor off``).
     """
 
     system_id: int = 1
@@ -201,6 +203,7 @@ class AutopilotConfig:
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     own_flight: OwnFlightPlan | None = None
     battery_endurance: float = 1800.0
+    motor_failure: tuple[float, tuple[int, ...]] | None = None
 
     def validate(self) -> AutopilotConfig:
         """Raise :class:`ConfigError` naming the first invalid field."""
@@ -225,6 +228,11 @@ class AutopilotConfig:
             raise ConfigError("mocap_message", f"unknown message {self.mocap_message!r}")
         if not 0.0 <= self.idle_command <= 1.0:
             raise ConfigError("idle_command", f"must be in [0, 1], got {self.idle_command}")
+        if self.motor_failure is not None:
+            after, rotors = self.motor_failure
+            if not (math.isfinite(after) and after >= 0 and rotors):
+                raise ConfigError("motor_failure", f"must be armed seconds >= 0 and at least "
+                                  f"one rotor, got {self.motor_failure}")  # fmt: skip
         if self.own_flight is not None:
             try:
                 check_plan(self.own_flight)
@@ -284,6 +292,8 @@ def scaled_sensors(scale: float, base: SensorConfig | None = None) -> SensorConf
 
 #: (remaining below, PX4's battery_status.warning) worst first: emergency, critical, low
 BATTERY_THRESHOLDS = ((0.05, 3), (0.07, 2), (0.15, 1))
+#: the thrust scale of a failed rotor (the plant's parameters must stay positive)
+FAILED_MOTOR_SCALE = 1e-3
 
 
 @dataclass
@@ -302,6 +312,12 @@ class Commander:
         c = self.config
         self.vehicle = vehicle
         self.plant = Multirotor(vehicle, rate_hz=c.physics_hz)
+        if c.motor_failure is not None and not all(
+            0 <= i < vehicle.n_rotors for i in c.motor_failure[1]
+        ):
+            raise ConfigError("motor_failure", f"rotor indices must be in 0..{vehicle.n_rotors - 1}"
+                              f", got {list(c.motor_failure[1])}")  # fmt: skip
+        self._motors_failed = False
         self.sensors = Sensors(c.sensors, seed=c.seed)
         period = min(SENSOR_PERIOD, c.sensors.sampling_period)  # a > 200 Hz sensor: finer
         self.sensor_steps = max(1, int(period * c.physics_hz + 1e-9))
@@ -521,6 +537,7 @@ class Commander:
         self.plant.step(self.applied, dt)
         if self.armed:
             self.armed_time += dt
+            self._fail_motors()
         v1 = self.plant.velocity
         if self.plant.on_ground:
             self.specific_force = (0.0, 0.0, G)
@@ -533,6 +550,17 @@ class Commander:
         if att is not None:
             self.attitude = att
         self._supervise()
+
+    def _fail_motors(self) -> None:
+        """``motor_failure``, once its armed time is reached: those rotors' thrust to (almost)
+        nothing, and a critical event."""
+        failure = self.config.motor_failure
+        if failure is None or self._motors_failed or self.armed_time < failure[0]:
+            return
+        self._motors_failed = True
+        for i in failure[1]:
+            self.plant.set_rotor_thrust_scale(i, FAILED_MOTOR_SCALE)
+        self._event(Severity.CRITICAL, f"motor failure injected: rotors {list(failure[1])} off")
 
     # ---------------------------------------------------------------------------------------
     # supervision: failsafe, landing, crash

@@ -188,3 +188,17 @@ def test_sitl_serve_refuses_an_own_flight_shorter_than_its_climb(capsys):
 
     assert sitl_main(["serve", "--autopilot-flies", "hover", "--autopilot-flies-for", "1"]) == 2
     assert "--autopilot-flies-for: own flight must last more than" in capsys.readouterr().err
+
+
+def test_an_injected_motor_failure_takes_the_rotors_thrust_after_the_armed_time(vehicle):
+    c = airborne(vehicle, motor_failure=(0.5, (0, 2)))
+    k0 = list(c.plant.params.k)
+    run(c, 0.4)
+    assert list(c.plant.params.k) == k0
+    assert not [t for t in texts(c) if "motor failure" in t]
+    run(c, 0.2)
+    k = list(c.plant.params.k)
+    assert k[0] < 1e-2 * k0[0] and k[2] < 1e-2 * k0[2] and (k[1], k[3]) == (k0[1], k0[3])
+    assert "motor failure injected: rotors [0, 2] off" in texts(c)
+    run(c, 1.0)
+    assert list(c.plant.params.k) == k and not [t for t in texts(c) if "motor failure" in t]
