@@ -66,6 +66,7 @@ def _serve(args: argparse.Namespace) -> int:
         own_flight=own,
         battery_endurance=args.battery_endurance,
         motor_failure=_motor_failure(args.motor_failure),
+        failure_injection=args.failure_injection,
     )
     if args.interface == "px4-dds":
         return _serve_dds(args, autopilot)
@@ -261,6 +262,10 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--motor-failure", metavar="S:I[,J]",
                    help="after S armed seconds rotors I, J, ... (from 0) lose their thrust for "
                    "good (a burnt ESC, a lost propeller)")  # fmt: skip
+    s.add_argument("--failure-injection", action="store_true",
+                   help="accept MAV_CMD_INJECT_FAILURE (VEHICLE_CMD_INJECT_FAILURE over DDS) for "
+                   "motors, as PX4 with SYS_FAILURE_EN = 1: unit 101, type 1 off / 0 ok, "
+                   "instance N (1 the first) or 0 (all)")  # fmt: skip
     s.add_argument(
         "--lockstep-timeout",
         type=float,

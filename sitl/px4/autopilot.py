@@ -21,7 +21,8 @@ physics steps, so it never drifts.
 MAVLink as PX4 v1.13 speaks it: HEARTBEAT with MAV_AUTOPILOT_PX4, base_mode
 CUSTOM_MODE_ENABLED (+ SAFETY_ARMED), custom_mode = main << 16 | sub << 24, system_status
 STANDBY / ACTIVE / CRITICAL (failsafe); MAV_CMD_COMPONENT_ARM_DISARM (param2 21196 forces);
-modes with MAV_CMD_DO_SET_MODE or SET_MODE; MAV_CMD_NAV_LAND; SET_ACTUATOR_CONTROL_TARGET group
+modes with MAV_CMD_DO_SET_MODE or SET_MODE; MAV_CMD_NAV_LAND; MAV_CMD_INJECT_FAILURE for
+motors (:meth:`~sitl.px4.commander.Commander.inject_failure`); SET_ACTUATOR_CONTROL_TARGET group
 0 is both the offboard proof of life and the setpoint (motor i gets controls[i], pass-through
 mixer; a setpoint with a NaN is counted and dropped).  Per-link message rates
 (MAV_CMD_SET_MESSAGE_INTERVAL) with PX4's onboard or normal link defaults.  PARAM_SET is
@@ -447,6 +448,9 @@ class Autopilot:
     def _cmd_land(self, p: Sequence[float], link: str) -> tuple[int, list[Outgoing]]:
         return self.core.land(), []
 
+    def _cmd_inject_failure(self, p: Sequence[float], link: str) -> tuple[int, list[Outgoing]]:
+        return self.core.inject_failure(round(p[0]), round(p[1]), round(p[2])), []
+
     def _cmd_set_interval(self, p: Sequence[float], link: str) -> tuple[int, list[Outgoing]]:
         msg_id, us = round(p[0]), p[1]
         state = self.links.get(link)
@@ -495,6 +499,7 @@ class Autopilot:
         ml.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,
         ml.MAV_CMD_DO_SET_MODE: _cmd_set_mode,
         ml.MAV_CMD_NAV_LAND: _cmd_land,
+        ml.MAV_CMD_INJECT_FAILURE: _cmd_inject_failure,
         ml.MAV_CMD_SET_MESSAGE_INTERVAL: _cmd_set_interval,
         ml.MAV_CMD_GET_MESSAGE_INTERVAL: _cmd_get_interval,
         ml.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,

@@ -181,7 +181,9 @@ class AutopilotConfig:
     mocap fused); ``battery_endurance`` the armed seconds a full battery lasts (it drains
     linearly while armed; :meth:`Commander.battery`); ``motor_failure`` (armed seconds, rotor
     indices): after that long armed those rotors stop producing thrust, for good (a burnt ESC
-    or a lost propeller; PX4 SITL's ``failure motor off``).
+    or a lost propeller); ``failure_injection`` is PX4's SYS_FAILURE_EN = 1: the
+    INJECT_FAILURE command is accepted (:meth:`Commander.inject_failure`, PX4 SITL's
+    ``failure motor off -i N``).
     """
 
     system_id: int = 1
@@ -204,6 +206,7 @@ class AutopilotConfig:
     own_flight: OwnFlightPlan | None = None
     battery_endurance: float = 1800.0
     motor_failure: tuple[float, tuple[int, ...]] | None = None
+    failure_injection: bool = False
 
     def validate(self) -> AutopilotConfig:
         """Raise :class:`ConfigError` naming the first invalid field."""
@@ -294,6 +297,13 @@ def scaled_sensors(scale: float, base: SensorConfig | None = None) -> SensorConf
 BATTERY_THRESHOLDS = ((0.05, 3), (0.07, 2), (0.15, 1))
 #: the thrust scale of a failed rotor (the plant's parameters must stay positive)
 FAILED_MOTOR_SCALE = 1e-3
+#: MAV_CMD_INJECT_FAILURE / VEHICLE_CMD_INJECT_FAILURE (param1 unit, param2 type, param3
+#: instance: 0 every one, N the N-th); the units and types PX4's FailureInjector handles for
+#: motors, of which this SITL does OFF and OK
+CMD_INJECT_FAILURE = 420
+FAILURE_UNIT_SYSTEM_MOTOR = 101
+FAILURE_TYPE_OK = 0
+FAILURE_TYPE_OFF = 1
 
 
 @dataclass
@@ -552,15 +562,38 @@ class Commander:
         self._supervise()
 
     def _fail_motors(self) -> None:
-        """``motor_failure``, once its armed time is reached: those rotors' thrust to (almost)
-        nothing, and a critical event."""
+        """``motor_failure``, once its armed time is reached: those rotors off."""
         failure = self.config.motor_failure
         if failure is None or self._motors_failed or self.armed_time < failure[0]:
             return
         self._motors_failed = True
-        for i in failure[1]:
-            self.plant.set_rotor_thrust_scale(i, FAILED_MOTOR_SCALE)
-        self._event(Severity.CRITICAL, f"motor failure injected: rotors {list(failure[1])} off")
+        self._set_motors_failed(failure[1], True)
+
+    def inject_failure(self, unit: int, kind: int, instance: int) -> Result:
+        """INJECT_FAILURE (param1 ``unit``, param2 ``kind``, param3 ``instance``) as PX4's
+        FailureInjector takes it for motors: OFF takes motor ``instance``'s thrust (1 the
+        first; 0 every motor), OK gives it back.  DENIED without ``failure_injection``
+        (SYS_FAILURE_EN 0) or for a motor the vehicle does not have; UNSUPPORTED for another
+        unit or type."""
+        if not self.config.failure_injection:
+            return Result.DENIED
+        if unit != FAILURE_UNIT_SYSTEM_MOTOR or kind not in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
+            return Result.UNSUPPORTED
+        n = self.vehicle.n_rotors
+        if not 0 <= instance <= n:
+            return Result.DENIED
+        rotors = tuple(range(n)) if instance == 0 else (instance - 1,)
+        self._set_motors_failed(rotors, kind == FAILURE_TYPE_OFF)
+        return Result.ACCEPTED
+
+    def _set_motors_failed(self, rotors: Sequence[int], failed: bool) -> None:
+        """Rotors ``rotors`` (from 0) off (thrust to almost nothing) or back, with an event."""
+        for i in rotors:
+            self.plant.set_rotor_thrust_scale(i, FAILED_MOTOR_SCALE if failed else 1.0)
+        if failed:
+            self._event(Severity.CRITICAL, f"motor failure injected: rotors {list(rotors)} off")
+        else:
+            self._event(Severity.INFO, f"motor failure cleared: rotors {list(rotors)} ok")
 
     # ---------------------------------------------------------------------------------------
     # supervision: failsafe, landing, crash

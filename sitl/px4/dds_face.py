@@ -14,8 +14,9 @@ PX4 subscribes to (:meth:`DdsFace.handle`):
   in OFFBOARD, armed, not failed safe;
 * ``vehicle_command`` -- VEHICLE_CMD_COMPONENT_ARM_DISARM (param1 1 arm / 0 disarm, param2 21196
   forces), VEHICLE_CMD_DO_SET_MODE (param1 custom-mode flag, param2 main, param3 sub mode; 6 is
-  OFFBOARD), VEHICLE_CMD_NAV_LAND; each answered with a ``vehicle_command_ack`` (others
-  UNSUPPORTED); a command for another system is ignored;
+  OFFBOARD), VEHICLE_CMD_NAV_LAND, VEHICLE_CMD_INJECT_FAILURE (motors, with
+  ``failure_injection``: :meth:`~sitl.px4.commander.Commander.inject_failure`); each answered
+  with a ``vehicle_command_ack`` (others UNSUPPORTED); a command for another system is ignored;
 * ``vehicle_visual_odometry`` -- external vision for PX4's estimator (the companion's mocap):
   counted (``Counters.visual_odometry``) and kept as :attr:`DdsFace.visual_odometry`
   (:class:`VisualOdometry`); the simulated autopilot does not fuse it.
@@ -38,7 +39,7 @@ from typing import Any
 from companion.autopilot.dds import messages
 from companion.core.frames import ctrl_quat_to_ned, ctrl_to_ned, flu_to_frd
 from sitl.plant.dynamics import quat_from_euler
-from sitl.px4.commander import FORCE_MAGIC, Commander, Result, pwm_us
+from sitl.px4.commander import CMD_INJECT_FAILURE, FORCE_MAGIC, Commander, Result, pwm_us
 
 CMD_NAV_LAND = 21
 CMD_DO_SET_MODE = 176
@@ -173,6 +174,8 @@ class DdsFace:
                 result = Result.DENIED
         elif cmd.command == CMD_NAV_LAND:
             result = self.core.land()
+        elif cmd.command == CMD_INJECT_FAILURE:
+            result = self.core.inject_failure(round(p[0]), round(p[1]), round(p[2]))
         else:
             self.counters.commands_unsupported += 1
             result = Result.UNSUPPORTED

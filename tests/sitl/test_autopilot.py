@@ -411,3 +411,12 @@ def test_the_vehicles_layout_is_answered_as_px4_control_allocation_parameters():
     (pv,) = [o.msg for o in ap.handle(_stamp(read), "offboard")]
     assert pv.param_type == ml.MAV_PARAM_TYPE_REAL32
     assert pv.param_value == pytest.approx(params["CA_ROTOR2_KM"][0])
+
+
+def test_inject_failure_over_mavlink_needs_sys_failure_en(vehicle):
+    assert ack_result(command(make(vehicle), ml.MAV_CMD_INJECT_FAILURE, 101, 1, 1)) == (
+        ml.MAV_RESULT_DENIED
+    )
+    ap = make(vehicle, failure_injection=True)
+    assert ack_result(command(ap, ml.MAV_CMD_INJECT_FAILURE, 101, 1, 1)) == ml.MAV_RESULT_ACCEPTED
+    assert ap.core.plant.params.k[0] < 1e-2 * vehicle.k[0]

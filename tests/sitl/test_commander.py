@@ -202,3 +202,25 @@ def test_an_injected_motor_failure_takes_the_rotors_thrust_after_the_armed_time(
     assert "motor failure injected: rotors [0, 2] off" in texts(c)
     run(c, 1.0)
     assert list(c.plant.params.k) == k and not [t for t in texts(c) if "motor failure" in t]
+
+
+def test_inject_failure_takes_and_gives_back_a_motors_thrust_as_px4s_failure_command(vehicle):
+    from sitl.px4.commander import FAILURE_TYPE_OFF, FAILURE_TYPE_OK, FAILURE_UNIT_SYSTEM_MOTOR
+
+    motor, off, ok = FAILURE_UNIT_SYSTEM_MOTOR, FAILURE_TYPE_OFF, FAILURE_TYPE_OK
+    c = airborne(vehicle)
+    k0 = list(c.plant.params.k)
+    assert c.inject_failure(motor, off, 2) is Result.DENIED  # SYS_FAILURE_EN 0
+    assert list(c.plant.params.k) == k0
+    c = airborne(vehicle, failure_injection=True)
+    assert c.inject_failure(motor, off, 2) is Result.ACCEPTED  # the second motor: rotor 1
+    k = list(c.plant.params.k)
+    assert k[1] < 1e-2 * k0[1] and [k[0], *k[2:]] == [k0[0], *k0[2:]]
+    assert "motor failure injected: rotors [1] off" in texts(c)
+    assert c.inject_failure(motor, ok, 0) is Result.ACCEPTED  # every motor back
+    assert list(c.plant.params.k) == k0
+    assert "motor failure cleared: rotors [0, 1, 2, 3] ok" in texts(c)
+    assert c.inject_failure(motor, off, 5) is Result.DENIED  # a quad has no fifth motor
+    assert c.inject_failure(0, off, 1) is Result.UNSUPPORTED  # a gyro
+    assert c.inject_failure(motor, 2, 1) is Result.UNSUPPORTED  # stuck
+    assert list(c.plant.params.k) == k0

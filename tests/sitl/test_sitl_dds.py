@@ -185,6 +185,7 @@ def test_face_refuses_foreign_and_unknown_commands_and_maps_nan_to_a_stopped_mot
         assert (ack.command, ack.target_system, ack.target_component) == (number, 5, 191)
         return ack.result
 
+    assert command(420, 101.0, 1.0) == 2  # INJECT_FAILURE DENIED: no --failure-injection
     assert command(176, 0.0, 6.0) == 2  # DENIED: no custom-mode flag
     assert command(176, 1.0, 6.0) == 0 and command(400, 1.0) == 0
     face.handle("actuator_motors", face.new("actuator_motors", control=[0.5, math.nan] + [0] * 10))
