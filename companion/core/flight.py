@@ -34,11 +34,14 @@ Modes and failsafes (each tested):
 * tumble (``failsafe.tumble``) -- in flight, tilted past ``failsafe.tumble_tilt`` (60 deg) for
   ``tumble_time`` (0.3 s): the vehicle is lost, the motors stop (``idle``) and
   :attr:`FlightCore.crash` says why; the sequence disarms, forced in the air.
-* ground contact (``failsafe.ground_contact``) -- in ``hold``, below the mission's
-  ``airborne_altitude`` and still for ``ground_contact_time`` (1 s): the vehicle came down
-  without a landing (a lost motor that left it level, a collision) and sits with its motors
-  pushing; they stop (``idle``), :attr:`FlightCore.crash` says why, and the sequence disarms
-  as after a tumble.
+* ground contact (``failsafe.ground_contact``) -- in ``hold`` (or ``takeoff`` once 10 cm up),
+  below the mission's ``airborne_altitude`` and still for ``ground_contact_time`` (1 s): with
+  the z reference well above the hold's steady offset the vehicle came down without a landing
+  (a lost motor that left it level, a collision) and sits with its motors pushing; they stop
+  (``idle``), :attr:`FlightCore.crash` says why, and the sequence disarms as after a tumble.
+  Within that offset (an unadapted model sent to a set-point below its offset) it is
+  ``landed``: no hover there, where the lateral law does not act.  In ``land`` the same rule
+  ends the landing of a vehicle whose mocap reads a few mm above the touchdown height.
 * ``blind_descent`` -- mocap stale in flight: attitude held level on the IMU (at the roll and
   pitch set-points that last kept the vehicle still, so an unadapted bias does not drift it);
   the z channel flies an open-loop descent profile (accelerate to ``blind_descent_rate``, then
@@ -97,7 +100,20 @@ MOVING_HOLD = 1.0
 REACHED_TOLERANCE = 0.05
 #: or the reference there and the estimate settled: within a SETTLED_BAND (m) for SETTLED_TIME (s)
 SETTLED_TIME = 1.5
+#: m, the ground-contact failsafe judges a take-off once the vehicle has risen this high in it
+GROUND_CONTACT_RISE = 0.1
+#: m, how far the z reference must be above a vehicle on the ground, beyond the steady offset
+#: it held altitude with (an unadapted model hovers low), for a ground contact to be a fall
+GROUND_CONTACT_MARGIN = 0.1
 SETTLED_BAND = 0.10
+
+
+def _since(since: float | None, t: float, holds: bool) -> float | None:
+    """When a condition that ``holds`` at ``t`` began (``since``, or ``t`` now); None when it
+    does not hold."""
+    if not holds:
+        return None
+    return t if since is None else since
 
 
 def fence_breach(config: FlightConfig, pos) -> str | None:
@@ -231,6 +247,10 @@ class FlightCore:
         self._attitude_stale = True
         self._blind: dict[str, float] = {}
         self._touchdown_since: float | None = None
+        self._low_since: float | None = None  # in land: still below airborne_altitude since
+        #: m, the z error (reference - estimate) this hold flew still with (its steady offset)
+        self._hold_dz = 0.0
+        self._risen = False  # the vehicle has been above GROUND_CONTACT_RISE in this flight
         self._settled: tuple[float, float, float] | None = None  # take-off: since, z min, max
         self._thrust_accel = G
         # what held the vehicle still lately: z command, roll and pitch set-points
@@ -323,6 +343,7 @@ class FlightCore:
         cfg = self.config
         self.liftoff_failure = None
         self.crash = self._tilted_since = self._grounded_since = None
+        self._hold_dz, self._risen = 0.0, False
         self._liftoff = (
             LiftOffCheck(self.a0, cfg.estimate.positions, cfg.control.rate_hz, cfg.spinup)
             if cfg.spinup.enabled
@@ -469,8 +490,7 @@ class FlightCore:
             if not self._attitude_stale:
                 self._event(t, "failsafe", "attitude stale: setpoint stream stopped")
                 self._attitude_stale = True
-            # a tumble and a ground contact are judged on samples that keep coming
-            self._tilted_since = self._grounded_since = None
+            self._tilted_since = None  # a tumble is judged on attitudes that keep coming
             return self._no_output(t)
         if self._attitude_stale:
             self._attitude_stale = False
@@ -516,24 +536,39 @@ class FlightCore:
         return True
 
     def _down(self, t: float, pos, vel) -> bool:
-        """The ground-contact failsafe: in ``hold``, below ``airborne_altitude`` and still
-        (vertical speed under 0.1 m/s, as a touchdown) for ``ground_contact_time`` s, the
-        vehicle is on the ground, not flying: the motors stop (mode ``idle``) and
-        :attr:`crash` says why.  True on the cycle it acts."""
-        fs = self.config.failsafe
-        z = float(pos[2])
+        """The ground-contact failsafe: in ``hold``, or in ``takeoff`` once the vehicle has
+        risen above :data:`GROUND_CONTACT_RISE`, below ``airborne_altitude`` and still
+        (vertical speed under 0.1 m/s, as a touchdown) for ``ground_contact_time`` s.  With the
+        z reference above it by more than the steady offset the hold flew with plus
+        :data:`GROUND_CONTACT_MARGIN`, the vehicle fell: the motors stop (mode ``idle``) and
+        :attr:`crash` says why.  Otherwise (in hold: an unadapted model holding its reference
+        low, down at the ground, where the lateral law does not act) it has landed: mode
+        ``landed``.  True on the cycle it acts.  (Judged on mocap: an attitude outage does not
+        restart the time.)"""
+        fs, z = self.config.failsafe, float(pos[2])
+        self._risen = self._risen or z > GROUND_CONTACT_RISE
+        judged = self.mode is Mode.HOLD or (self.mode is Mode.TAKEOFF and self._risen)
         low = z < self.config.mission.airborne_altitude and abs(vel[2]) < 0.1
-        if not fs.ground_contact or self.mode is not Mode.HOLD or not low:
+        if not (fs.ground_contact and judged and low):
             self._grounded_since = None
             return False
         if self._grounded_since is None:
             self._grounded_since = t
-        if t - self._grounded_since < fs.ground_contact_time:
+        since = t - self._grounded_since
+        if since < fs.ground_contact_time:
             return False
-        self.crash = (f"down in hold: on the ground (z {z:.2f} m, the target "
-                      f"{self.target[2]:.2f} m) for {t - self._grounded_since:.2f} s")  # fmt: skip
+        zref, z_text = self._ref[2].p, f"{round(z, 2) + 0.0:.2f}"
+        where = f"z {z_text} m, the reference {zref:.2f} m"
+        if zref - z <= self._hold_dz + GROUND_CONTACT_MARGIN:  # (in hold: in take-off it is 0)
+            why = (f"holding below airborne_altitude ({where}, the hold's offset "
+                   f"{self._hold_dz:.2f} m) for {since:.2f} s: the lateral law does not act "
+                   f"there")  # fmt: skip
+            self._event(t, "failsafe", f"{why}: landed")
+            self._set_mode(t, Mode.LANDED, why)
+            return True
+        self.crash = f"down in {self.mode.value}: on the ground ({where}) for {since:.2f} s"
         self._event(t, "failsafe", f"{self.crash}: motors stopped")
-        self.stop_motors(t, "down in hold: motors stopped")
+        self.stop_motors(t, f"down in {self.mode.value}: motors stopped")
         return True
 
     def _check_liftoff(self, t: float, out: CycleOutput, att: AttitudeSample) -> CycleOutput:
@@ -589,7 +624,7 @@ class FlightCore:
         self.controller.reference_moving = t <= self._moving_until
         out = self._control(e, e_dot, (azd, 0.0, 0.0, 0.0), att, adapt)
         if airborne and self.mode is Mode.HOLD:
-            self._remember_hover(out.v[0], phi_d, theta_d, vel)
+            self._remember_hover(out.v[0], phi_d, theta_d, vel, zd - pos[2])
         self._advance_modes(t, pos, vel, zd)
         return self._output(t, beta, beta_d, e, e_dot, out, adapt, pos, vel, (xd, yd, zd))
 
@@ -617,7 +652,7 @@ class FlightCore:
         self.controller.reference_moving = t <= self._moving_until
         out = self._control(e, e_dot, (azd + thrust_ff, *accels), att, adapt)
         if airborne and self.mode is Mode.HOLD:
-            self._remember_hover(out.v[0] - thrust_ff, phi_d, theta_d, vel)
+            self._remember_hover(out.v[0] - thrust_ff, phi_d, theta_d, vel, zd - pos[2])
         self._advance_modes(t, pos, vel, zd)
         return self._output(t, beta, beta_d, e, e_dot, out, adapt, pos, vel, (xd, yd, zd))
 
@@ -628,13 +663,19 @@ class FlightCore:
         if self.mode is Mode.LAND:
             # on the ground and still for 0.5 s; the reference may still be above the ground
             # when an unadapted model flies below it (the paper vehicle hovers 21 cm low)
-            if pos[2] < m.touchdown_altitude and abs(vel[2]) < 0.1:
-                if self._touchdown_since is None:
-                    self._touchdown_since = t
-                elif t - self._touchdown_since > 0.5:
-                    self._set_mode(t, Mode.LANDED, "touchdown")
-            else:
-                self._touchdown_since = None
+            still, fs = abs(vel[2]) < 0.1, self.config.failsafe
+            self._touchdown_since = _since(self._touchdown_since, t,
+                                           still and pos[2] < m.touchdown_altitude)  # fmt: skip
+            # or, with the ground-contact failsafe, still below airborne_altitude for its time:
+            # a mocap that reads a few mm above its ground must not keep the motors at hover
+            self._low_since = _since(self._low_since, t, fs.ground_contact and still
+                                     and pos[2] < m.airborne_altitude)  # fmt: skip
+            if self._touchdown_since is not None and t - self._touchdown_since > 0.5:
+                self._set_mode(t, Mode.LANDED, "touchdown")
+            elif self._low_since is not None and t - self._low_since >= fs.ground_contact_time:
+                self._set_mode(t, Mode.LANDED, f"touchdown (z {round(pos[2], 3) + 0.0:.3f} m, "
+                               f"below airborne_altitude and still for "
+                               f"{t - self._low_since:.2f} s)")  # fmt: skip
 
     def _advance_takeoff(self, t: float, z: float, zd: float) -> None:
         """TAKEOFF -> HOLD from the estimated altitude ``z`` (see the module docstring): not
@@ -644,6 +685,7 @@ class FlightCore:
             self._settled = None
             return
         if abs(z - target) <= REACHED_TOLERANCE:
+            self._hold_dz = max(0.0, target - z)  # the offset the hold begins with
             self._set_mode(t, Mode.HOLD, f"reached z = {target:.2f} m (estimate {z:.2f} m)")
             return
         since, lo, hi = self._settled or (t, z, z)
@@ -652,11 +694,12 @@ class FlightCore:
             since, lo, hi = t, z, z  # still moving: the band starts again here
         self._settled = (since, lo, hi)
         if t - since >= SETTLED_TIME:
+            self._hold_dz = max(0.0, target - z)  # the offset the hold begins with
             where = "below" if z < target else "above"
             self._set_mode(t, Mode.HOLD, f"holding at z = {z:.2f} m, {abs(z - target):.2f} m "
                            f"{where} the {target:.2f} m target")  # fmt: skip
 
-    def _remember_hover(self, v0: float, phi_d: float, theta_d: float, vel) -> None:
+    def _remember_hover(self, v0: float, phi_d: float, theta_d: float, vel, dz: float) -> None:
         """Track the commands that hold the vehicle still (2 s moving average while nearly still).
 
         With an unadapted model the vehicle holds altitude only with a steady-state error
@@ -671,6 +714,7 @@ class FlightCore:
             self._hover_v0 += a * (v0 - self._hover_v0)
             self._hover_att[0] += a * (phi_d - self._hover_att[0])
             self._hover_att[1] += a * (theta_d - self._hover_att[1])
+            self._hold_dz += self.dt / 2.0 * (max(0.0, dz) - self._hold_dz)  # the hold's offset
 
     def fence_breach(self, pos) -> str | None:
         """:func:`fence_breach` of this core's configuration."""

@@ -387,6 +387,17 @@ class Sequence:
         self._phase("lift-off check failed: motors stopped, disarming (fix the layout; "
                     "take-off on command)")  # fmt: skip
 
+    def _unhandled_stop(self, core: FlightCore) -> str | None:
+        """A crash or a failed lift-off check of the core that :meth:`step` has not acted on
+        yet (a take-off now would erase it before it is logged and disarmed), else None."""
+        seq = self.state
+        if core.crash is not None and core.crash is not seq.crash:
+            return core.crash
+        failure = core.liftoff_failure
+        if failure is not None and failure is not seq.liftoff_failure:
+            return f"lift-off check failed: {failure.reason}"
+        return None
+
     def _crashed(self, t: float, wall: float, core: FlightCore) -> None:
         """The core's tumble or ground-contact failsafe stopped the motors: disarm, forced (the
         vehicle may be in the air, and the autopilot must neither fly on nor take over: its own
@@ -480,6 +491,10 @@ class Sequence:
             return False, "no autopilot link", self._done()
         if seq.refusal is not None:
             return False, f"take-off refused: {seq.refusal}", self._done()
+        unseen = self._unhandled_stop(core)
+        if unseen is not None:  # the next cycle logs it and disarms; a take-off after that
+            return False, f"take-off refused: the motors were just stopped ({unseen})", \
+                self._done()  # fmt: skip
         refused = core.takeoff_refusal(t)
         if refused is not None:
             return False, f"take-off refused: {refused}", self._done()

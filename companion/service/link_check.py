@@ -61,6 +61,9 @@ class Seen:
     attitude_t: list[float] = field(default_factory=list)
     mocap_t: list[float] = field(default_factory=list)
     mocap_last: tuple[float, float, float] | None = None  # m, the last accepted position
+    #: m, mission.touchdown_altitude and airborne_altitude: a vehicle at rest on the ground
+    #: must read below the first (a landing ends there), and the lateral law acts above the other
+    ground_band: tuple[float, float] = (0.015, 0.03)
     fence: str | None = None  # how mocap_last is past the fence (flight.fence_breach), or None
     battery: BatterySample | None = None  # the autopilot's, as last reported
     battery_failsafe: bool = True  # failsafe.battery: critical or worse refuses a take-off
@@ -74,6 +77,25 @@ def _rate(times: list[float]) -> float:
     if len(times) < 2 or times[-1] <= times[0]:
         return 0.0
     return (len(times) - 1) / (times[-1] - times[0])
+
+
+def _ground_check(seen: Seen, z: float, lines: list[str], problems: list[str]) -> None:
+    """A disarmed vehicle's mocap z against the ground the core assumes (z = 0 at rest): off
+    by more than touchdown_altitude a landing ends only by the ground-contact rule (within
+    airborne_altitude) or never; beyond airborne_altitude the lateral law also acts on the
+    ground.  (A vehicle on a stand reads its height: the line says so.)"""
+    touchdown, airborne = seen.ground_band
+    if not seen.status.connected or seen.status.armed or abs(z) <= touchdown:
+        return
+    what = (f"mocap z reads {z:+.3f} m with the vehicle disarmed: at rest on the ground it must "
+            f"read 0 (a landing ends below mission.touchdown_altitude {touchdown:g} m; put the "
+            "rigid body's origin at the ground contact), unless the vehicle is not on the "
+            "ground")  # fmt: skip
+    if abs(z) <= airborne:
+        lines.append(f"warning: {what}")
+    else:
+        problems.append(f"{what}; beyond mission.airborne_altitude {airborne:g} m the lateral "
+                        "law acts on the ground and a landing never ends")  # fmt: skip
 
 
 def findings(seen: Seen) -> tuple[int, list[str]]:
@@ -107,6 +129,7 @@ def findings(seen: Seen) -> tuple[int, list[str]]:
         x, y, z = (v + 0.0 for v in seen.mocap_last)  # + 0.0: no "-0.000"
         lines.append(f"vehicle at x {x:+.3f} m, y {y:+.3f} m, z {z:+.3f} m (the last mocap "
                      "position; world north, west, up)")  # fmt: skip
+        _ground_check(seen, z, lines, problems)
     b = seen.battery
     lines.append("battery: not reported by the autopilot" if b is None
                  else f"battery: {b.level} ({b.figures}; the autopilot's judgement)")  # fmt: skip
@@ -162,6 +185,7 @@ def _watch(cfg: ServiceConfig, seconds: float) -> Seen:
         raise port_in_use_error(cfg) from None
     seen = Seen(link.endpoint, cfg.mocap.listen, seconds, cfg.control.rate_hz,
                 cfg.link.target_system)  # fmt: skip
+    seen.ground_band = (cfg.mission.touchdown_altitude, cfg.mission.airborne_altitude)
     try:
         link.open()  # a link that does not open now is retried by its housekeeping
         end = time.monotonic() + seconds

@@ -138,10 +138,11 @@ def test_tilted_past_60_deg_for_the_tumble_time_in_flight_the_motors_stop():
     assert core.takeoff(0.7) and core.crash is None  # a new flight starts clean
 
 
-def held_then_down(cfg=None, bounce_at: float | None = None):
+def held_then_down(cfg=None, bounce_at: float | None = None, attitude_gaps: bool = False):
     """A core brought to hold at 0.8 m (a vehicle that follows the z reference), then fed one
     that comes down at 1 m/s from t = 6 s and sits level on the ground from 6.8 s (and, at
-    ``bounce_at``, hops 5 cm for 0.1 s); returns the core and its (t, output) per cycle."""
+    ``bounce_at``, hops 5 cm for 0.1 s; with ``attitude_gaps``, no attitude for 0.3 s of every
+    0.6 s from 7 s); returns the core and its (t, output) per cycle."""
     from dataclasses import replace
 
     from companion.core.config import FlightConfig
@@ -158,7 +159,8 @@ def held_then_down(cfg=None, bounce_at: float | None = None):
             z = max(0.0, 0.8 - (t - 6.0))
         if bounce_at is not None and bounce_at <= t < bounce_at + 0.1:
             z = 0.05
-        core.on_attitude(level(t))
+        if not (attitude_gaps and t >= 7.0 and (t - 7.0) % 0.6 < 0.3):
+            core.on_attitude(level(t))
         core.on_position(PositionSample(t, 0.0, 0.0, z))
         out = core.step(t)
         outs.append((t, out))
@@ -174,8 +176,7 @@ def test_down_in_hold_on_the_ground_for_the_contact_time_the_motors_stop():
     assert 7.9 < t_stop < 8.2
     assert all(out.mode is Mode.IDLE and out.c == (0.0,) * 4 for t, out in outs if t >= t_stop)
     assert all(out.stream for t, out in outs)  # zeros streamed: the sequence disarms
-    assert core.crash.startswith("down in hold: on the ground (z ")
-    assert core.crash.endswith(" m, the target 0.80 m) for 1.00 s")
+    assert core.crash == "down in hold: on the ground (z 0.00 m, the reference 0.80 m) for 1.00 s"
     assert core.events[-1].detail == "hold -> idle: down in hold: motors stopped"
     core.on_attitude(level(12.0))
     core.on_position(PositionSample(12.0, 0.0, 0.0, 0.0))
@@ -195,6 +196,65 @@ def test_a_hop_restarts_the_ground_contact_timer_and_the_failsafe_can_be_switche
     cfg = FlightConfig()
     core, outs = held_then_down(replace(cfg, failsafe=replace(cfg.failsafe, ground_contact=False)))
     assert core.crash is None and outs[-1][1].mode is Mode.HOLD
+
+
+def test_attitude_outages_do_not_restart_the_ground_contact_time():
+    _, plain = held_then_down()
+    core, outs = held_then_down(attitude_gaps=True)  # the stream stops 0.3 s of every 0.6 s
+    t_plain = next(t for t, out in plain if out.mode is Mode.IDLE)
+    t_gaps = next(t for t, out in outs if out.mode is Mode.IDLE)
+    assert core.crash is not None and t_gaps - t_plain < 0.35  # at most the outage it fell in
+
+
+def test_an_unadapted_model_holding_low_at_the_ground_has_landed_not_crashed():
+    """The paper vehicle's crude model holds 21 cm below its reference; sent to 0.23 m it
+    comes down to about 2 cm, the offset the hold flew with: not a fall, but no hover either
+    (the lateral law does not act below airborne_altitude: it drifted 4 m to the fence)."""
+    res = flight([Action(0.5, "takeoff"), Action(10.0, "setpoint", (0.0, 0.0, 0.23))], 20.0)
+    (low,) = [e for e in res.events if e["event"] == "failsafe"]
+    assert low["detail"].startswith("holding below airborne_altitude (z 0.0")
+    assert low["detail"].endswith("the lateral law does not act there: landed")
+    assert res.core.crash is None and res.records[-1]["mode"] == "landed"
+    after = [r for r in res.records if r["t"] > low["t"]]
+    assert all(r["c"] == [0.0] * 4 for r in after)
+    assert max(abs(r["position"][1]) for r in res.records) < 1.0
+
+
+def test_a_vehicle_that_falls_in_its_take_off_climb_is_down_in_take_off():
+    def two_lost(p):
+        p.set_rotor_thrust_scale(0, 0.01)
+        p.set_rotor_thrust_scale(2, 0.01)
+
+    from dataclasses import replace
+
+    from companion.core.config import FlightConfig
+
+    vehicle = load_vehicle("paper")
+    cfg = FlightConfig(estimate=vehicle.estimate)
+    cfg = replace(cfg, mission=replace(cfg.mission, takeoff_altitude=1.5))
+    acts = (Action(0.5, "takeoff"), Action(2.5, "plant", two_lost))  # lift-off check passed
+    res = fly(vehicle, Scenario(10.0, acts), config=cfg, seed=3)
+    (down,) = [e for e in res.events if e["detail"].startswith("down in takeoff")]
+    ground = next(r["t"] for r in res.records if r["t"] > 2.5 and r["position"][2] < 0.03)
+    assert down["t"] - ground < 1.5  # ground_contact_time after it is still, not after the climb
+    assert all(r["c"] == [0.0] * 4 for r in res.records if r["t"] > down["t"])
+
+
+def test_a_landing_whose_mocap_reads_above_the_touchdown_height_still_ends():
+    """A mocap that reads 8 mm on the ground (touchdown wants 1.5 cm or less, still): below
+    airborne_altitude and still for ground_contact_time, the landing is over all the same."""
+    core, cycles = drifting_core(0.0, 0.0, (0.0, 0.0, 0.0))
+    core.mode, core.target = Mode.LAND, [0.0, 0.0, 0.0]
+    t = 0.0
+    for k in range(1, 200):
+        t = 0.02 * k
+        core.on_attitude(level(t))
+        core.on_position(PositionSample(t, 0.0, 0.0, 0.02))
+        if core.step(t).mode is Mode.LANDED:
+            break
+    assert core.mode is Mode.LANDED and 1.0 <= t <= 1.2
+    assert core.events[-1].detail.startswith("land -> landed: touchdown (z 0.020 m, below "
+                                             "airborne_altitude and still for 1.")  # fmt: skip
 
 
 def test_two_lost_motors_that_leave_the_vehicle_level_on_the_ground_stop_the_rest():

@@ -401,6 +401,19 @@ def test_outside_the_fence_the_sequence_neither_switches_arms_nor_takes_off_by_i
     assert core.mode is Mode.IDLE and "take-off on command" in seq.state.phase
 
 
+def test_a_takeoff_command_in_the_cycle_of_a_crash_is_refused_until_the_crash_is_handled():
+    seq, core, ap = flying(replace(AUTO, exit_when_landed=True))
+    core.crash = "down in hold: ..."  # the core's failsafe acted in this cycle; a command
+    core.stop_motors(3.0, "motors stopped")  # comes before the sequence's next step
+    fresh(core, 3.0)
+    ok, reply, _ = seq.takeoff(3.0, None, ap, core)
+    assert not ok and reply == "take-off refused: the motors were just stopped (down in hold: ...)"
+    assert core.crash is not None  # not erased by a take-off
+    actions = seq.step(3.02, 100.0, ap, core)
+    assert Log("critical", "crashed, motors stopped: down in hold: ...") in actions
+    assert Arm(False, force=True) in actions
+
+
 def test_a_takeoff_command_after_a_tumble_clears_the_forced_disarm():
     seq, core, ap = flying()
     for k in range(1, 51):

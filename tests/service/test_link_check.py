@@ -63,15 +63,37 @@ def test_only_other_systems_status_is_a_fail_line_naming_the_key():
 
 def test_the_vehicle_outside_the_fence_is_a_fail_line_naming_the_keys():
     seen = _seen(attitude_t=_times(100.0, 200), mocap_t=_times(100.0, 200),
-                 mocap_last=(0.012, -4.25, 0.05), fence="y = -4.25 m, outside ...")  # fmt: skip
+                 mocap_last=(0.012, -4.25, 0.004), fence="y = -4.25 m, outside ...")  # fmt: skip
     seen.status.connected = True
     status, lines = findings(seen)
     assert status == 2
-    assert "vehicle at x +0.012 m, y -4.250 m, z +0.050 m (the last mocap position; world " \
+    assert "vehicle at x +0.012 m, y -4.250 m, z +0.004 m (the last mocap position; world " \
         "north, west, up)" in lines  # fmt: skip
     assert lines[-1] == ("FAIL: the vehicle is outside the fence (y = -4.25 m, outside ...): a "
                          "take-off is refused; set [mission] arena_x, arena_y to the flight "
                          "area in the mocap's frame")  # fmt: skip
+
+
+@pytest.mark.parametrize(("z", "armed", "verdict"), [
+    (0.004, False, None), (-0.012, False, None),  # at rest on the ground: no word
+    (0.022, False, "warning"),  # a landing then ends by the ground-contact rule only
+    (0.07, False, "FAIL"), (-0.05, False, "FAIL"),  # the lateral law acts on the ground
+    (0.07, True, None),  # armed: it may be flying
+])  # fmt: skip
+def test_a_disarmed_vehicles_mocap_height_is_held_to_the_ground_the_core_assumes(z, armed, verdict):
+    seen = _seen(attitude_t=_times(100.0, 200), mocap_t=_times(100.0, 200),
+                 mocap_last=(0.0, 0.0, z))  # fmt: skip
+    seen.status.connected, seen.status.armed = True, armed
+    status, lines = findings(seen)
+    said = [line for line in lines if "with the vehicle disarmed" in line]
+    if verdict is None:
+        assert status == 0 and not said
+        return
+    (line,) = said
+    assert line.startswith(f"{verdict}: mocap z reads {z:+.3f} m with the vehicle disarmed: at "
+                           "rest on the ground it must read 0 (a landing ends below "
+                           "mission.touchdown_altitude 0.015 m")  # fmt: skip
+    assert status == (2 if verdict == "FAIL" else 0)
 
 
 def test_the_autopilots_battery_is_shown_and_critical_is_a_fail_line():
