@@ -167,7 +167,7 @@ def _check_over_dds(tmp_path, domain_id, **fake_kw) -> tuple[int, list[str], Fak
                 fake.step()
                 published.update(fake.transport.other_topics())
                 t += 10_000
-                msg = enc.att_pos_mocap_encode(t, (1, 0, 0, 0), 0.0, 0.0, -1.0)
+                msg = enc.att_pos_mocap_encode(t, (1, 0, 0, 0), 0.0, 0.0, 0.0)  # on the ground
                 s.sendto(msg.pack(enc), ("127.0.0.1", mocap))
                 time.sleep(0.01)
 
