@@ -189,10 +189,10 @@ DESCRIPTIONS = {
     "failsafe.tumble_tilt": "rad from level (60 deg); at least 10 deg above the outer loop's "
     "tilt_max",
     "failsafe.tumble_time": "s past tumble_tilt before the motors stop",
-    "failsafe.ground_contact": "stop the motors and disarm (forced) once the vehicle has sat on "
-    "the ground (below the mission's airborne_altitude, still) for ground_contact_time in hold "
-    "or in a take-off it rose 10 cm in, the reference well above it: it came down without "
-    "landing (near its hold's offset: it has landed)",
+    "failsafe.ground_contact": "stop the motors and disarm (forced) once the vehicle has been "
+    "below 10 cm, the reference well above it, for ground_contact_time in hold or in a take-off "
+    "it rose 10 cm in: it came down without landing (still, near its hold's offset: it has "
+    "landed); a fall in a landing is a crash too",
     "failsafe.ground_contact_time": "s on the ground in hold before the motors stop",
     "autopilot.backend": "'mavlink' (the [link] table) or 'px4-dds' (PX4 v1.15 and later: "
     "MAVLink cannot command motors there)",

@@ -32,16 +32,19 @@ Modes and failsafes (each tested):
 * battery (``failsafe.battery``) -- the autopilot's battery warning (:meth:`FlightCore.on_battery`)
   at critical or worse in ``takeoff`` or ``hold``: ``land``; a take-off is refused.
 * tumble (``failsafe.tumble``) -- in flight, tilted past ``failsafe.tumble_tilt`` (60 deg) for
-  ``tumble_time`` (0.3 s): the vehicle is lost, the motors stop (``idle``) and
-  :attr:`FlightCore.crash` says why; the sequence disarms, forced in the air.
+  ``tumble_time`` (0.3 s) of the last :data:`TUMBLE_WINDOW` (2 s): the vehicle is lost, the
+  motors stop (``idle``) and :attr:`FlightCore.crash` says why; the sequence disarms, forced in
+  the air.
 * ground contact (``failsafe.ground_contact``) -- in ``hold`` (or ``takeoff`` once 10 cm up),
-  below the mission's ``airborne_altitude`` and still for ``ground_contact_time`` (1 s): with
-  the z reference well above the hold's steady offset the vehicle came down without a landing
-  (a lost motor that left it level, a collision) and sits with its motors pushing; they stop
-  (``idle``), :attr:`FlightCore.crash` says why, and the sequence disarms as after a tumble.
-  Within that offset (an unadapted model sent to a set-point below its offset) it is
-  ``landed``: no hover there, where the lateral law does not act.  In ``land`` the same rule
-  ends the landing of a vehicle whose mocap reads a few mm above the touchdown height.
+  below :data:`GROUND_CONTACT_RISE` (10 cm) with the z reference well above the hold's steady
+  offset for ``ground_contact_time`` (1 s): the vehicle came down without a landing (lost
+  motors that left it level, bouncing or skidding; a collision) and pushes at the floor; the
+  motors stop (``idle``), :attr:`FlightCore.crash` says why, and the sequence disarms as after
+  a tumble.  Within that offset and still below ``airborne_altitude`` (an unadapted model sent
+  to a set-point below its offset) it is ``landed``: no hover there, where the lateral law does
+  not act.  In ``land`` the same still-below rule ends the landing of a vehicle whose mocap
+  reads a few mm above the touchdown height, and a descent :data:`FALL_MARGIN` faster than the
+  landing's makes its touchdown a crash.
 * ``blind_descent`` -- mocap stale in flight: attitude held level on the IMU (at the roll and
   pitch set-points that last kept the vehicle still, so an unadapted bias does not drift it);
   the z channel flies an open-loop descent profile (accelerate to ``blind_descent_rate``, then
@@ -59,6 +62,7 @@ Modes and failsafes (each tested):
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
@@ -102,6 +106,10 @@ REACHED_TOLERANCE = 0.05
 SETTLED_TIME = 1.5
 #: m, the ground-contact failsafe judges a take-off once the vehicle has risen this high in it
 GROUND_CONTACT_RISE = 0.1
+#: m/s, how much faster than the landing's descent a vehicle must come down to have fallen
+FALL_MARGIN = 1.0
+#: s, the window over which the tumble failsafe adds up the time tilted past tumble_tilt
+TUMBLE_WINDOW = 2.0
 #: m, how far the z reference must be above a vehicle on the ground, beyond the steady offset
 #: it held altitude with (an unadapted model hovers low), for a ground contact to be a fall
 GROUND_CONTACT_MARGIN = 0.1
@@ -248,6 +256,9 @@ class FlightCore:
         self._blind: dict[str, float] = {}
         self._touchdown_since: float | None = None
         self._low_since: float | None = None  # in land: still below airborne_altitude since
+        self._low_hold_since: float | None = None  # in hold: the same, within the hold's offset
+        self._land_vz0: float | None = None  # m/s, the vertical speed the landing began with
+        self._land_fall: float | None = None  # m/s, the fastest fall seen in the landing
         #: m, the z error (reference - estimate) this hold flew still with (its steady offset)
         self._hold_dz = 0.0
         self._risen = False  # the vehicle has been above GROUND_CONTACT_RISE in this flight
@@ -273,7 +284,9 @@ class FlightCore:
         #: the autopilot's newest battery state (None: none came)
         self.battery: BatterySample | None = None
         self._battery_worst = BATTERY_OK  # the worst level said so far
-        self._tilted_since: float | None = None
+        self._tilted_since: float | None = None  # the last tilted sample's time, in a spell
+        #: (time, tilted time added) of the tilted samples of the last TUMBLE_WINDOW s
+        self._tilt_spells: deque[tuple[float, float]] = deque()
         self._grounded_since: float | None = None
 
     # -- inputs ------------------------------------------------------------------------------
@@ -313,6 +326,8 @@ class FlightCore:
             self.mode = mode
             if mode is not Mode.HOLD:  # a trajectory is flown in hold only, never resumed
                 self._end_trajectory(t, f"stopped: mode {mode.value}")
+            if mode is Mode.LAND:
+                self._land_vz0 = self._land_fall = None
 
     def sensors_ok(self, t: float) -> bool:
         fs = self.config.failsafe
@@ -342,7 +357,8 @@ class FlightCore:
         self._set_mode(t, Mode.TAKEOFF, f"to z = {self.target[2]:.2f} m")
         cfg = self.config
         self.liftoff_failure = None
-        self.crash = self._tilted_since = self._grounded_since = None
+        self.crash = self._tilted_since = self._grounded_since = self._low_hold_since = None
+        self._tilt_spells.clear()
         self._hold_dz, self._risen = 0.0, False
         self._liftoff = (
             LiftOffCheck(self.a0, cfg.estimate.positions, cfg.control.rate_hz, cfg.spinup)
@@ -517,58 +533,75 @@ class FlightCore:
 
     def _tumbled(self, t: float, att: AttitudeSample) -> bool:
         """The tumble failsafe: tilted past ``failsafe.tumble_tilt`` for ``tumble_time`` s in
-        flight, the vehicle is lost: the motors stop (mode ``idle``) and :attr:`tumble` says
-        why.  True on the cycle it acts."""
+        flight -- counted over the last :data:`TUMBLE_WINDOW` s, so that a vehicle that flips
+        again and again (a lost motor, hopping over the floor) is caught as one that stays
+        over -- the vehicle is lost: the motors stop (mode ``idle``) and :attr:`crash` says
+        why.  Time is counted between consecutive tilted samples only (an attitude outage adds
+        none).  True on the cycle it acts."""
         fs = self.config.failsafe
         tilt = math.acos(max(-1.0, min(1.0, math.cos(att.phi) * math.cos(att.theta))))
+        spells = self._tilt_spells
+        while spells and spells[0][0] < t - TUMBLE_WINDOW:
+            spells.popleft()
         if not fs.tumble or tilt <= fs.tumble_tilt:
             self._tilted_since = None
             return False
-        if self._tilted_since is None:
-            self._tilted_since = t
-        if t - self._tilted_since < fs.tumble_time:
+        if self._tilted_since is not None:
+            spells.append((t, t - self._tilted_since))
+        self._tilted_since = t
+        tilted = sum(d for _, d in spells)
+        if tilted < fs.tumble_time - 1e-9:
             return False
         self.crash = (f"tumbled: tilted {math.degrees(tilt):.0f} deg, past "
                       f"failsafe.tumble_tilt {math.degrees(fs.tumble_tilt):.0f} deg, for "
-                      f"{t - self._tilted_since:.2f} s")  # fmt: skip
+                      f"{tilted:.2f} s of the last {TUMBLE_WINDOW:g} s")  # fmt: skip
         self._event(t, "failsafe", f"{self.crash}: motors stopped")
         self.stop_motors(t, "tumbled: motors stopped")
         return True
 
     def _down(self, t: float, pos, vel) -> bool:
-        """The ground-contact failsafe: in ``hold``, or in ``takeoff`` once the vehicle has
-        risen above :data:`GROUND_CONTACT_RISE`, below ``airborne_altitude`` and still
-        (vertical speed under 0.1 m/s, as a touchdown) for ``ground_contact_time`` s.  With the
-        z reference above it by more than the steady offset the hold flew with plus
-        :data:`GROUND_CONTACT_MARGIN`, the vehicle fell: the motors stop (mode ``idle``) and
-        :attr:`crash` says why.  Otherwise (in hold: an unadapted model holding its reference
-        low, down at the ground, where the lateral law does not act) it has landed: mode
-        ``landed``.  True on the cycle it acts.  (Judged on mocap: an attitude outage does not
-        restart the time.)"""
-        fs, z = self.config.failsafe, float(pos[2])
+        """The ground-contact failsafe, in ``hold`` or in a ``takeoff`` the vehicle has risen
+        above :data:`GROUND_CONTACT_RISE` in, for ``ground_contact_time`` s:
+
+        * below :data:`GROUND_CONTACT_RISE` with the z reference above it by more than the
+          steady offset the hold flew with plus :data:`GROUND_CONTACT_MARGIN`, whether still,
+          skidding or bouncing: the vehicle fell; the motors stop (mode ``idle``) and
+          :attr:`crash` says why;
+        * otherwise, in hold, below ``airborne_altitude`` and still (vertical speed under
+          0.1 m/s): an unadapted model holding its reference low, down at the ground, where
+          the lateral law does not act: it has landed (mode ``landed``).
+
+        True on the cycle it acts.  Judged on mocap: an attitude outage does not restart it."""
+        fs, m, z = self.config.failsafe, self.config.mission, float(pos[2])
         self._risen = self._risen or z > GROUND_CONTACT_RISE
-        judged = self.mode is Mode.HOLD or (self.mode is Mode.TAKEOFF and self._risen)
-        low = z < self.config.mission.airborne_altitude and abs(vel[2]) < 0.1
-        if not (fs.ground_contact and judged and low):
-            self._grounded_since = None
-            return False
-        if self._grounded_since is None:
-            self._grounded_since = t
-        since = t - self._grounded_since
-        if since < fs.ground_contact_time:
-            return False
-        zref, z_text = self._ref[2].p, f"{round(z, 2) + 0.0:.2f}"
-        where = f"z {z_text} m, the reference {zref:.2f} m"
-        if zref - z <= self._hold_dz + GROUND_CONTACT_MARGIN:  # (in hold: in take-off it is 0)
-            why = (f"holding below airborne_altitude ({where}, the hold's offset "
-                   f"{self._hold_dz:.2f} m) for {since:.2f} s: the lateral law does not act "
-                   f"there")  # fmt: skip
-            self._event(t, "failsafe", f"{why}: landed")
-            self._set_mode(t, Mode.LANDED, why)
+        judged = fs.ground_contact and (
+            self.mode is Mode.HOLD or (self.mode is Mode.TAKEOFF and self._risen)
+        )
+        zref = self._ref[2].p
+        fallen = (
+            judged
+            and z < GROUND_CONTACT_RISE
+            and (zref - z > self._hold_dz + GROUND_CONTACT_MARGIN)
+        )
+        low = judged and self.mode is Mode.HOLD and z < m.airborne_altitude and abs(vel[2]) < 0.1
+        self._grounded_since = _since(self._grounded_since, t, fallen)
+        self._low_hold_since = _since(self._low_hold_since, t, low and not fallen)
+        where = f"z {round(z, 2) + 0.0:.2f} m, the reference {zref:.2f} m"
+        if self._grounded_since is not None:
+            since = t - self._grounded_since
+            if since < fs.ground_contact_time - 1e-9:
+                return False
+            self.crash = f"down in {self.mode.value}: at the ground ({where}) for {since:.2f} s"
+            self._event(t, "failsafe", f"{self.crash}: motors stopped")
+            self.stop_motors(t, f"down in {self.mode.value}: motors stopped")
             return True
-        self.crash = f"down in {self.mode.value}: on the ground ({where}) for {since:.2f} s"
-        self._event(t, "failsafe", f"{self.crash}: motors stopped")
-        self.stop_motors(t, f"down in {self.mode.value}: motors stopped")
+        if self._low_hold_since is None or t - self._low_hold_since < fs.ground_contact_time - 1e-9:
+            return False
+        why = (f"holding below airborne_altitude ({where}, the hold's offset "
+               f"{self._hold_dz:.2f} m) for {t - self._low_hold_since:.2f} s: the lateral law "
+               "does not act there")  # fmt: skip
+        self._event(t, "failsafe", f"{why}: landed")
+        self._set_mode(t, Mode.LANDED, why)
         return True
 
     def _check_liftoff(self, t: float, out: CycleOutput, att: AttitudeSample) -> CycleOutput:
@@ -583,7 +616,8 @@ class FlightCore:
         if v is None:
             return out
         if v.ok:
-            ratios = ", ".join(f"{a} {r:+.2f}" for a, r in zip(AXES, v.ratios, strict=True))
+            ratios = ", ".join(f"{a} {r:+.2f}" if math.isfinite(r) else f"{a} - (not excited)"
+                               for a, r in zip(AXES, v.ratios, strict=True))  # fmt: skip
             self._event(t, "spinup", f"lift-off check passed (measured / predicted: {ratios})")
             return out
         self.liftoff_failure = v
@@ -670,12 +704,30 @@ class FlightCore:
             # a mocap that reads a few mm above its ground must not keep the motors at hover
             self._low_since = _since(self._low_since, t, fs.ground_contact and still
                                      and pos[2] < m.airborne_altitude)  # fmt: skip
+            self._watch_landing_fall(vel[2])
             if self._touchdown_since is not None and t - self._touchdown_since > 0.5:
-                self._set_mode(t, Mode.LANDED, "touchdown")
+                self._land(t, "touchdown")
             elif self._low_since is not None and t - self._low_since >= fs.ground_contact_time:
-                self._set_mode(t, Mode.LANDED, f"touchdown (z {round(pos[2], 3) + 0.0:.3f} m, "
-                               f"below airborne_altitude and still for "
-                               f"{t - self._low_since:.2f} s)")  # fmt: skip
+                low = t - self._low_since
+                self._land(t, f"touchdown (z {round(pos[2], 3) + 0.0:.3f} m, below "
+                           f"airborne_altitude and still for {low:.2f} s)")  # fmt: skip
+
+    def _watch_landing_fall(self, vz: float) -> None:
+        """A landing descends at ``descent_rate`` (or at the speed it began with): a descent
+        :data:`FALL_MARGIN` m/s faster than both is a fall (a lost motor in the landing)."""
+        if self._land_vz0 is None:
+            self._land_vz0 = vz
+        limit = min(self._land_vz0, -self.config.mission.descent_rate) - FALL_MARGIN
+        if vz < limit and (self._land_fall is None or vz < self._land_fall):
+            self._land_fall = vz
+
+    def _land(self, t: float, why: str) -> None:
+        """``land`` -> ``landed``; after a fall in the landing a crash (:attr:`crash`)."""
+        self._set_mode(t, Mode.LANDED, why)
+        if self._land_fall is not None and self.config.failsafe.ground_contact:
+            self.crash = (f"fell in land: down at {-self._land_fall:.1f} m/s, the landing "
+                          f"descends at {self.config.mission.descent_rate:g} m/s")  # fmt: skip
+            self._event(t, "failsafe", f"{self.crash}: a crash, not a landing")
 
     def _advance_takeoff(self, t: float, z: float, zd: float) -> None:
         """TAKEOFF -> HOLD from the estimated altitude ``z`` (see the module docstring): not

@@ -3,13 +3,15 @@
 One small JSON object in the state directory (``sequence.run_state``, relative paths under
 ``$STATE_DIRECTORY``, which systemd keeps across restarts and reboots)::
 
-    {"state": "running" | "airborne" | "clean-exit", "run_id": "...", "pid": 1234,
+    {"state": "running" | "airborne" | "crashed" | "clean-exit", "run_id": "...", "pid": 1234,
      "time": 1735732800.0, "iso": "2025-01-01T12:00:00+00:00", "detail": "..."}
 
 The service writes ``running`` at start, ``airborne`` while the vehicle is (or may be) in the
 air and ``running`` again on the ground, and ``clean-exit`` only when its loop ended normally
-with the vehicle on the ground.  A crash, ``kill -9``, the watchdog's abort or an exit in the
-air leave ``running`` or ``airborne`` behind; the next start reads that, and holds on the ground
+with the vehicle on the ground and its last flight not ended by a crash failsafe or a failed
+lift-off check (those write ``crashed``: a restart must not spin up a broken vehicle).  A
+crash of the process, ``kill -9``, the watchdog's abort or an exit in the air leave ``running``
+or ``airborne`` behind; the next start reads that, and holds on the ground
 (no automatic OFFBOARD, arming or take-off, whatever ``sequence.auto_*`` say) until a
 ``takeoff`` command.  A missing file is a first start; an unreadable one holds too.  A start
 refused before the loop runs (a busy port, an address this machine refuses, an interrupt)
@@ -36,7 +38,7 @@ from companion.service.scheduling import normal_priority
 
 log = logging.getLogger("companion.service.run_state")
 
-STATES = ("running", "airborne", "clean-exit")
+STATES = ("running", "airborne", "crashed", "clean-exit")
 MAX_BYTES = 4096
 
 
@@ -92,7 +94,8 @@ def hold_reason(previous: RunState | None) -> str | None:
     """Why this start must wait on the ground for a take-off command, or None."""
     if previous is None or previous.state == "clean-exit":
         return None
-    how = "while airborne" if previous.state == "airborne" else "without a clean exit"
+    how = {"airborne": "while airborne", "crashed": f"after its motors were stopped "
+           f"({previous.detail})"}.get(previous.state, "without a clean exit")  # fmt: skip
     return (
         f"the previous run {previous.run_id} (pid {previous.pid}) ended {how} "
         f"(last state {previous.state!r} at {previous.iso or previous.time})"
@@ -178,13 +181,21 @@ class RunStateFile:
         else:
             self.write_soon("running", "on the ground")
 
-    def end(self, clean: bool, airborne: str | None) -> None:
+    def end(self, clean: bool, airborne: str | None, stopped: str | None = None) -> None:
         """At the exit: ``clean-exit`` if the loop ended normally with the vehicle on the
-        ground (``airborne`` None); an exit in the air is logged, as are write errors."""
+        ground (``airborne`` None); ``crashed`` if the last flight's motors were ``stopped``
+        by a crash failsafe or the lift-off check (why); an exit in the air is logged, as are
+        write errors."""
         if clean and airborne is not None:
             log.warning("exiting while the vehicle may be airborne (%s): the next start holds "
                         "on the ground", airborne)  # fmt: skip
-        ok = self.finish(clean and airborne is None, airborne or "")
+        if stopped is not None and airborne is None:
+            self.finish(False)
+            ok = self.write("crashed", stopped[:500])
+            log.warning("the last flight's motors were stopped (%s): the next start holds on "
+                        "the ground", stopped)  # fmt: skip
+        else:
+            ok = self.finish(clean and airborne is None, airborne or "")
         if not ok or self.errors:
             log.error("run state: %d write errors, last: %s", self.errors, self.last_error)
 

@@ -261,7 +261,11 @@ class Service:
     def close(self, clean: bool = False) -> None:
         """Release everything; ``clean``: the loop ended normally (the run state then says
         ``clean-exit`` unless the vehicle may still be in the air)."""
-        self.run_state.end(clean, airborne(self.core, self.clock.now()))
+        core = self.core
+        failure = core.liftoff_failure
+        stopped = core.crash or (None if failure is None else
+                                 f"lift-off check failed: {failure.reason}")  # fmt: skip
+        self.run_state.end(clean, airborne(core, self.clock.now()), stopped)
         self._log_counters(force=True)
         if self.shadow is not None:
             self.shadow.finish(self.model)

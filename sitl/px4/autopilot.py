@@ -418,7 +418,8 @@ class Autopilot:
 
     def _command(self, command: int, p: Sequence[float], msg: Any, link: str) -> list[Outgoing]:
         self.counters.commands += 1
-        p = [x if math.isfinite(x) else 0.0 for x in p]  # MAVSDK sends NaN for "unused"
+        if command != ml.MAV_CMD_INJECT_FAILURE:  # (its motor number must be given)
+            p = [x if math.isfinite(x) else 0.0 for x in p]  # MAVSDK sends NaN for "unused"
         handler = self._COMMANDS.get(command)
         if handler is None:
             self.counters.commands_unsupported += 1
@@ -449,7 +450,7 @@ class Autopilot:
         return self.core.land(), []
 
     def _cmd_inject_failure(self, p: Sequence[float], link: str) -> tuple[int, list[Outgoing]]:
-        return self.core.inject_failure(round(p[0]), round(p[1]), round(p[2])), []
+        return self.core.inject_failure(p[0], p[1], p[2]), []
 
     def _cmd_set_interval(self, p: Sequence[float], link: str) -> tuple[int, list[Outgoing]]:
         msg_id, us = round(p[0]), p[1]

@@ -569,19 +569,25 @@ class Commander:
         self._motors_failed = True
         self._set_motors_failed(failure[1], True)
 
-    def inject_failure(self, unit: int, kind: int, instance: int) -> Result:
+    def inject_failure(self, unit: float, kind: float, instance: float) -> Result:
         """INJECT_FAILURE (param1 ``unit``, param2 ``kind``, param3 ``instance``) as PX4's
         FailureInjector takes it for motors: OFF takes motor ``instance``'s thrust (1 the
         first; 0 every motor), OK gives it back.  DENIED without ``failure_injection``
-        (SYS_FAILURE_EN 0) or for a motor the vehicle does not have; UNSUPPORTED for another
-        unit or type."""
+        (SYS_FAILURE_EN 0), for a motor the vehicle does not have and for a motor number that
+        is not a whole number (NaN is not "all"); UNSUPPORTED for another unit or type."""
         if not self.config.failure_injection:
             return Result.DENIED
-        if unit != FAILURE_UNIT_SYSTEM_MOTOR or kind not in (FAILURE_TYPE_OK, FAILURE_TYPE_OFF):
+        if not (math.isfinite(unit) and math.isfinite(kind)):
+            return Result.UNSUPPORTED
+        if round(unit) != FAILURE_UNIT_SYSTEM_MOTOR or round(kind) not in (
+            FAILURE_TYPE_OK,
+            FAILURE_TYPE_OFF,
+        ):
             return Result.UNSUPPORTED
         n = self.vehicle.n_rotors
-        if not 0 <= instance <= n:
+        if not (math.isfinite(instance) and instance == int(instance) and 0 <= instance <= n):
             return Result.DENIED
+        instance, kind = int(instance), round(kind)
         rotors = tuple(range(n)) if instance == 0 else (instance - 1,)
         self._set_motors_failed(rotors, kind == FAILURE_TYPE_OFF)
         return Result.ACCEPTED

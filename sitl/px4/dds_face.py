@@ -175,7 +175,7 @@ class DdsFace:
         elif cmd.command == CMD_NAV_LAND:
             result = self.core.land()
         elif cmd.command == CMD_INJECT_FAILURE:
-            result = self.core.inject_failure(round(p[0]), round(p[1]), round(p[2]))
+            result = self.core.inject_failure(cmd.param1, cmd.param2, cmd.param3)
         else:
             self.counters.commands_unsupported += 1
             result = Result.UNSUPPORTED

@@ -129,7 +129,9 @@ def test_tilted_past_60_deg_for_the_tumble_time_in_flight_the_motors_stop():
             break
     assert out.mode is Mode.IDLE and out.c == (0.0,) * 4
     assert t == pytest.approx(0.2 + 0.3)  # tilted from 0.2 s, for failsafe.tumble_time
-    assert core.crash == "tumbled: tilted 70 deg, past failsafe.tumble_tilt 60 deg, for 0.30 s"
+    assert core.crash == (
+        "tumbled: tilted 70 deg, past failsafe.tumble_tilt 60 deg, for 0.30 s of the last 2 s"
+    )
     assert [e.detail for e in core.events if e.kind == "failsafe"][-1] == (
         f"{core.crash}: motors stopped"
     )
@@ -141,7 +143,7 @@ def test_tilted_past_60_deg_for_the_tumble_time_in_flight_the_motors_stop():
 def held_then_down(cfg=None, bounce_at: float | None = None, attitude_gaps: bool = False):
     """A core brought to hold at 0.8 m (a vehicle that follows the z reference), then fed one
     that comes down at 1 m/s from t = 6 s and sits level on the ground from 6.8 s (and, at
-    ``bounce_at``, hops 5 cm for 0.1 s; with ``attitude_gaps``, no attitude for 0.3 s of every
+    ``bounce_at``, hops 15 cm for 0.1 s; with ``attitude_gaps``, no attitude for 0.3 s of every
     0.6 s from 7 s); returns the core and its (t, output) per cycle."""
     from dataclasses import replace
 
@@ -158,7 +160,7 @@ def held_then_down(cfg=None, bounce_at: float | None = None, attitude_gaps: bool
         if t >= 6.0:
             z = max(0.0, 0.8 - (t - 6.0))
         if bounce_at is not None and bounce_at <= t < bounce_at + 0.1:
-            z = 0.05
+            z = 0.15
         if not (attitude_gaps and t >= 7.0 and (t - 7.0) % 0.6 < 0.3):
             core.on_attitude(level(t))
         core.on_position(PositionSample(t, 0.0, 0.0, z))
@@ -170,13 +172,14 @@ def held_then_down(cfg=None, bounce_at: float | None = None, attitude_gaps: bool
 
 def test_down_in_hold_on_the_ground_for_the_contact_time_the_motors_stop():
     core, outs = held_then_down()
-    assert all(out.mode is Mode.HOLD for t, out in outs if 5.0 < t < 7.8)
+    assert all(out.mode is Mode.HOLD for t, out in outs if 5.0 < t < 7.6)
     (t_stop,) = [e.t for e in core.events if e.kind == "failsafe"]
-    # on the ground (z < airborne_altitude, still) from about 7 s, for ground_contact_time
-    assert 7.9 < t_stop < 8.2
+    # below GROUND_CONTACT_RISE (10 cm), far below the reference, from 6.7 s (still falling:
+    # speed is not asked), for ground_contact_time
+    assert 7.65 < t_stop < 7.8
     assert all(out.mode is Mode.IDLE and out.c == (0.0,) * 4 for t, out in outs if t >= t_stop)
     assert all(out.stream for t, out in outs)  # zeros streamed: the sequence disarms
-    assert core.crash == "down in hold: on the ground (z 0.00 m, the reference 0.80 m) for 1.00 s"
+    assert core.crash == "down in hold: at the ground (z 0.00 m, the reference 0.80 m) for 1.00 s"
     assert core.events[-1].detail == "hold -> idle: down in hold: motors stopped"
     core.on_attitude(level(12.0))
     core.on_position(PositionSample(12.0, 0.0, 0.0, 0.0))
@@ -255,6 +258,41 @@ def test_a_landing_whose_mocap_reads_above_the_touchdown_height_still_ends():
     assert core.mode is Mode.LANDED and 1.0 <= t <= 1.2
     assert core.events[-1].detail.startswith("land -> landed: touchdown (z 0.020 m, below "
                                              "airborne_altitude and still for 1.")  # fmt: skip
+
+
+def test_a_fall_in_the_landing_is_a_crash_not_a_touchdown():
+    def two_lost(p):
+        p.set_rotor_thrust_scale(0, 1e-3)
+        p.set_rotor_thrust_scale(1, 1e-3)
+
+    base = [Action(0.5, "takeoff"), Action(3.0, "adaptation", True), Action(12.0, "land")]
+    res = flight(base, 25.0)
+    assert res.core.crash is None and res.records[-1]["mode"] == "landed"  # a landing
+    res = flight([*base, Action(12.2, "plant", two_lost)], 25.0)
+    assert res.records[-1]["mode"] == "landed" and res.records[-1]["c"] == [0.0] * 4
+    assert res.core.crash.startswith("fell in land: down at ")
+    assert res.core.crash.endswith(" m/s, the landing descends at 0.3 m/s")
+
+
+def test_a_vehicle_that_hops_over_the_floor_after_a_lost_motor_is_stopped():
+    """One motor of the paper vehicle lost in hold: it hops up to 40 cm, flipping past 60 deg
+    for less than the tumble time each time (the tumble time is added up over 2 s); another
+    motor: it bounces a few cm over the floor, never still (ground contact asks no stillness
+    of a vehicle far below its reference)."""
+    from dataclasses import replace
+
+    from companion.core.config import FlightConfig
+
+    vehicle = load_vehicle("paper")
+    cfg = FlightConfig(estimate=vehicle.estimate)
+    cfg = replace(cfg, failsafe=replace(cfg.failsafe, fence=False))
+    for rotor, kind in ((0, "tumbled"), (1, "down in hold")):
+        lost = Action(9.0, "plant", lambda p, r=rotor: p.set_rotor_thrust_scale(r, 1e-3))
+        res = fly(vehicle, Scenario(16.0, (Action(0.5, "takeoff"), lost)), config=cfg, seed=1)
+        (stop,) = [e for e in res.events if e["detail"].endswith(": motors stopped")
+                   and e["event"] == "failsafe"]  # fmt: skip
+        assert stop["detail"].startswith(kind) and stop["t"] < 11.5, stop
+        assert res.records[-1]["mode"] == "idle" and math.hypot(*res.plant.position[:2]) < 1.5
 
 
 def test_two_lost_motors_that_leave_the_vehicle_level_on_the_ground_stop_the_rest():

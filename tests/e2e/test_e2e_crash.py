@@ -1,10 +1,13 @@
 """End to end: a vehicle that loses two motors in hold over each backend.
-``sitl serve --motor-failure 8:0,2`` takes two opposite rotors' thrust after 8 armed seconds;
+``sitl serve --motor-failure 8:0,2`` takes two rotors' thrust (both front, on the paper vehicle)
+after 8 armed seconds;
 the vehicle comes down, the core's crash failsafe (ground contact, or a tumble on the way) stops
 the motors, the sequence disarms with force, and with ``exit_when_landed`` the service ends
 with status 1 (a crash, not a landing)."""
 
 from __future__ import annotations
+
+import json
 
 import pytest
 
@@ -38,5 +41,9 @@ def test_two_lost_motors_stop_the_rest_and_disarm(tmp_path, backend, request):
         after = [r for r in log.records if r["t"] > crash["t"]]
         assert after and all(r["c"] == [0.0] * 4 and r["mode"] == "idle" for r in after)
         assert "landed and disarmed: exiting" in out and "disarm not confirmed" not in out
+        # a restart (systemd's Restart=on-failure) holds on the ground: no spin-up by itself
+        run_state = json.loads((tmp_path / "run-state.json").read_text())
+        assert run_state["state"] == "crashed"
+        assert crash["detail"] == run_state["detail"] + ": motors stopped"
     finally:
         flight.stop()

@@ -52,6 +52,18 @@ def test_an_unclean_end_holds_the_next_start(tmp_path, state, words):
     assert written(path)["state"] == "running" and written(path)["run_id"] == "run-2"
 
 
+@pytest.mark.parametrize("clean", [True, False])
+def test_a_flight_ended_by_a_crash_failsafe_holds_the_next_start(tmp_path, clean):
+    path = tmp_path / "run-state.json"
+    rs = RunStateFile(path, "run-1")
+    rs.end(clean, None, "down in hold: at the ground (...) for 1.00 s")  # exit status 1
+    data = written(path)
+    assert data["state"] == "crashed" and data["detail"].startswith("down in hold")
+    nxt = RunStateFile(path, "run-2")
+    assert nxt.hold is not None and "run-1" in nxt.hold
+    assert "ended after its motors were stopped (down in hold: at the ground" in nxt.hold
+
+
 def test_background_writes_keep_the_newest_state_and_leave_no_temporary_file(tmp_path):
     path = tmp_path / "run-state.json"
     rs = RunStateFile(path, "run-1")

@@ -420,3 +420,6 @@ def test_inject_failure_over_mavlink_needs_sys_failure_en(vehicle):
     ap = make(vehicle, failure_injection=True)
     assert ack_result(command(ap, ml.MAV_CMD_INJECT_FAILURE, 101, 1, 1)) == ml.MAV_RESULT_ACCEPTED
     assert ap.core.plant.params.k[0] < 1e-2 * vehicle.k[0]
+    nan = float("nan")
+    assert ack_result(command(ap, ml.MAV_CMD_INJECT_FAILURE, 101, 1, nan)) == ml.MAV_RESULT_DENIED
+    assert ap.core.plant.params.k[1] == vehicle.k[1]  # NaN is no "every motor"

@@ -221,6 +221,8 @@ def test_inject_failure_takes_and_gives_back_a_motors_thrust_as_px4s_failure_com
     assert list(c.plant.params.k) == k0
     assert "motor failure cleared: rotors [0, 1, 2, 3] ok" in texts(c)
     assert c.inject_failure(motor, off, 5) is Result.DENIED  # a quad has no fifth motor
+    for bad in (math.nan, math.inf, -0.4, 1.5, -1.0):  # none of them "every motor"
+        assert c.inject_failure(motor, off, bad) is Result.DENIED
     assert c.inject_failure(0, off, 1) is Result.UNSUPPORTED  # a gyro
     assert c.inject_failure(motor, 2, 1) is Result.UNSUPPORTED  # stuck
     assert list(c.plant.params.k) == k0
