@@ -13,7 +13,9 @@ lift-off check (those write ``crashed``: a restart must not spin up a broken veh
 crash of the process, ``kill -9``, the watchdog's abort or an exit in the air leave ``running``
 or ``airborne`` behind; the next start reads that, and holds on the ground
 (no automatic OFFBOARD, arming or take-off, whatever ``sequence.auto_*`` say) until a
-``takeoff`` command.  A missing file is a first start; an unreadable one holds too.  A start
+``takeoff`` command; a held run that ends before that command writes the previous state again,
+so a stop and a start do not lift a hold.  A missing file is a first start; an unreadable one
+holds too.  A start
 refused before the loop runs (a busy port, an address this machine refuses, an interrupt)
 puts back what the previous run left (:meth:`RunStateFile.refused`).
 
@@ -181,15 +183,24 @@ class RunStateFile:
         else:
             self.write_soon("running", "on the ground")
 
-    def end(self, clean: bool, airborne: str | None, stopped: str | None = None) -> None:
+    def end(
+        self, clean: bool, airborne: str | None, stopped: str | None = None, held: bool = False
+    ) -> None:
         """At the exit: ``clean-exit`` if the loop ended normally with the vehicle on the
         ground (``airborne`` None); ``crashed`` if the last flight's motors were ``stopped``
-        by a crash failsafe or the lift-off check (why); an exit in the air is logged, as are
+        by a crash failsafe or the lift-off check (why); with this start's hold not lifted
+        (``held``: no ``takeoff`` command came) the previous run's state again, so that a
+        stop and a start (a reboot) do not lift it; an exit in the air is logged, as are
         write errors."""
         if clean and airborne is not None:
             log.warning("exiting while the vehicle may be airborne (%s): the next start holds "
                         "on the ground", airborne)  # fmt: skip
-        if stopped is not None and airborne is None:
+        previous = self.previous
+        if held and airborne is None and previous is not None and previous.state != "clean-exit":
+            self.finish(False)
+            detail = f"held since run {previous.run_id}: {previous.detail}"
+            ok = self.write(previous.state, detail[:500])
+        elif stopped is not None and airborne is None:
             self.finish(False)
             ok = self.write("crashed", stopped[:500])
             log.warning("the last flight's motors were stopped (%s): the next start holds on "

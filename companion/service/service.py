@@ -265,7 +265,8 @@ class Service:
         failure = core.liftoff_failure
         stopped = core.crash or (None if failure is None else
                                  f"lift-off check failed: {failure.reason}")  # fmt: skip
-        self.run_state.end(clean, airborne(core, self.clock.now()), stopped)
+        held = self.sequence.state.hold is not None and self.run_state.hold is not None
+        self.run_state.end(clean, airborne(core, self.clock.now()), stopped, held)
         self._log_counters(force=True)
         if self.shadow is not None:
             self.shadow.finish(self.model)

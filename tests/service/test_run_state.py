@@ -64,6 +64,21 @@ def test_a_flight_ended_by_a_crash_failsafe_holds_the_next_start(tmp_path, clean
     assert "ended after its motors were stopped (down in hold: at the ground" in nxt.hold
 
 
+def test_a_held_start_that_stops_without_a_takeoff_command_keeps_the_hold(tmp_path):
+    """A crash, a restart held on the ground, then a clean stop (a reboot): the start after
+    that still holds, with the crash named."""
+    path = tmp_path / "run-state.json"
+    RunStateFile(path, "run-1").end(True, None, "tumbled: tilted 95 deg ...")
+    held = RunStateFile(path, "run-2")
+    assert held.hold is not None
+    held.end(True, None, held=True)  # stopped cleanly, never told to take off
+    nxt = RunStateFile(path, "run-3")
+    assert nxt.previous.state == "crashed" and "tumbled: tilted 95 deg" in nxt.hold
+    assert nxt.previous.detail == "held since run run-1: tumbled: tilted 95 deg ..."
+    nxt.end(True, None, held=False)  # a takeoff command lifted it, then a clean exit
+    assert RunStateFile(path, "run-4").hold is None
+
+
 def test_background_writes_keep_the_newest_state_and_leave_no_temporary_file(tmp_path):
     path = tmp_path / "run-state.json"
     rs = RunStateFile(path, "run-1")
@@ -162,7 +177,9 @@ def test_exiting_in_the_air_holds_the_next_start(tmp_path):
         assert not nxt.seq.takeoff_pending
     finally:
         nxt.close(clean=True)
-    assert written(tmp_path / "run-state.json")["state"] == "clean-exit"
+    # stopped while held (no takeoff command): the hold stays for the start after it
+    data = written(tmp_path / "run-state.json")
+    assert data["state"] == "running" and data["detail"].startswith("held since run ")
 
 
 def test_a_restart_under_an_autopilot_still_in_offboard_in_the_air_sends_nothing(tmp_path):
