@@ -233,9 +233,10 @@ class FailsafeConfig:
     battery: bool = True
     tumble_tilt: float = math.radians(60.0)
     tumble_time: float = 0.3
-    #: ground contact: in hold, on the ground (below the mission's ``airborne_altitude``, still)
-    #: for ``ground_contact_time`` s, the vehicle came down without landing (a lost motor, a
-    #: collision): the core stops the motors and the sequence disarms (forced)
+    #: ground contact: in hold (or a take-off risen 10 cm), below 10 cm with the z reference
+    #: well above for ``ground_contact_time`` s, the vehicle came down without landing (a lost
+    #: motor, a collision): the core stops the motors and the sequence disarms (forced); a fall
+    #: in a landing is a crash too (companion.core.flight, FlightCore._down)
     ground_contact: bool = True
     ground_contact_time: float = 1.0
 

@@ -106,6 +106,9 @@ REACHED_TOLERANCE = 0.05
 SETTLED_TIME = 1.5
 #: m, the ground-contact failsafe judges a take-off once the vehicle has risen this high in it
 GROUND_CONTACT_RISE = 0.1
+#: m/s, the vertical speed under which the hold's steady z offset is learnt (a slow sink to
+#: the floor must not become the offset); it moves at most GROUND_CONTACT_MARGIN past the first
+HOLD_OFFSET_STILL = 0.05
 #: m/s, how much faster than the landing's descent a vehicle must come down to have fallen
 FALL_MARGIN = 1.0
 #: s, the window over which the tumble failsafe adds up the time tilted past tumble_tilt
@@ -260,7 +263,7 @@ class FlightCore:
         self._land_vz0: float | None = None  # m/s, the vertical speed the landing began with
         self._land_fall: float | None = None  # m/s, the fastest fall seen in the landing
         #: m, the z error (reference - estimate) this hold flew still with (its steady offset)
-        self._hold_dz = 0.0
+        self._hold_dz = self._hold_dz0 = 0.0
         self._risen = False  # the vehicle has been above GROUND_CONTACT_RISE in this flight
         self._settled: tuple[float, float, float] | None = None  # take-off: since, z min, max
         self._thrust_accel = G
@@ -359,7 +362,8 @@ class FlightCore:
         self.liftoff_failure = None
         self.crash = self._tilted_since = self._grounded_since = self._low_hold_since = None
         self._tilt_spells.clear()
-        self._hold_dz, self._risen = 0.0, False
+        self._hold_dz = self._hold_dz0 = 0.0
+        self._risen = False
         self._liftoff = (
             LiftOffCheck(self.a0, cfg.estimate.positions, cfg.control.rate_hz, cfg.spinup)
             if cfg.spinup.enabled
@@ -378,7 +382,10 @@ class FlightCore:
         Returns False (and changes nothing) in any other mode."""
         if self.mode not in (Mode.LAND, Mode.BLIND_DESCENT):
             return False
-        self._set_mode(t, Mode.LANDED, why)
+        if self.mode is Mode.LAND:
+            self._land(t, why)  # a fall in the landing stays a crash
+        else:
+            self._set_mode(t, Mode.LANDED, why)
         return True
 
     def stop_motors(self, t: float, why: str = "disarm commanded") -> None:
@@ -737,7 +744,7 @@ class FlightCore:
             self._settled = None
             return
         if abs(z - target) <= REACHED_TOLERANCE:
-            self._hold_dz = max(0.0, target - z)  # the offset the hold begins with
+            self._hold_dz = self._hold_dz0 = max(0.0, target - z)  # the hold's first offset
             self._set_mode(t, Mode.HOLD, f"reached z = {target:.2f} m (estimate {z:.2f} m)")
             return
         since, lo, hi = self._settled or (t, z, z)
@@ -746,7 +753,7 @@ class FlightCore:
             since, lo, hi = t, z, z  # still moving: the band starts again here
         self._settled = (since, lo, hi)
         if t - since >= SETTLED_TIME:
-            self._hold_dz = max(0.0, target - z)  # the offset the hold begins with
+            self._hold_dz = self._hold_dz0 = max(0.0, target - z)  # the hold's first offset
             where = "below" if z < target else "above"
             self._set_mode(t, Mode.HOLD, f"holding at z = {z:.2f} m, {abs(z - target):.2f} m "
                            f"{where} the {target:.2f} m target")  # fmt: skip
@@ -766,7 +773,9 @@ class FlightCore:
             self._hover_v0 += a * (v0 - self._hover_v0)
             self._hover_att[0] += a * (phi_d - self._hover_att[0])
             self._hover_att[1] += a * (theta_d - self._hover_att[1])
-            self._hold_dz += self.dt / 2.0 * (max(0.0, dz) - self._hold_dz)  # the hold's offset
+            if abs(vel[2]) < HOLD_OFFSET_STILL:  # the hold's offset: learnt while still, at
+                cap = self._hold_dz0 + GROUND_CONTACT_MARGIN  # most a margin past its first
+                self._hold_dz += self.dt / 2.0 * (min(max(0.0, dz), cap) - self._hold_dz)
 
     def fence_breach(self, pos) -> str | None:
         """:func:`fence_breach` of this core's configuration."""

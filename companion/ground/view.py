@@ -148,11 +148,13 @@ def _event(ev: dict) -> str:
 
 
 def _battery(link: Any) -> str:
-    """The health's battery (``link.battery``: level, remaining 0..1, voltage V) as
-    ``ok 84 % 16.25 V``; ``-`` when the autopilot reports none."""
-    b = link.get("battery") if isinstance(link, dict) else None
+    """The health's battery (``link.battery_status``: level, remaining 0..1, voltage V) as
+    ``ok 84 % 16.25 V``; a service that sends only the text ``link.battery``: that text; ``-``
+    when the autopilot reports none."""
+    b = link.get("battery_status") if isinstance(link, dict) else None
     if not isinstance(b, dict):
-        return "-"
+        text = link.get("battery") if isinstance(link, dict) else None
+        return terminal_text(text) if isinstance(text, str) else "-"
     return (
         f"{terminal_text(b.get('level', '-'))} {_num(b.get('remaining'), '.0f', 100)} % "
         f"{_num(b.get('voltage'), '.2f')} V"
@@ -162,7 +164,7 @@ def _battery(link: Any) -> str:
 def _health_line(hl: dict) -> str:
     link = hl.get("link")
     if isinstance(link, dict):
-        link = {k: v for k, v in link.items() if k != "battery"}
+        link = {k: v for k, v in link.items() if k not in ("battery", "battery_status")}
     return (
         f"   health   failsafe {terminal_text(hl.get('failsafe') or 'none')}  "
         f"mocap age {_num(hl.get('mocap_age'), '.3f')} s  "

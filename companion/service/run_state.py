@@ -196,9 +196,13 @@ class RunStateFile:
             log.warning("exiting while the vehicle may be airborne (%s): the next start holds "
                         "on the ground", airborne)  # fmt: skip
         previous = self.previous
-        if held and airborne is None and previous is not None and previous.state != "clean-exit":
+        if held and airborne is None and self._unreadable:
+            ok = self.finish(False)  # this run's "running": the next start holds, as this one
+        elif held and airborne is None and previous is not None and previous.state != "clean-exit":
             self.finish(False)
-            detail = f"held since run {previous.run_id}: {previous.detail}"
+            detail = previous.detail
+            if not detail.startswith("held since run "):
+                detail = f"held since run {previous.run_id}: {detail}"
             ok = self.write(previous.state, detail[:500])
         elif stopped is not None and airborne is None:
             self.finish(False)

@@ -590,7 +590,8 @@ class Service:
     def _sequence(self, t: float) -> None:
         battery = self.link.status.battery
         if battery is not None and battery is not self.core.battery:  # a new sample (~1 Hz)
-            self.telemetry.set_link_status(battery=battery_status(battery))
+            self.telemetry.set_link_status(battery=f"{battery.level} ({battery.figures})",
+                                           battery_status=battery_status(battery))  # fmt: skip
             self.core.on_battery(battery)
         self._perform(self.sequence.step(t, time.monotonic(), self.link.status, self.core))
 

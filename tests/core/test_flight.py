@@ -274,6 +274,57 @@ def test_a_fall_in_the_landing_is_a_crash_not_a_touchdown():
     assert res.core.crash.endswith(" m/s, the landing descends at 0.3 m/s")
 
 
+def fed_hold(core: FlightCore, until: float) -> float:
+    """Take ``core`` off and feed a vehicle that follows its z reference to ``until`` s."""
+    core.on_attitude(level(0.0))
+    core.on_position(PositionSample(0.0, 0.0, 0.0, 0.0))
+    assert core.takeoff(0.0)
+    z, t = 0.0, 0.0
+    for k in range(1, round(until / 0.02)):
+        t = 0.02 * k
+        core.on_attitude(level(t))
+        core.on_position(PositionSample(t, 0.0, 0.0, z))
+        z = core.step(t).beta_d[0]
+    assert core.mode is Mode.HOLD
+    return t
+
+
+def test_a_fall_in_the_landing_stays_a_crash_when_the_autopilot_reports_the_touchdown():
+    from dataclasses import replace
+
+    from companion.core.config import FlightConfig
+
+    cfg = FlightConfig()
+    core = FlightCore(replace(cfg, spinup=replace(cfg.spinup, enabled=False)))
+    t0 = fed_hold(core, 6.0)
+    core.land(t0)
+    for k in range(1, 20):  # falls at 2 m/s from 0.8 m
+        t = t0 + 0.02 * k
+        core.on_attitude(level(t))
+        core.on_position(PositionSample(t, 0.0, 0.0, max(0.0, 0.8 - 2.0 * (t - t0))))
+        core.step(t)
+    assert core.autopilot_landed(t, "the autopilot detected the landing and disarmed")
+    assert core.mode is Mode.LANDED and core.crash.startswith("fell in land: down at ")
+
+
+def test_a_slow_sink_to_the_floor_in_hold_is_a_fall_not_the_holds_offset():
+    from dataclasses import replace
+
+    from companion.core.config import FlightConfig
+
+    cfg = FlightConfig()
+    core = FlightCore(replace(cfg, spinup=replace(cfg.spinup, enabled=False)))
+    t0 = fed_hold(core, 6.0)
+    t = t0
+    for k in range(1, 3000):  # sinks at 2 cm/s (a weakening motor), then sits
+        t = t0 + 0.02 * k
+        core.on_attitude(level(t))
+        core.on_position(PositionSample(t, 0.0, 0.0, max(0.0, 0.8 - 0.02 * (t - t0))))
+        if core.step(t).mode is not Mode.HOLD:
+            break
+    assert core.mode is Mode.IDLE and core.crash.startswith("down in hold: at the ground")
+
+
 def test_a_vehicle_that_hops_over_the_floor_after_a_lost_motor_is_stopped():
     """One motor of the paper vehicle lost in hold: it hops up to 40 cm, flipping past 60 deg
     for less than the tumble time each time (the tumble time is added up over 2 s); another

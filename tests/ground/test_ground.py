@@ -227,7 +227,7 @@ def test_fleet_view_shows_each_vehicle_and_counts_garbage():
         timing = msg(period_p50_ms=20.0, period_p99_ms=21.5, cpu_percent=2.91)
         fleet.update(f"adaptive/{vid}/timing", timing, now)
         battery = {"level": "low", "remaining": 0.14, "voltage": 14.82} if vid == "uav1" else 7
-        link = {"connected": True, "detail": "armed", "battery": battery}
+        link = {"connected": True, "detail": "armed", "battery_status": battery}
         health = msg(failsafe=None, mocap_age=0.01, state_log_dropped=4 if vid == "uav2" else 0,
                      link=link)  # fmt: skip
         fleet.update(f"adaptive/{vid}/health", health, now)
@@ -243,6 +243,8 @@ def test_fleet_view_shows_each_vehicle_and_counts_garbage():
     # the autopilot's battery on its own (a malformed one as a dash), not inside the link's text
     assert text.index("battery low 14 % 14.82 V") < text.index("uav2") < text.index("battery -")
     assert "link {'connected': True, 'detail': 'armed'}" in text
+    fleet.update("adaptive/uav2/health", msg(link={"battery": "critical (6 %, 14.10 V)"}), now)
+    assert "battery critical (6 %, 14.10 V)" in render(fleet, now + 0.5)  # an older service's
 
 
 def test_the_record_summary_says_which_cycles_of_each_vehicle_it_holds():

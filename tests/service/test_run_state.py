@@ -79,6 +79,15 @@ def test_a_held_start_that_stops_without_a_takeoff_command_keeps_the_hold(tmp_pa
     assert RunStateFile(path, "run-4").hold is None
 
 
+def test_a_held_start_after_an_unreadable_run_state_keeps_holding_after_a_stop(tmp_path):
+    path = tmp_path / "run-state.json"
+    path.write_text("{not json")
+    held = RunStateFile(path, "run-1")
+    assert held.hold is not None
+    held.end(True, None, held=True)  # stopped cleanly while held
+    assert RunStateFile(path, "run-2").hold is not None
+
+
 def test_background_writes_keep_the_newest_state_and_leave_no_temporary_file(tmp_path):
     path = tmp_path / "run-state.json"
     rs = RunStateFile(path, "run-1")

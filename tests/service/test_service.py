@@ -278,7 +278,7 @@ def test_the_health_carries_the_autopilots_battery_as_each_sample_comes(tmp_path
                                             state)  # fmt: skip
 
     def reported() -> list:
-        return [f["battery"] for f in hooks.link_status if "battery" in f]
+        return [f["battery_status"] for f in hooks.link_status if "battery_status" in f]
 
     with FakeAutopilot(ports[0], mocap_port=ports[1]) as ap:
         run = Running(service_config(tmp_path, ports), watchdog=hooks, telemetry=hooks)
@@ -293,6 +293,8 @@ def test_the_health_carries_the_autopilots_battery_as_each_sample_comes(tmp_path
     first, second = reported()
     assert first == {"level": "ok", "remaining": pytest.approx(0.62), "voltage": 15.2}
     assert second["remaining"] == pytest.approx(0.61)  # not the level's first figures
+    texts = [f["battery"] for f in hooks.link_status if "battery" in f]
+    assert texts == ["ok (62 %, 15.20 V)", "ok (61 %, 15.20 V)"]  # the text, as before
 
 
 @pytest.mark.parametrize("refused", [False, True])
