@@ -720,10 +720,11 @@ class FlightCore:
                            f"airborne_altitude and still for {low:.2f} s)")  # fmt: skip
 
     def _watch_landing_fall(self, vz: float) -> None:
-        """A landing descends at ``descent_rate`` (or at the speed it began with): a descent
+        """A landing descends at ``descent_rate`` (or at the speed it began with, at most the
+        mission's ``max_speed``: a fall already under way does not set it): a descent
         :data:`FALL_MARGIN` m/s faster than both is a fall (a lost motor in the landing)."""
         if self._land_vz0 is None:
-            self._land_vz0 = vz
+            self._land_vz0 = max(vz, -self.config.mission.max_speed)
         limit = min(self._land_vz0, -self.config.mission.descent_rate) - FALL_MARGIN
         if vz < limit and (self._land_fall is None or vz < self._land_fall):
             self._land_fall = vz

@@ -307,6 +307,27 @@ def test_a_fall_in_the_landing_stays_a_crash_when_the_autopilot_reports_the_touc
     assert core.mode is Mode.LANDED and core.crash.startswith("fell in land: down at ")
 
 
+def test_a_fall_already_under_way_when_the_landing_begins_is_a_fall():
+    """A battery landing that begins while the vehicle falls (4 m/s down and accelerating):
+    the landing's own speed is at most the mission's max_speed, not the fall's."""
+    from dataclasses import replace
+
+    from companion.core.config import FlightConfig
+
+    cfg = FlightConfig()
+    core = FlightCore(replace(cfg, spinup=replace(cfg.spinup, enabled=False)))
+    t0 = fed_hold(core, 6.0)
+    for k in range(1, 60):  # from 0.8 m: 2.5 m/s down at first, then free fall
+        t, tau = t0 + 0.02 * k, 0.02 * k
+        if k == 8:
+            core.land(t)  # the fall is under way: about 4 m/s down, 28 cm up
+        core.on_attitude(level(t))
+        core.on_position(PositionSample(t, 0.0, 0.0, max(0.0, 0.8 - 2.5 * tau - 4.9 * tau**2)))
+        core.step(t)
+    assert core.mode is Mode.LANDED and core.crash is not None
+    assert core.crash.startswith("fell in land: down at ")
+
+
 def test_a_slow_sink_to_the_floor_in_hold_is_a_fall_not_the_holds_offset():
     from dataclasses import replace
 
