@@ -80,8 +80,13 @@ class SampleGuard:
 
 
 def _watch(args: argparse.Namespace) -> int:
-    fleet = FleetView()
     stop = threading.Event()
+    with _stop_on_signals(stop):  # from the start: a signal while Zenoh opens is not lost
+        return _watch_until(args, stop)
+
+
+def _watch_until(args: argparse.Namespace, stop: threading.Event) -> int:
+    fleet = FleetView()
     session = open_ground_session(args)
     sub, q = _subscribe_queue(session, f"{args.prefix}/*/**")
     update = SampleGuard("watch", fleet.update)
@@ -89,20 +94,19 @@ def _watch(args: argparse.Namespace) -> int:
     period = 1.0 / args.rate
     next_draw = time.monotonic() + period
     try:
-        with _stop_on_signals(stop):
-            while not stop.is_set() and time.monotonic() < deadline:
-                for sample in _drain(q, 0.05):
+        while not stop.is_set() and time.monotonic() < deadline:
+            for sample in _drain(q, 0.05):
+                update(*sample)
+            if args.once and any(v.state for v in fleet.vehicles.values()):
+                time.sleep(min(args.settle, max(deadline - time.monotonic(), 0.0)))
+                for sample in _drain(q, 0.0):
                     update(*sample)
-                if args.once and any(v.state for v in fleet.vehicles.values()):
-                    time.sleep(min(args.settle, max(deadline - time.monotonic(), 0.0)))
-                    for sample in _drain(q, 0.0):
-                        update(*sample)
-                    break
-                if not args.once and time.monotonic() >= next_draw:
-                    text = render(fleet, time.time())
-                    sys.stdout.write(text + "\n" if args.plain else CLEAR + text + "\n")
-                    sys.stdout.flush()
-                    next_draw += period
+                break
+            if not args.once and time.monotonic() >= next_draw:
+                text = render(fleet, time.time())
+                sys.stdout.write(text + "\n" if args.plain else CLEAR + text + "\n")
+                sys.stdout.flush()
+                next_draw += period
         print(render(fleet, time.time()))
         if args.json:
             print(json.dumps(_fleet_summary(fleet)))
@@ -129,10 +133,15 @@ def _fleet_summary(fleet: FleetView) -> dict:
 
 
 def _record(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    with _stop_on_signals(stop):  # from the start: a signal while Zenoh opens is not lost
+        return _record_until(args, stop)
+
+
+def _record_until(args: argparse.Namespace, stop: threading.Event) -> int:
     from companion.ground.mcap_files import McapRecorder
     from companion.ground.recording import Recorder
 
-    stop = threading.Event()
     key = f"{args.prefix}/**"
     kind = McapRecorder if str(args.file).endswith(".mcap") else Recorder
     try:
@@ -155,11 +164,10 @@ def _record(args: argparse.Namespace) -> int:
     deadline = time.monotonic() + (args.duration if args.duration else float("inf"))
     print(f"ground record: {key} -> {args.file}", file=sys.stderr, flush=True)
     try:
-        with _stop_on_signals(stop):
-            while not stop.is_set() and time.monotonic() < deadline:
-                for sample in _drain(q, 0.05):
-                    write(*sample)
-                recorder.maybe_flush()
+        while not stop.is_set() and time.monotonic() < deadline:
+            for sample in _drain(q, 0.05):
+                write(*sample)
+            recorder.maybe_flush()
     finally:
         sub.undeclare()
         for sample in _drain(q, 0.0):
@@ -245,22 +253,31 @@ def _convert(args: argparse.Namespace) -> int:
 
 
 def _live(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    with _stop_on_signals(stop):  # from the start: a signal while Zenoh opens is not lost
+        return _live_until(args, stop)
+
+
+def _live_until(args: argparse.Namespace, stop: threading.Event) -> int:
     from companion.ground.live import start_live_server
 
-    stop = threading.Event()
     server, bridge = start_live_server(args.address)
     publish = SampleGuard("live", bridge.publish)
     host = args.address.rpartition(":")[0]
-    session = open_ground_session(args)
+    try:
+        session = open_ground_session(args)
+    except BaseException:
+        bridge.close()
+        server.stop()
+        raise
     sub, q = _subscribe_queue(session, f"{args.prefix}/**")
     deadline = time.monotonic() + (args.duration if args.duration else float("inf"))
     print(f"ground live: {args.prefix}/** -> ws://{host}:{server.port}", file=sys.stderr,
           flush=True)  # fmt: skip
     try:
-        with _stop_on_signals(stop):
-            while not stop.is_set() and time.monotonic() < deadline:
-                for sample in _drain(q, 0.05):
-                    publish(*sample)
+        while not stop.is_set() and time.monotonic() < deadline:
+            for sample in _drain(q, 0.05):
+                publish(*sample)
     finally:
         sub.undeclare()
         session.close()
