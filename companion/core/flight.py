@@ -343,7 +343,7 @@ class FlightCore:
             self._event(t, "refused", f"takeoff refused in mode {self.mode.value}")
             return False
         (x, y, z), _ = self.positions.predict(t)
-        why = self.takeoff_refusal(t)
+        why = self.takeoff_refusal(t, (x, y, z))
         if why is not None:
             self._event(t, "refused", f"takeoff refused: {why}")
             return False
@@ -559,12 +559,17 @@ class FlightCore:
         tilted = sum(d for _, d in spells)
         if tilted < fs.tumble_time - 1e-9:
             return False
-        self.crash = (f"tumbled: tilted {math.degrees(tilt):.0f} deg, past "
-                      f"failsafe.tumble_tilt {math.degrees(fs.tumble_tilt):.0f} deg, for "
-                      f"{tilted:.2f} s of the last {TUMBLE_WINDOW:g} s")  # fmt: skip
-        self._event(t, "failsafe", f"{self.crash}: motors stopped")
-        self.stop_motors(t, "tumbled: motors stopped")
+        self._crashed(t, "tumbled", f"tilted {math.degrees(tilt):.0f} deg, past failsafe."
+                      f"tumble_tilt {math.degrees(fs.tumble_tilt):.0f} deg, for {tilted:.2f} s "
+                      f"of the last {TUMBLE_WINDOW:g} s")  # fmt: skip
         return True
+
+    def _crashed(self, t: float, what: str, how: str) -> None:
+        """A crash failsafe acts: the motors stop (mode ``idle``), :attr:`crash` is
+        ``"{what}: {how}"``, and an event says so."""
+        self.crash = f"{what}: {how}"
+        self._event(t, "failsafe", f"{self.crash}: motors stopped")
+        self.stop_motors(t, f"{what}: motors stopped")
 
     def _down(self, t: float, pos, vel) -> bool:
         """The ground-contact failsafe, in ``hold`` or in a ``takeoff`` the vehicle has risen
@@ -598,9 +603,8 @@ class FlightCore:
             since = t - self._grounded_since
             if since < fs.ground_contact_time - 1e-9:
                 return False
-            self.crash = f"down in {self.mode.value}: at the ground ({where}) for {since:.2f} s"
-            self._event(t, "failsafe", f"{self.crash}: motors stopped")
-            self.stop_motors(t, f"down in {self.mode.value}: motors stopped")
+            self._crashed(t, f"down in {self.mode.value}", f"at the ground ({where}) for "
+                          f"{since:.2f} s")  # fmt: skip
             return True
         if self._low_hold_since is None or t - self._low_hold_since < fs.ground_contact_time - 1e-9:
             return False
@@ -778,6 +782,15 @@ class FlightCore:
                 cap = self._hold_dz0 + GROUND_CONTACT_MARGIN  # most a margin past its first
                 self._hold_dz += self.dt / 2.0 * (min(max(0.0, dz), cap) - self._hold_dz)
 
+    @property
+    def motors_stopped_by(self) -> str | None:
+        """Why a failsafe stopped the motors in the last flight (:attr:`crash`, or the failed
+        lift-off check), or None."""
+        failure = self.liftoff_failure
+        if self.crash is not None or failure is None:
+            return self.crash
+        return f"lift-off check failed: {failure.reason}"
+
     def fence_breach(self, pos) -> str | None:
         """:func:`fence_breach` of this core's configuration."""
         return fence_breach(self.config, pos)
@@ -788,15 +801,15 @@ class FlightCore:
         self.battery = sample
         if sample.warning > self._battery_worst:
             self._battery_worst = sample.warning
-            self._event(sample.t, "battery", f"the autopilot says the battery is {sample.level}"
-                        f" ({sample.figures})")  # fmt: skip
+            self._event(sample.t, "battery", f"the autopilot says the battery is "
+                        f"{sample.describe}")  # fmt: skip
 
-    def takeoff_refusal(self, t: float) -> str | None:
+    def takeoff_refusal(self, t: float, pos=None) -> str | None:
         """Why :meth:`takeoff` would refuse for the battery or the fence now (the position
-        predicted at ``t``; none yet: not judged), or None."""
+        ``pos``, by default the one predicted at ``t``; none yet: not judged), or None."""
         why = self.battery_refusal()
         if why is None and self.positions.t is not None:
-            outside = self.fence_breach(self.positions.predict(t)[0])
+            outside = self.fence_breach(self.positions.predict(t)[0] if pos is None else pos)
             why = None if outside is None else f"outside the fence ({outside})"
         return why
 
@@ -805,7 +818,7 @@ class FlightCore:
         b = self.battery
         if not self.config.failsafe.battery or b is None or b.warning < BATTERY_CRITICAL:
             return None
-        return f"the battery is {b.level} ({b.figures})"
+        return f"the battery is {b.describe}"
 
     def _check_battery(self, t: float) -> None:
         """Critical or worse in take-off or hold: land (``failsafe.battery``)."""

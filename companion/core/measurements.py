@@ -80,6 +80,11 @@ class BatterySample:
                  f"{self.voltage:.2f} V" if math.isfinite(self.voltage) else ""]  # fmt: skip
         return ", ".join(p for p in parts if p) or "no figures"
 
+    @property
+    def describe(self) -> str:
+        """``"critical (6 %, 14.10 V)"``: the level and the figures."""
+        return f"{self.level} ({self.figures})"
+
 
 def worst_battery(batteries: Mapping[int, BatterySample]) -> BatterySample | None:
     """The battery of the highest warning level (the newest of equals), None when none."""

@@ -391,11 +391,10 @@ class Sequence:
         """A crash or a failed lift-off check of the core that :meth:`step` has not acted on
         yet (a take-off now would erase it before it is logged and disarmed), else None."""
         seq = self.state
-        if core.crash is not None and core.crash is not seq.crash:
-            return core.crash
+        unseen_crash = core.crash is not None and core.crash is not seq.crash
         failure = core.liftoff_failure
-        if failure is not None and failure is not seq.liftoff_failure:
-            return f"lift-off check failed: {failure.reason}"
+        if unseen_crash or (failure is not None and failure is not seq.liftoff_failure):
+            return core.motors_stopped_by
         return None
 
     def _crashed(self, t: float, wall: float, core: FlightCore) -> None:

@@ -113,7 +113,7 @@ def delivery_ratio(view: VehicleView) -> float | None:
 
 def vehicle_lines(view: VehicleView, now: float) -> list[str]:
     """The view's block of one vehicle.  A field of the wrong type shows ``-``; the vehicle's
-    texts are escaped (:func:`_text`), so no payload reaches the terminal raw."""
+    texts are escaped (:func:`terminal_text`), so no payload reaches the terminal raw."""
     st, md, hl, tm, ah = view.state, view.mode, view.health, view.timing, view.a_hat
     mode = terminal_text(md.get("mode", st.get("mode", "?")))
     adapt = "adapting" if md.get("adapting", st.get("adapting")) else "not adapting"

@@ -66,7 +66,7 @@ def _failsafes(cfg: ServiceConfig) -> str:
     fence = f"fence {fs.fence_margin:g} m past the arena" if fs.fence else "fence OFF"
     tumble = (f"tumble past {math.degrees(fs.tumble_tilt):.0f} deg for {fs.tumble_time:g} s"
               if fs.tumble else "tumble OFF")  # fmt: skip
-    ground = (f"ground contact in hold for {fs.ground_contact_time:g} s" if fs.ground_contact
+    ground = (f"ground contact for {fs.ground_contact_time:g} s" if fs.ground_contact
               else "ground contact OFF")  # fmt: skip
     battery = "battery (lands at critical)" if fs.battery else "battery OFF"
     return (

@@ -134,7 +134,7 @@ def findings(seen: Seen) -> tuple[int, list[str]]:
     lines.append("battery: not reported by the autopilot" if b is None
                  else f"battery: {b.level} ({b.figures}; the autopilot's judgement)")  # fmt: skip
     if b is not None and b.warning >= BATTERY_CRITICAL and seen.battery_failsafe:
-        problems.append(f"the battery is {b.level} ({b.figures}): a take-off is refused")
+        problems.append(f"the battery is {b.describe}: a take-off is refused")
     if seen.fence is not None:
         problems.append(f"the vehicle is outside the fence ({seen.fence}): a take-off is "
                         "refused; set [mission] arena_x, arena_y to the flight area in the "

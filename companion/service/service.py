@@ -262,11 +262,8 @@ class Service:
         """Release everything; ``clean``: the loop ended normally (the run state then says
         ``clean-exit`` unless the vehicle may still be in the air)."""
         core = self.core
-        failure = core.liftoff_failure
-        stopped = core.crash or (None if failure is None else
-                                 f"lift-off check failed: {failure.reason}")  # fmt: skip
         held = self.sequence.state.hold is not None and self.run_state.hold is not None
-        self.run_state.end(clean, airborne(core, self.clock.now()), stopped, held)
+        self.run_state.end(clean, airborne(core, self.clock.now()), core.motors_stopped_by, held)
         self._log_counters(force=True)
         if self.shadow is not None:
             self.shadow.finish(self.model)
@@ -590,7 +587,7 @@ class Service:
     def _sequence(self, t: float) -> None:
         battery = self.link.status.battery
         if battery is not None and battery is not self.core.battery:  # a new sample (~1 Hz)
-            self.telemetry.set_link_status(battery=f"{battery.level} ({battery.figures})",
+            self.telemetry.set_link_status(battery=battery.describe,
                                            battery_status=battery_status(battery))  # fmt: skip
             self.core.on_battery(battery)
         self._perform(self.sequence.step(t, time.monotonic(), self.link.status, self.core))

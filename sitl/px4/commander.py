@@ -339,9 +339,9 @@ class Commander:
         self.sub_mode = int(AutoSubMode.LOITER)
         self.failsafe = False
         self.flights_completed = 0
+        """Flights ended by a disarm on the ground after being airborne."""
         self.armed_time = 0.0
         """Simulated seconds armed since boot: the battery drains with it."""
-        """Flights ended by a disarm on the ground after being airborne."""
         self.attitude = AttitudeSample(0.0, *self.plant.euler(), *self.plant.rates)
         """The newest attitude sample of the sensors."""
         self.specific_force: tuple[float, float, float] = (0.0, 0.0, G)
